@@ -1,0 +1,57 @@
+"""The rasteriser and the atlas warp: coverage, z-buffer, barycentric interpolation."""
+
+import numpy as np
+
+from usdskin.raster import interpolate, rasterize, warp_texture
+
+
+def grid(n, lo, hi):
+    g = np.stack(np.meshgrid(np.linspace(lo, hi, n), np.linspace(lo, hi, n)), -1).reshape(-1, 2)
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+    return g, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def test_coverage_is_exact_and_each_pixel_drawn_once():
+    pts, tris = grid(9, 8.0, 40.0)
+    r = rasterize(pts[tris], np.ones(tris.shape), (48, 48))
+    assert r.covered.sum() == 32 * 32  # centres 8.5 .. 39.5
+    np.testing.assert_allclose(r.barycentric[r.covered].sum(1), 1.0, atol=1e-6)
+
+
+def test_z_buffer_keeps_the_nearest_triangle():
+    pts, tris = grid(2, 4.0, 20.0)
+    near = rasterize(np.concatenate([pts[tris], pts[tris]]),
+                     np.concatenate([np.full(tris.shape, 2.0), np.full(tris.shape, 1.0)]), (24, 24))
+    assert set(np.unique(near.triangle[near.covered])) == {2, 3}
+
+
+def test_barycentric_interpolation_reproduces_affine_attributes():
+    rng = np.random.default_rng(0)
+    pts, tris = grid(6, 3.0, 60.0)
+    pts = pts + rng.uniform(-2, 2, pts.shape)
+    r = rasterize(pts[tris], np.zeros(tris.shape), (64, 64))
+    attr = pts @ np.array([[0.5, 2.0], [-1.0, 0.25]]) + [3.0, -4.0]
+    vals, pix = interpolate(r, attr[tris])
+    rows, cols = np.divmod(pix, 64)
+    centres = np.stack([cols + 0.5, rows + 0.5], 1)
+    np.testing.assert_allclose(vals, centres @ np.array([[0.5, 2.0], [-1.0, 0.25]]) + [3.0, -4.0], atol=1e-4)
+
+
+def test_warp_with_identity_atlas_copies_the_texture():
+    rng = np.random.default_rng(1)
+    tex = rng.random((64, 64)).astype(np.float32)
+    pts, tris = grid(5, 0.0, 64.0)
+    r = rasterize(pts[tris], np.zeros(tris.shape), (64, 64))
+    img = warp_texture(r, pts[tris], tex)
+    np.testing.assert_allclose(img[r.covered], tex[r.covered], atol=1e-5)
+
+
+def test_disabled_and_non_finite_triangles_are_skipped():
+    pts, tris = grid(3, 0.0, 16.0)
+    xy = pts[tris].copy()
+    xy[0, 0, 0] = np.nan
+    enabled = np.ones(len(tris), bool)
+    enabled[1] = False
+    r = rasterize(xy, np.zeros(tris.shape), (16, 16), enabled=enabled)
+    assert 0 not in r.triangle and 1 not in r.triangle

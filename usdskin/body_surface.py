@@ -1,0 +1,339 @@
+"""One frame of the body mesh as a ray-casting surface: embree's BVH, refined in float64.
+
+Embree traces in float32, which is plenty to find *which* triangle a ray meets first but
+leaves hit points about 1e-7 (relative) off the ray and off the triangle. Every hit is
+therefore solved again in float64 by Möller–Trumbore on the triangle embree found, and,
+where that exact solve lands just outside it (a ray within float32 rounding of an edge),
+on the neighbour across that edge. A hit point is then on its ray and on its triangle's
+plane to float64 rounding (~1e-15 relative to the scene's size).
+
+Embree is watertight across shared edges but not quite at vertices: a float32 ray within
+an ulp of a vertex can slip between the triangles of its fan (about 0.5 % of rays aimed
+exactly at vertices of an icosphere) and report the far side. Each ray is therefore cast
+a second time, parallel and a few hundred ulps aside; both candidate triangles are
+solved for the original ray and the nearer exact hit kept. This doubles embree's share
+of the cost (about a fifth of the total) and removes the cracks.
+
+World space is the shot's (scene units). The mesh is already triangulated, each triangle
+counter-clockwise seen from outside, so that ``face_normals`` point outwards.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from .errors import ShotError
+
+#: Barycentric slack beyond which a refined hit is moved to the neighbouring triangle.
+_BARY_SLACK = 1e-12
+#: How many edge hops the refinement may take away from embree's triangle.
+_MAX_HOPS = 8
+#: How far (in float32 ulps of the scene's size) the crack-guard ray runs beside each ray.
+_ASIDE_ULPS = 256.0
+#: Per-surface memo entries kept (e.g. one per camera that looked at this frame).
+_MEMO_SIZE = 4
+
+
+@dataclass(frozen=True)
+class RayHits:
+    """First hits of ``N`` rays on a :class:`BodySurface`.
+
+    Attributes
+    ----------
+    triangle : (N,) int64
+        Index of the triangle hit, ``-1`` for a miss.
+    barycentric : (N, 3) float64
+        Weights of the triangle's three vertices (in ``triangles`` order), summing to 1,
+        each in ``[0, 1]`` to 1e-12; only a ray that grazes an open border of the mesh
+        within float32 rounding keeps embree's triangle a few 1e-7 outside it. ``NaN``
+        for a miss.
+    points : (N, 3) float64
+        Hit points in world space, ``origin + distance * unit(direction)``. ``NaN`` for
+        a miss: misses are poison on purpose, so that using one without ``hit`` shows.
+    distance : (N,) float64
+        Distance from the ray's origin to its hit, in scene units; ``+inf`` for a miss
+        (so ``distance < d`` reads "something is closer than ``d``" for every ray).
+    """
+
+    triangle: np.ndarray
+    barycentric: np.ndarray
+    points: np.ndarray
+    distance: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        """Which rays hit the surface, ``(N,)`` bool."""
+        return self.triangle >= 0
+
+
+class BodySurface:
+    """One frame of the body: a triangle mesh with its BVH, built once.
+
+    Parameters
+    ----------
+    vertices : (Nb, 3) array_like of float
+        Vertex positions in world space (scene units).
+    triangles : (Fb, 3) array_like of int
+        Vertex indices, counter-clockwise seen from outside (front).
+    name : str
+        What the surface is, for error messages (e.g. ``"/Body at frame 1001"``).
+
+    Raises
+    ------
+    ShotError
+        When the arrays have the wrong shape, non-finite points, no triangles or
+        indices out of range.
+    """
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, name: str = "body") -> None:
+        v = np.array(vertices, dtype=np.float64)
+        f = np.asarray(triangles)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ShotError(f"{name}: points must have shape (N, 3), got {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+            raise ShotError(f"{name}: triangles must be integers of shape (F, 3), got {f.shape}")
+        if len(f) == 0:
+            raise ShotError(f"{name}: the mesh has no faces")
+        if not np.isfinite(v).all():
+            bad = int((~np.isfinite(v)).any(axis=1).sum())
+            raise ShotError(f"{name}: {bad} points are not finite")
+        if f.min() < 0 or f.max() >= len(v):
+            raise ShotError(f"{name}: a face index is outside 0..{len(v) - 1}")
+        f = f.astype(np.int64)
+        v.flags.writeable = False
+        f.flags.writeable = False
+        self.name = name
+        self.vertices = v
+        self.triangles = f
+        # float32 is relative: trace about the mesh's centre, not the world origin.
+        self._shift = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        self._extent = float(np.abs(v - self._shift).max()) or 1.0
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(
+            scene=self._scene,
+            vertices=np.ascontiguousarray(v - self._shift, dtype=np.float32),
+            indices=np.ascontiguousarray(f, dtype=np.int32),
+        )
+        # Embree commits lazily on the first query; do it now so build cost stays here.
+        self._scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+        self._face_normals: np.ndarray | None = None
+        self._vertex_normals: np.ndarray | None = None
+        self._neighbors: np.ndarray | None = None
+        self._memo: dict[Hashable, Any] = {}
+
+    # ------------------------------------------------------------------ geometry
+
+    @property
+    def face_normals(self) -> np.ndarray:
+        """Unit outward normals ``(Fb, 3)``; zero for a degenerate (zero-area) triangle."""
+        if self._face_normals is None:
+            n = self._face_cross()
+            length = np.linalg.norm(n, axis=1, keepdims=True)
+            n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+            n.flags.writeable = False
+            self._face_normals = n
+        return self._face_normals
+
+    @property
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted unit vertex normals ``(Nb, 3)``; zero for an unused vertex."""
+        if self._vertex_normals is None:
+            cross = self._face_cross()  # |cross| = 2 * area: area weighting for free
+            n = np.zeros_like(self.vertices)
+            for k in range(3):
+                np.add.at(n, self.triangles[:, k], cross)
+            length = np.linalg.norm(n, axis=1, keepdims=True)
+            n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+            n.flags.writeable = False
+            self._vertex_normals = n
+        return self._vertex_normals
+
+    @property
+    def edge_neighbors(self) -> np.ndarray:
+        """``(Fb, 3)`` int64: the triangle across the edge opposite each corner, ``-1`` at a border.
+
+        On a non-manifold edge one of the other triangles is given.
+        """
+        if self._neighbors is None:
+            self._neighbors = _edge_neighbors(self.triangles)
+        return self._neighbors
+
+    def points_at(self, triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+        """World points ``(N, 3)`` at barycentric coordinates ``(N, 3)`` on triangles ``(N,)``.
+
+        Rows whose ``triangle`` is negative (a miss) give ``NaN``.
+        """
+        tri = np.asarray(triangle, dtype=np.int64).reshape(-1)
+        bary = np.asarray(barycentric, dtype=np.float64).reshape(-1, 3)
+        if len(tri) != len(bary):
+            raise ValueError(f"{len(tri)} triangles but {len(bary)} barycentric rows")
+        out = np.full((len(tri), 3), np.nan)
+        ok = tri >= 0
+        corners = self.vertices[self.triangles[tri[ok]]]  # (n, 3 corners, 3)
+        out[ok] = np.einsum("nk,nkd->nd", bary[ok], corners)
+        return out
+
+    def memo(self, key: Hashable, build: Callable[[], Any]) -> Any:
+        """``build()`` once per ``key`` for this frame (a few keys are kept, oldest dropped).
+
+        Lets consumers such as :mod:`usdskin.body_map` cache per-frame data (the visible
+        vertices' Delaunay triangulation for a camera) on the surface they came from.
+        """
+        if key not in self._memo:
+            if len(self._memo) >= _MEMO_SIZE:
+                self._memo.pop(next(iter(self._memo)))
+            self._memo[key] = build()
+        return self._memo[key]
+
+    # ------------------------------------------------------------------ rays
+
+    def raycast(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
+        """First hit of each ray ``origin + s * direction`` with ``s >= 0``.
+
+        Parameters
+        ----------
+        origins, directions : (N, 3) array_like of float
+            World space; directions need not be unit length. A ray with a non-finite
+            value or a zero direction is a miss.
+
+        Returns
+        -------
+        RayHits
+            See :class:`RayHits` for what a miss holds.
+        """
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        if o.shape != d.shape:
+            raise ValueError(f"{len(o)} ray origins but {len(d)} directions")
+        n = len(o)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        good = np.flatnonzero(np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1))
+        tri = np.full(n, -1, dtype=np.int64)
+        bary = np.full((n, 3), np.nan)
+        dist = np.full(n, np.inf)
+        if len(good):
+            og, dg = o[good], d[good]
+            # Embree is watertight across edges but a float32 ray within an ulp of a
+            # vertex can slip between the triangles of its fan. A second ray, parallel
+            # and a few hundred ulps aside, cannot slip through the same vertex; each
+            # candidate triangle is solved for the original ray and the nearer one kept.
+            rel = og - self._shift
+            aside = np.cross(dg, np.eye(3)[np.argmin(np.abs(dg), axis=1)])
+            aside /= np.linalg.norm(aside, axis=1, keepdims=True)
+            scale = np.maximum(np.abs(rel).max(axis=1), self._extent)
+            d32 = np.ascontiguousarray(dg, dtype=np.float32)
+            first = [
+                self._scene.run(np.ascontiguousarray(rel + off * scale[:, None] * aside,
+                                                     np.float32), d32).astype(np.int64)
+                for off in (0.0, _ASIDE_ULPS * 2.0**-24)
+            ]
+            t1, b1, s1, w1 = self._refine(og, dg, first[0])
+            ok1 = (t1 >= 0) & (w1 <= _BARY_SLACK)
+            other = np.flatnonzero((first[1] != first[0]) & (first[1] != t1))
+            t2, b2, s2, w2 = self._refine(og[other], dg[other], first[1][other])
+            take = ((t2 >= 0) & (w2 <= _BARY_SLACK)) & (~ok1[other] | (s2 < s1[other]))
+            sel = other[take]
+            t1[sel], b1[sel], s1[sel] = t2[take], b2[take], s2[take]
+            tri[good], bary[good], dist[good] = t1, b1, s1
+        pts = np.full((n, 3), np.nan)
+        hit = tri >= 0
+        pts[hit] = o[hit] + dist[hit, None] * d[hit]
+        return RayHits(triangle=tri, barycentric=bary, points=pts, distance=dist)
+
+    # ------------------------------------------------------------------ internals
+
+    def _face_cross(self) -> np.ndarray:
+        c = self.vertices[self.triangles]
+        return np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+
+    def _refine(
+        self, o: np.ndarray, d: np.ndarray, tri: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Exact float64 hit of rays ``(n, 3)`` on ``tri`` ``(n,)`` (``-1``: none) or near it.
+
+        Returns triangle (``-1`` where none solves), barycentrics and distance (``NaN``
+        and ``inf`` there), and how far outside its triangle each solve is.
+        """
+        tri = tri.copy()
+        s, bary = _moller_trumbore(o, d, self.vertices[self.triangles[tri]])
+        worst = _badness(s, bary)
+        worst[tri < 0] = np.inf
+        todo = np.flatnonzero((worst > _BARY_SLACK) & (tri >= 0))
+        for _ in range(_MAX_HOPS):
+            if len(todo) == 0:
+                break
+            corner = np.argmin(np.where(np.isfinite(bary[todo]), bary[todo], -np.inf), axis=1)
+            nb = self.edge_neighbors[tri[todo], corner]
+            has = nb >= 0
+            todo, nb = todo[has], nb[has]
+            s2, b2 = _moller_trumbore(o[todo], d[todo], self.vertices[self.triangles[nb]])
+            w2 = _badness(s2, b2)
+            better = w2 < worst[todo]
+            idx = todo[better]
+            tri[idx], s[idx], bary[idx], worst[idx] = nb[better], s2[better], b2[better], w2[better]
+            todo = idx[w2[better] > _BARY_SLACK]
+        bad = ~np.isfinite(worst)
+        tri[bad] = -1
+        s[bad] = np.inf
+        bary[bad] = np.nan
+        return tri, bary, np.maximum(s, 0.0), worst
+
+
+def _moller_trumbore(
+    o: np.ndarray, d: np.ndarray, corners: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ray parameter ``(n,)`` and barycentrics ``(n, 3)`` of rays on triangles ``(n, 3, 3)``.
+
+    Non-finite where the ray is parallel to the triangle's plane.
+    """
+    v0 = corners[:, 0]
+    e1 = (corners[:, 1] - v0).T
+    e2 = (corners[:, 2] - v0).T
+    dt = d.T
+    sv = (o - v0).T
+    p = _cross3(dt, e2)
+    q = _cross3(sv, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / (e1[0] * p[0] + e1[1] * p[1] + e1[2] * p[2])
+        b1 = (sv[0] * p[0] + sv[1] * p[1] + sv[2] * p[2]) * inv
+        b2 = (dt[0] * q[0] + dt[1] * q[1] + dt[2] * q[2]) * inv
+        s = (e2[0] * q[0] + e2[1] * q[1] + e2[2] * q[2]) * inv
+    return s, np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cross product of component-major vectors ``(3, n)``."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _badness(s: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """How far a solve is outside its triangle (``<= 0`` inside); ``inf`` if non-finite."""
+    lo = np.minimum(np.minimum(bary[:, 0], bary[:, 1]), bary[:, 2])  # NaN propagates
+    w = np.maximum(-lo, 0.0)
+    w[~(np.isfinite(s) & np.isfinite(lo))] = np.inf
+    return w
+
+
+def _edge_neighbors(triangles: np.ndarray) -> np.ndarray:
+    """Triangle across the edge opposite each corner, ``(F, 3)``, ``-1`` on a border."""
+    nf = len(triangles)
+    # edge opposite corner k joins corners k+1 and k+2
+    a = triangles[:, [1, 2, 0]].reshape(-1)
+    b = triangles[:, [2, 0, 1]].reshape(-1)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo * (int(triangles.max()) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    out = np.full(3 * nf, -1, dtype=np.int64)
+    same = np.flatnonzero(sk[1:] == sk[:-1])  # consecutive half-edges of one edge
+    first, second = order[same], order[same + 1]
+    out[first] = second // 3
+    out[second] = first // 3
+    return out.reshape(nf, 3)

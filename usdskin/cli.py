@@ -1,0 +1,165 @@
+"""The ``usdskin`` command: ``main(argv) -> int`` over small argument parsers, no logic of its own.
+
+Exit codes: 0 success; 1 internal error (a bug: run with -v and report it); 2 bad usage
+or setting; 3 the shot breaks the contract; 4 a plate or texture is missing or
+unreadable; 5 the output cannot be written; 130 interrupted (SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+
+from ._version import __version__
+from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
+
+log = logging.getLogger("usdskin")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, like every other usage error
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _frames(text: str) -> tuple[int, int]:
+    try:
+        a, b = text.split(":")
+        return int(a), int(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"frames must be A:B (e.g. 1001:1100), got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="usdskin", description="Track skin sliding over a body in plates; write it as USD.")
+    p.add_argument("--version", action="version", version=f"usdskin {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    t = sub.add_parser("track", help="track the skin of a shot and write the skin layer")
+    t.add_argument("shot", help="shot layer (.usda/.usdc/.usd) following the shot contract")
+    t.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
+    t.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
+    t.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
+    t.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
+    t.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
+    t.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
+    t.add_argument("--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture")
+    t.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
+    t.add_argument("--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)")
+    t.add_argument("--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer")
+    t.add_argument("--preview", metavar="DIR", help="also write QC images of the result into DIR")
+    t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
+    t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
+
+    v = sub.add_parser("preview", help="draw a tracked result over its plates, and a contact sheet")
+    v.add_argument("result", help="a layer written by `usdskin track`")
+    v.add_argument("-o", "--output", metavar="DIR", help="folder for the images (default: RESULT_preview/)")
+    v.add_argument("--every", type=int, default=1, metavar="N", help="draw every N-th frame")
+    v.add_argument("-v", "--verbose", action="store_true")
+
+    pp = sub.add_parser("plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools")
+    pp.add_argument("--shell", choices=("sh", "csh", "powershell", "plain"), default="sh")
+
+    fl = sub.add_parser("flows", help="list the optical-flow backends")
+    fl.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit code (never raises for user errors)."""
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    verbose = "-v" in args_list or "--verbose" in args_list
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="usdskin: %(message)s",
+                        stream=sys.stderr, force=True)
+    try:
+        args = build_parser().parse_args(args_list)
+        if args.command is None:
+            build_parser().print_help(sys.stderr)
+            return EXIT_USAGE
+        return _COMMANDS[args.command](args)
+    except UsdSkinError as exc:
+        if verbose:
+            log.exception("error")
+        print(f"usdskin: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("usdskin: interrupted; no output was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # a bug: say so in one line unless asked for more
+        if verbose:
+            log.exception("internal error")
+        print(f"usdskin: internal error: {type(exc).__name__}: {exc} (run with -v for a traceback)",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def main_entry() -> None:
+    """Console-script entry: SIGTERM ends the run like Ctrl-C, cleaning up temporary files."""
+    def _term(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    sys.exit(main())
+
+
+# ------------------------------------------------------------------- commands
+def _cmd_track(args: argparse.Namespace) -> int:
+    from .pipeline import track_shot
+    from .progress import Progress
+
+    overrides = dict(
+        flow=args.flow, lambda_=args.lambda_, body_map=args.body_map, frame_range=args.frames,
+        init_image=args.init_image, correction_iterations=args.correction_iterations,
+        drift_correction=False if args.no_drift_correction else None,
+    )
+    bars: dict[str, Progress] = {}
+
+    def on_frame(prim: str, done: int, total: int, res) -> None:
+        bar = bars.get(prim)
+        if bar is None:
+            bar = bars[prim] = Progress(total, prim, enabled=not args.quiet)
+        bar.update(done, f"correction {res.mean_correction:.2f} px" if done > 1 else "")
+
+    summary = track_shot(args.shot, args.output, prims=args.prim, overrides=overrides,
+                         sublayer=not args.no_sublayer, on_frame=on_frame)
+    for r in summary.requests:
+        spf = r.seconds / max(1, r.frames)
+        print(f"{r.output_prim}: {r.frames} frames, {spf:.3f} s/frame, correction mean "
+              f"{r.mean_correction_px:.3f} px, max {r.max_correction_px:.3f} px, "
+              f"{100 * r.visible_fraction:.1f}% of vertices tracked")
+    print(f"wrote {summary.output}")
+    if args.preview:
+        from .preview import write_preview
+
+        write_preview(summary.output, args.preview)
+        print(f"wrote previews to {args.preview}")
+    return EXIT_OK
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    from .preview import write_preview
+
+    out = args.output or args.result.rsplit(".", 1)[0] + "_preview"
+    sheet = write_preview(args.result, out, every=args.every)
+    print(f"wrote previews to {out} (contact sheet {sheet})")
+    return EXIT_OK
+
+
+def _cmd_plugin_path(args: argparse.Namespace) -> int:
+    from .schema import plugin_path_setting
+
+    print(plugin_path_setting(args.shell))
+    return EXIT_OK
+
+
+def _cmd_flows(args: argparse.Namespace) -> int:
+    from .flow import available
+
+    for name in available():
+        print(name)
+    return EXIT_OK
+
+
+_COMMANDS = {"track": _cmd_track, "preview": _cmd_preview, "plugin-path": _cmd_plugin_path, "flows": _cmd_flows}

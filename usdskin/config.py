@@ -1,0 +1,67 @@
+"""Every tracking setting in one frozen dataclass, validated once and recorded as used.
+
+The values come, in increasing priority, from the schema's fallbacks, the request prim's
+``skinTracking:*`` attributes and the command line. The output prim's ``SkinTrackingAPI``
+records the resolved dataclass, so a result says how it was made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from .errors import UsageError
+
+BODY_MAPS = ("raycast", "linear", "natural")
+INIT_IMAGES = ("plate", "synthesized")
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Settings of one tracking run.
+
+    flow:
+        Name of the optical-flow backend (``usdskin.flow.available()``) for both the
+        predictive flow ``w_p`` and the corrective flow ``w_c``.
+    lambda_:
+        λ of Eq. 5, weight of the body-surface term against the reprojection term;
+        reprojection is in pixels², the body term in scene units². ``>= 0``.
+    drift_correction:
+        Compute the corrective flow ``w_c`` against the warped texture ``I*_t``.
+    body_map:
+        How ``M_t`` lifts pixels to the body: ``raycast`` (exact, default), or the
+        paper's ``linear`` / ``natural``-neighbour interpolation of projected body vertices.
+    frame_range:
+        First and last frame, inclusive, or ``None`` for the stage's range.
+    init_image:
+        ``plate``: ``I_0`` is the first plate. ``synthesized``: ``I_0`` is the texture
+        warped to ``u_0`` (the paper's initialisation).
+    correction_iterations:
+        How many times the warp-and-correct step runs per frame (``>= 1``).
+    """
+
+    flow: str = "dis"
+    lambda_: float = 0.1
+    drift_correction: bool = True
+    body_map: str = "raycast"
+    frame_range: tuple[int, int] | None = None
+    init_image: str = "plate"
+    correction_iterations: int = 1
+
+    def __post_init__(self) -> None:
+        if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
+            raise UsageError(f"lambda must be a finite number >= 0, got {self.lambda_}")
+        if self.body_map not in BODY_MAPS:
+            raise UsageError(f"body map {self.body_map!r} is not one of {', '.join(BODY_MAPS)}")
+        if self.init_image not in INIT_IMAGES:
+            raise UsageError(f"init image {self.init_image!r} is not one of {', '.join(INIT_IMAGES)}")
+        if self.correction_iterations < 1:
+            raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
+        if self.frame_range is not None:
+            a, b = self.frame_range
+            if b < a:
+                raise UsageError(f"frame range {a}:{b} ends before it starts")
+
+    def replace(self, **changes: object) -> TrackingConfig:
+        """A copy with ``changes`` applied (``None`` values are ignored), validated again."""
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})

@@ -1,0 +1,92 @@
+"""Drift correction (Algorithm 1, lines 5-7): re-register the tracked points to the texture.
+
+Optical flow from plate to plate accumulates error. Each frame, the reference atlas is
+warped to the predicted points ``u*_t`` (``I*_t``), and a corrective flow ``w_c`` between
+``I*_t`` and the plate pulls every point back onto the skin it belongs to.
+
+Direction. ``I*_t`` shows vertex ``i``'s texture at ``u*_t[i]``; the plate shows it at its
+true position. The flow *from* ``I*_t`` *to* ``I_t`` (``I*_t(x) ≈ I_t(x + w_c(x))``),
+sampled at ``u*_t``, is therefore exactly the step to the true position, and
+``u_t = u*_t + w_c(u*_t)``. This is the field the paper calls the corrective flow "from
+``I_t`` to ``I*_t``" in the backward-warping sense (the field that warps ``I_t`` onto
+``I*_t``'s grid); ``tests/test_drift_correction.py`` proves the sign.
+
+Photometry. The atlas is albedo, the plate is lit, so both images are locally
+normalised (zero mean, unit contrast over a Gaussian window) before the flow, which
+removes smooth shading and leaves the skin's detail to register.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .flow import FlowBackend
+from .raster import Raster, rasterize, warp_texture
+
+
+@dataclass(frozen=True)
+class Synthesized:
+    """``I*_t`` and where it is defined."""
+
+    image: np.ndarray  # (H, W) float32
+    covered: np.ndarray  # (H, W) bool, eroded: safely inside the warped skin
+    raster: Raster
+
+
+def synthesize(
+    uv: np.ndarray, depth: np.ndarray, triangles: np.ndarray, corner_texel: np.ndarray,
+    texture: np.ndarray, size: tuple[int, int], enabled: np.ndarray | None = None,
+    erode_px: int = 2,
+) -> Synthesized:
+    """Warp the atlas to vertex positions ``uv (N, 2)`` (depths ``(N,)``) as ``I*``."""
+    raster = rasterize(uv[triangles], depth[triangles], size, enabled=enabled)
+    image = warp_texture(raster, corner_texel, texture)
+    covered = raster.covered
+    if erode_px > 0:
+        kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+        covered = cv2.erode(covered.astype(np.uint8), kernel).astype(bool)
+    return Synthesized(image, covered, raster)
+
+
+def local_normalize(image: np.ndarray, sigma: float = 6.0) -> np.ndarray:
+    """Remove smooth shading: ``(I - G*I) / sqrt(G*(I - G*I)^2)``, mapped back into [0, 1].
+
+    ``sigma`` in pixels; the output is float32, mid-grey where the image is flat.
+    """
+    img = np.asarray(image, np.float32)
+    mean = cv2.GaussianBlur(img, (0, 0), sigma)
+    d = img - mean
+    std = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma)) + 1e-3
+    return np.clip(0.5 + 0.15 * d / std, 0.0, 1.0).astype(np.float32)
+
+
+def composite(synth: Synthesized, plate: np.ndarray) -> np.ndarray:
+    """``I*`` where the skin was warped, the plate elsewhere: the flow sees no false edge there."""
+    return np.where(synth.raster.covered, synth.image, plate).astype(np.float32)
+
+
+def corrective_flow(
+    backend: FlowBackend, synth: Synthesized, plate: np.ndarray, points: np.ndarray,
+    *, normalize: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``w_c`` at ``points (N, 2)`` = ``u*_t``: flow from ``I*_t`` to the plate.
+
+    Returns ``(w_c (N, 2), applied (N,) bool)``; ``w_c`` is zero where it was not applied
+    (the point is outside the warped skin, or the backend lost it).
+    """
+    ref = composite(synth, plate)
+    mov = plate
+    if normalize:
+        ref, mov = local_normalize(ref), local_normalize(mov)
+    disp, valid = backend.flow_at(ref, mov, points)
+    h, w = synth.covered.shape
+    c = np.floor(points[:, 0]).astype(np.int64)
+    r = np.floor(points[:, 1]).astype(np.int64)
+    inside = (c >= 0) & (c < w) & (r >= 0) & (r < h)
+    applied = valid & inside
+    applied[inside] &= synth.covered[r[inside], c[inside]]
+    applied &= np.all(np.isfinite(disp), axis=1)
+    return np.where(applied[:, None], disp, 0.0), applied

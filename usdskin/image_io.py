@@ -1,0 +1,116 @@
+"""Every image read and write goes through OpenImageIO; colour is settled here, once.
+
+Optical flow wants display-encoded grey, like the 8-bit video it was designed on.
+EXR (and other float) plates are scene-linear and are encoded with the sRGB transfer
+function (values clipped to [0, 1]); 8- and 16-bit formats are display-encoded already
+and are used as they are. A file whose ``oiio:ColorSpace`` metadata names a linear space
+is treated as linear whatever its format.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import OpenImageIO as oiio
+
+from .errors import MediaError
+
+_LINEAR_FORMATS = {"openexr", "hdr", "rla", "softimage"}
+_LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def _is_linear(fmt: str, spec: oiio.ImageSpec) -> bool:
+    cs = str(spec.getattribute("oiio:ColorSpace") or "").lower()
+    if cs:
+        if "linear" in cs or cs.startswith("lin_") or "scene" in cs or cs == "acescg":
+            return True
+        if "srgb" in cs or "rec709" in cs or "gamma" in cs:
+            return False
+    return fmt in _LINEAR_FORMATS or spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function on values clipped to [0, 1]."""
+    x = np.clip(linear, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055).astype(np.float32)
+
+
+def read_image(path: str, what: str = "image") -> tuple[np.ndarray, bool]:
+    """Read ``path`` as float32 ``(H, W, C)``; returns ``(pixels, is_scene_linear)``.
+
+    Missing, unreadable, truncated or corrupt files raise :class:`MediaError` naming the file.
+    """
+    if not os.path.isfile(path):
+        raise MediaError(f"{what} not found: {path}")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise MediaError(f"{what} unreadable: {path}: {_last_error()}")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        if pixels is None or inp.has_error:
+            raise MediaError(f"{what} truncated or corrupt: {path}: {_last_error(inp)}")
+        linear = _is_linear(inp.format_name(), spec)
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if not np.all(np.isfinite(pixels)):
+        pixels = np.nan_to_num(pixels, nan=0.0, posinf=1.0, neginf=0.0)
+    return pixels, linear
+
+
+def image_size(path: str, what: str = "image") -> tuple[int, int]:
+    """``(width, height)`` of an image from its header alone."""
+    if not os.path.isfile(path):
+        raise MediaError(f"{what} not found: {path}")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise MediaError(f"{what} unreadable: {path}: {_last_error()}")
+    try:
+        spec = inp.spec()
+        return int(spec.width), int(spec.height)
+    finally:
+        inp.close()
+
+
+def to_display_grey(pixels: np.ndarray, linear: bool) -> np.ndarray:
+    """Display-encoded grey ``(H, W)`` float32 in [0, 1] from ``(H, W, C)`` pixels."""
+    c = pixels.shape[2]
+    rgb = pixels[..., :3] if c >= 3 else np.repeat(pixels[..., :1], 3, axis=2)
+    if linear:
+        rgb = srgb_encode(rgb)
+    return np.clip(rgb @ _LUMA, 0.0, 1.0).astype(np.float32)
+
+
+def read_grey(path: str, what: str = "image") -> np.ndarray:
+    """``read_image`` then ``to_display_grey``."""
+    pixels, linear = read_image(path, what)
+    return to_display_grey(pixels, linear)
+
+
+def write_image(path: str, pixels: np.ndarray) -> None:
+    """Write float ``(H, W[, C])`` pixels in [0, 1]; 8-bit for PNG/JPEG, half for EXR."""
+    arr = np.asarray(pixels, np.float32)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    h, w, c = arr.shape
+    ext = os.path.splitext(path)[1].lower()
+    fmt = oiio.HALF if ext == ".exr" else oiio.UINT8
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise MediaError(f"cannot write image {path}: {_last_error()}")
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if not out.open(path, spec):
+        raise MediaError(f"cannot write image {path}: {out.geterror()}")
+    try:
+        data = arr if fmt == oiio.HALF else np.clip(np.round(arr * 255.0), 0, 255).astype(np.uint8)
+        if not out.write_image(data):
+            raise MediaError(f"cannot write image {path}: {out.geterror()}")
+    finally:
+        out.close()
+
+
+def _last_error(inp: oiio.ImageInput | None = None) -> str:
+    msg = (inp.geterror() if inp is not None else "") or oiio.geterror()
+    return " ".join(str(msg).split()) or "unknown error"

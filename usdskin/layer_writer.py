@@ -1,0 +1,240 @@
+"""Writing the skin layer (SHOT_FORMAT.md, "Output"): the one module that authors USD.
+
+For each request a new ``UsdGeomMesh`` (by default ``<reference>_tracked``, a sibling)
+gets the reference's topology, ``primvars:st``, orientation, subdivision scheme, material
+binding and xform ops, so the atlas still maps; ``points`` and ``extent`` are sampled at
+every tracked frame; ``SkinTrackingAPI`` records the parameters used. The layer is built
+in memory and exported to a temporary file in the output's folder, then renamed into
+place: a run that fails leaves nothing where the output should be.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+from ._version import __version__
+from .config import TrackingConfig
+from .errors import OutputError
+from .shot_reader import API, Asset
+
+#: Topology and subdivision attributes copied verbatim when the reference authors them.
+_COPIED_ATTRS = (
+    "faceVertexCounts", "faceVertexIndices", "holeIndices", "cornerIndices", "cornerSharpnesses",
+    "creaseIndices", "creaseLengths", "creaseSharpnesses", "interpolateBoundary",
+    "faceVaryingLinearInterpolation", "triangleSubdivisionRule", "doubleSided", "purpose",
+)
+
+
+def default_output_path(shot: str) -> str:
+    """``shot.usda`` -> ``shot.skin.usda`` beside it."""
+    stem, _ = os.path.splitext(shot)
+    return stem + ".skin.usda"
+
+
+def check_output_path(out: str, shot: str) -> None:
+    """Fail before tracking if ``out`` is the input or cannot be written."""
+    if os.path.abspath(out) == os.path.abspath(shot) or (
+        os.path.exists(out) and os.path.samefile(out, shot)
+    ):
+        raise OutputError(f"output {out} is the input shot itself; choose another path with -o")
+    if not Sdf.FileFormat.FindByExtension(os.path.splitext(out)[1].lstrip(".") or "x"):
+        raise OutputError(f"output {out} has no USD extension (.usda, .usdc, .usd)")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise OutputError(f"output folder does not exist: {folder}")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"output folder is not writable: {folder}")
+    if os.path.isdir(out):
+        raise OutputError(f"output {out} is a folder")
+    if os.path.exists(out) and not os.access(out, os.W_OK):
+        raise OutputError(f"output {out} exists and is not writable")
+
+
+def relative_asset(path: str, folder: str) -> str:
+    """``path`` relative to ``folder`` in USD's anchored form (``./x`` or ``../x``)."""
+    rel = os.path.relpath(path, folder).replace(os.sep, "/")
+    return rel if rel.startswith("../") else "./" + rel
+
+
+@dataclass
+class TrackedPrim:
+    """A handle on one output prim being written."""
+
+    path: str
+    points: Usd.Attribute
+    extent: Usd.Attribute
+    visible: Usd.Attribute
+    to_local: dict[int, np.ndarray]
+
+
+class SkinLayerWriter:
+    """Builds the output layer over the input shot and commits it atomically."""
+
+    def __init__(self, shot_stage: Usd.Stage, shot_path: str, out_path: str, *, sublayer: bool = True) -> None:
+        self.shot = shot_stage
+        self.shot_path = os.path.abspath(shot_path)
+        self.out_path = os.path.abspath(out_path)
+        self.out_dir = os.path.dirname(self.out_path)
+        self.sublayer = sublayer
+        self.layer = Sdf.Layer.CreateAnonymous("skin.usda")
+        self.layer.subLayerPaths.append(self.shot_path)
+        self.stage = Usd.Stage.Open(self.layer)
+        self.stage.SetEditTarget(Usd.EditTarget(self.layer))
+        self._copy_stage_metadata()
+
+    def _copy_stage_metadata(self) -> None:
+        src = self.shot.GetRootLayer()
+        lay = self.layer
+        if src.HasStartTimeCode():
+            lay.startTimeCode = src.startTimeCode
+        if src.HasEndTimeCode():
+            lay.endTimeCode = src.endTimeCode
+        if src.HasTimeCodesPerSecond():
+            lay.timeCodesPerSecond = src.timeCodesPerSecond
+        if src.HasFramesPerSecond():
+            lay.framesPerSecond = src.framesPerSecond
+        UsdGeom.SetStageMetersPerUnit(self.stage, UsdGeom.GetStageMetersPerUnit(self.shot))
+        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.GetStageUpAxis(self.shot))
+        if src.defaultPrim:
+            lay.defaultPrim = src.defaultPrim
+        lay.documentation = f"Sliding skin tracked by usdskin {__version__} from {os.path.basename(self.shot_path)}"
+
+    # ----------------------------------------------------------------- prims
+    def define(
+        self, reference_path: str, out_prim_path: str, *, config: TrackingConfig, frames: list[int],
+        body_path: str, camera_path: str, plates: Asset | None,
+        texture: Asset | None, texture_source: str, flow_params: dict[str, object],
+        to_local: dict[int, np.ndarray],
+    ) -> TrackedPrim:
+        ref = self.stage.GetPrimAtPath(reference_path)
+        if self.stage.GetPrimAtPath(out_prim_path):
+            raise OutputError(f"output prim {out_prim_path} already exists in the shot; remove it or rename the request")
+        out = self.stage.DefinePrim(out_prim_path, "Mesh")
+        rmesh, omesh = UsdGeom.Mesh(ref), UsdGeom.Mesh(out)
+        for name in _COPIED_ATTRS:
+            a = ref.GetAttribute(name)
+            if a and a.HasAuthoredValue():
+                out.CreateAttribute(name, a.GetTypeName(), a.GetVariability() == Sdf.VariabilityVarying).Set(a.Get())
+        omesh.CreateOrientationAttr().Set(rmesh.GetOrientationAttr().Get())
+        omesh.CreateSubdivisionSchemeAttr().Set(rmesh.GetSubdivisionSchemeAttr().Get())
+        self._copy_st(ref, out)
+        self._copy_binding(ref, out)
+        self._copy_xform(ref, out)
+        self._record(out, reference_path, config, frames, body_path, camera_path, plates,
+                     texture, texture_source, flow_params)
+        vis = UsdGeom.PrimvarsAPI(out).CreatePrimvar(
+            "skinTracking:visible", Sdf.ValueTypeNames.BoolArray, UsdGeom.Tokens.vertex)
+        vis.GetAttr().SetDocumentation("Per vertex and frame: tracked from the plate (else following the body).")
+        return TrackedPrim(out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local)
+
+    def _copy_st(self, ref: Usd.Prim, out: Usd.Prim) -> None:
+        src = UsdGeom.PrimvarsAPI(ref).GetPrimvar("st")
+        dst = UsdGeom.PrimvarsAPI(out).CreatePrimvar("st", src.GetTypeName(), src.GetInterpolation(),
+                                                     src.GetElementSize())
+        dst.Set(src.Get())
+        if src.IsIndexed():
+            dst.SetIndices(src.GetIndices())
+
+    def _copy_binding(self, ref: Usd.Prim, out: Usd.Prim) -> None:
+        rels = [r for r in ref.GetRelationships() if r.GetName().startswith("material:binding")]
+        if not rels:
+            return
+        out.AddAppliedSchema("MaterialBindingAPI")
+        for r in rels:
+            nr = out.CreateRelationship(r.GetName(), False)
+            nr.SetTargets(r.GetTargets())
+            for key in ("bindMaterialAs",):
+                if r.HasMetadata(key):
+                    nr.SetMetadata(key, r.GetMetadata(key))
+
+    def _copy_xform(self, ref: Usd.Prim, out: Usd.Prim) -> None:
+        src, dst = UsdGeom.Xformable(ref), UsdGeom.Xformable(out)
+        for op in src.GetOrderedXformOps():
+            name = op.GetName()
+            a = op.GetAttr()
+            b = out.CreateAttribute(name, a.GetTypeName())
+            samples = a.GetTimeSamples()
+            if samples:
+                for t in samples:
+                    b.Set(a.Get(t), t)
+            elif a.HasAuthoredValue():
+                b.Set(a.Get())
+        order = src.GetXformOpOrderAttr()
+        if order and order.HasAuthoredValue():
+            dst.CreateXformOpOrderAttr().Set(order.Get())
+
+    def _record(self, out, reference_path, config, frames, body_path, camera_path, plates,
+                texture, texture_source, flow_params) -> None:
+        out.AddAppliedSchema(API)
+        t = Sdf.ValueTypeNames
+
+        def attr(name: str, typ: Sdf.ValueTypeName, value: object) -> Usd.Attribute:
+            # the schema's own definition (type, uniform variability) when it is registered
+            a = out.GetAttribute(f"skinTracking:{name}")
+            if not a:
+                a = out.CreateAttribute(f"skinTracking:{name}", typ, False, Sdf.VariabilityUniform)
+            a.Set(value)
+            return a
+
+        out.CreateRelationship("skinTracking:body", False).SetTargets([Sdf.Path(body_path)])
+        out.CreateRelationship("skinTracking:camera", False).SetTargets([Sdf.Path(camera_path)])
+        out.CreateRelationship("skinTracking:source", False).SetTargets([Sdf.Path(reference_path)])
+        if plates is not None:  # plates from a time-sampled back plate stay on the camera
+            attr("plates", t.Asset, Sdf.AssetPath(relative_asset(plates.absolute, self.out_dir)))
+        if texture is not None:
+            attr("texture", t.Asset, Sdf.AssetPath(relative_asset(texture.absolute, self.out_dir)))
+        attr("textureSource", t.Token, texture_source)
+        flow = attr("flow", t.Token, config.flow)
+        if flow_params:
+            flow.SetCustomData({"usdskin:params": {k: _plain(v) for k, v in flow_params.items()}})
+        attr("lambda", t.Float, float(config.lambda_))
+        attr("driftCorrection", t.Bool, bool(config.drift_correction))
+        attr("bodyMap", t.Token, config.body_map)
+        attr("initImage", t.Token, config.init_image)
+        attr("correctionIterations", t.Int, int(config.correction_iterations))
+        attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
+        attr("version", t.String, __version__)
+
+    # ---------------------------------------------------------------- frames
+    def write_frame(self, prim: TrackedPrim, frame: int, points_world: np.ndarray, visible: np.ndarray) -> None:
+        """Author ``points`` (in the prim's own space), ``extent`` and visibility at ``frame``."""
+        m = prim.to_local[frame]
+        local = (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        t = Usd.TimeCode(frame)
+        prim.points.Set(Vt.Vec3fArray.FromNumpy(local), t)
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        prim.extent.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), t)
+        prim.visible.Set(Vt.BoolArray.FromNumpy(np.asarray(visible, bool)), t)
+
+    # ---------------------------------------------------------------- commit
+    def commit(self) -> str:
+        """Export to a temporary file beside the output and rename it into place."""
+        self.stage = None  # stop composing before the sublayer path turns relative
+        self.layer.subLayerPaths.clear()
+        if self.sublayer:
+            self.layer.subLayerPaths.append(relative_asset(self.shot_path, self.out_dir))
+        base, ext = os.path.splitext(self.out_path)
+        tmp = os.path.join(self.out_dir, f".{os.path.basename(base)}.tmp-{os.getpid()}{ext}")
+        try:
+            if not self.layer.Export(tmp):
+                raise OutputError(f"cannot write output {self.out_path}")
+            os.replace(tmp, self.out_path)
+        except OSError as exc:
+            raise OutputError(f"cannot write output {self.out_path}: {exc.strerror or exc}") from None
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(tmp)
+        return self.out_path
+
+
+def _plain(v: object) -> object:
+    if isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, np.generic):
+        return v.item()
+    return str(v)

@@ -1,0 +1,110 @@
+"""Plate sequences: frame tokens, existence checks up front, and read-ahead decoding.
+
+Frame tokens (SHOT_FORMAT.md): ``####`` is the frame zero-padded to the number of ``#``;
+``%04d`` (printf) and ``$F4`` (Houdini) mean the same; ``$F`` is unpadded. Plates are
+decoded on a background thread a few frames ahead of the tracker, so disk and EXR
+decompression overlap with the flow computation.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from .errors import MediaError
+from .image_io import image_size, read_grey
+
+_TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
+
+
+def has_frame_token(pattern: str) -> bool:
+    return _TOKEN.search(pattern) is not None
+
+
+def frame_path(pattern: str, frame: int) -> str:
+    """The file of ``frame`` in ``pattern`` (every token in the pattern is replaced)."""
+
+    def sub(m: re.Match[str]) -> str:
+        tok = m.group(0)
+        if tok.startswith("#"):
+            width = len(tok)
+        elif tok.startswith("%"):
+            width = int(m.group(1) or 0)
+        else:
+            width = int(m.group(2) or 0)
+        return f"{frame:0{width}d}" if frame >= 0 else f"-{-frame:0{width}d}"
+
+    return _TOKEN.sub(sub, pattern)
+
+
+class PlateSequence:
+    """The plates of ``frames``: from ``pattern`` (an absolute path with a frame token), or
+    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``)."""
+
+    def __init__(
+        self, pattern: str | None, frames: list[int], per_frame: dict[int, str] | None = None,
+    ) -> None:
+        if per_frame is None:
+            if pattern is None or not has_frame_token(pattern):
+                raise MediaError(f"plate path has no frame token (####, %04d or $F4): {pattern}")
+        else:
+            missing = [f for f in frames if f not in per_frame]
+            if missing:
+                raise MediaError(f"no plate path for frame {missing[0]} in the time-sampled plate image")
+        self.pattern = pattern
+        self.per_frame = per_frame
+        self.frames = list(frames)
+
+    def path(self, frame: int) -> str:
+        if self.per_frame is not None:
+            return self.per_frame[frame]
+        assert self.pattern is not None
+        return frame_path(self.pattern, frame)
+
+    def check(self) -> tuple[int, int]:
+        """Every plate exists and has one size; returns ``(width, height)``.
+
+        Reads headers only, so a missing frame 900 fails before frame 1 is tracked.
+        """
+        size: tuple[int, int] | None = None
+        first = None
+        for f in self.frames:
+            s = image_size(self.path(f), f"plate of frame {f}")
+            if size is None:
+                size, first = s, f
+            elif s != size:
+                raise MediaError(
+                    f"plate of frame {f} is {s[0]}x{s[1]} but frame {first} is "
+                    f"{size[0]}x{size[1]}: {self.path(f)}"
+                )
+        assert size is not None
+        return size
+
+    def read(self, frame: int) -> np.ndarray:
+        """Display-encoded grey plate ``(H, W)`` float32."""
+        return read_grey(self.path(frame), f"plate of frame {frame}")
+
+    def iter_read_ahead(self, read_ahead: int = 3) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(frame, plate)`` in order while decoding up to ``read_ahead`` frames ahead."""
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="usdskin-plates") as pool:
+            pending: list[tuple[int, Future[np.ndarray]]] = []
+            it = iter(self.frames)
+            for f in it:
+                pending.append((f, pool.submit(self.read, f)))
+                if len(pending) > read_ahead:
+                    break
+            while pending:
+                f, fut = pending.pop(0)
+                nxt = next(it, None)
+                if nxt is not None:
+                    pending.append((nxt, pool.submit(self.read, nxt)))
+                try:
+                    plate = fut.result()
+                except BaseException:
+                    for _, p in pending:
+                        p.cancel()
+                    raise
+                yield f, plate

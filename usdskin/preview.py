@@ -1,0 +1,100 @@
+"""QC images for people who would rather look than read.
+
+For every drawn frame: the plate, the tracked mesh's edges over it (green where the
+vertex was tracked from the plate, orange where it followed the body), and short trails
+of a sparse set of vertices over the previous frames, so sliding reads at a glance. One
+contact sheet tiles a dozen frames of the shot.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+from .errors import OutputError
+from .image_io import write_image
+from .shot_reader import ResultReader
+
+_TRACKED = (0.2, 0.95, 0.3)
+_FOLLOWING = (1.0, 0.55, 0.1)
+_TRAIL = (1.0, 0.9, 0.1)
+_TRAIL_FRAMES = 8
+_SHEET_TILES = 12
+
+
+def write_preview(result: str, out_dir: str, every: int = 1) -> str:
+    """Draw ``result`` (a layer written by ``usdskin track``) into ``out_dir``; returns the sheet path."""
+    reader = ResultReader(result)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create preview folder {out_dir}: {exc.strerror}") from None
+    sheet_frames: list[np.ndarray] = []
+    for tr in reader.tracked():
+        size = tr.plates.check()
+        name = tr.prim_path.strip("/").replace("/", "_")
+        history: list[np.ndarray] = []
+        n_pts = None
+        pick = None
+        drawn = [f for i, f in enumerate(tr.frames) if i % max(1, every) == 0]
+        tiles = set(np.linspace(0, len(drawn) - 1, min(_SHEET_TILES, len(drawn))).round().astype(int))
+        for i, f in enumerate(tr.frames):
+            pts, vis = reader.points_world(tr.prim_path, f)
+            cam = reader.camera(tr.camera_path, f, size)
+            uv, _ = cam.project(pts)
+            history.append(uv)
+            history = history[-_TRAIL_FRAMES:]
+            if n_pts is None:
+                n_pts = len(pts)
+                pick = np.random.default_rng(0).choice(n_pts, size=min(200, n_pts), replace=False)
+            if f not in drawn:
+                continue
+            plate = tr.plates.read(f)
+            img = _draw(plate, uv, vis, tr.edges, history, pick)
+            write_image(os.path.join(out_dir, f"{name}.{f:04d}.png"), img)
+            if drawn.index(f) in tiles:
+                sheet_frames.append(_label(img, str(f)))
+    sheet = os.path.join(out_dir, "contact_sheet.png")
+    write_image(sheet, _contact_sheet(sheet_frames))
+    return sheet
+
+
+def _draw(plate, uv, vis, edges, history, pick) -> np.ndarray:
+    h, w = plate.shape
+    scale = 2 if max(h, w) <= 512 else 1  # small plates drawn at 2x so lines stay legible
+    img = cv2.resize(np.repeat(plate[..., None], 3, axis=2), (w * scale, h * scale),
+                     interpolation=cv2.INTER_LINEAR)
+    pts = np.round(uv * scale * 16).astype(np.int64)  # 4 fractional bits for cv2's sub-pixel lines
+    ok = np.all(np.isfinite(uv), axis=1)
+    vis = np.ones(len(uv), bool) if vis is None else vis
+    for colour, mask in ((_FOLLOWING, ~vis), (_TRACKED, vis)):
+        sel = edges[ok[edges].all(1) & mask[edges].any(1)]
+        lines = [pts[e].reshape(-1, 1, 2).astype(np.int32) for e in sel]
+        cv2.polylines(img, lines, False, colour, 1, cv2.LINE_AA, shift=4)
+    if len(history) > 1:
+        trail = np.stack(history, axis=1)[pick]  # (P, T, 2)
+        good = np.all(np.isfinite(trail), axis=(1, 2))
+        lines = [np.round(t * scale * 16).astype(np.int32).reshape(-1, 1, 2) for t in trail[good]]
+        cv2.polylines(img, lines, False, _TRAIL, 1, cv2.LINE_AA, shift=4)
+    return img
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    out = img.copy()
+    cv2.putText(out, text, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (1.0, 1.0, 1.0), 2, cv2.LINE_AA)
+    return out
+
+
+def _contact_sheet(tiles: list[np.ndarray], columns: int = 4, tile_width: int = 320) -> np.ndarray:
+    if not tiles:
+        return np.zeros((16, 16, 3), np.float32)
+    th = int(round(tiles[0].shape[0] * tile_width / tiles[0].shape[1]))
+    small = [cv2.resize(t, (tile_width, th), interpolation=cv2.INTER_AREA) for t in tiles]
+    rows = -(-len(small) // columns)
+    sheet = np.zeros((rows * th, columns * tile_width, 3), np.float32)
+    for i, t in enumerate(small):
+        r, c = divmod(i, columns)
+        sheet[r * th:(r + 1) * th, c * tile_width:(c + 1) * tile_width] = t
+    return sheet

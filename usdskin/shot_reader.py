@@ -1,0 +1,415 @@
+"""Reading a shot (SHOT_FORMAT.md): the one module that turns USD into the tracker's arrays.
+
+A request is a ``UsdGeomMesh`` with ``SkinTrackingAPI`` applied. From it and the prims its
+relationships name, this module reads the reference skin (topology, ``primvars:st``), the
+body (world-space points per frame), the camera (lens and transform per frame), the
+plates (``skinTracking:plates`` or the camera's ``UsdGeomBackPlateAPI`` image) and the
+texture (the attribute, else the bound ``UsdPreviewSurface``'s ``UsdUVTexture``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
+
+from .camera import PinholeCamera
+from .config import TrackingConfig
+from .errors import MediaError, ShotError
+from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
+from .plates import PlateSequence
+
+API = "SkinTrackingAPI"
+ASPECT_TOLERANCE = 1e-3
+
+
+def gf_to_np(m: object) -> np.ndarray:
+    """``Gf.Matrix4d`` (row vectors) to a numpy 4×4 in the column-vector convention."""
+    return np.array(m, dtype=np.float64).reshape(4, 4).T
+
+
+def open_stage(path: str) -> Usd.Stage:
+    """Open a shot layer, turning every failure into one line naming the file."""
+    if not os.path.exists(path):
+        raise ShotError(f"shot not found: {path}")
+    if not os.path.isfile(path) or not os.access(path, os.R_OK):
+        raise ShotError(f"shot unreadable: {path}")
+    if not Sdf.FileFormat.FindByExtension(os.path.splitext(path)[1].lstrip(".") or "x"):
+        raise ShotError(f"shot is not a USD layer (.usda, .usdc, .usd): {path}")
+    try:
+        stage = Usd.Stage.Open(path)
+    except Tf.ErrorException as exc:
+        raise ShotError(f"shot is not a readable USD layer: {path}: {_tf_message(exc)}") from None
+    if stage is None:
+        raise ShotError(f"shot is not a readable USD layer: {path}")
+    return stage
+
+
+def _tf_message(exc: Exception) -> str:
+    text = " ".join(str(exc).split())
+    return text.rsplit("--", 1)[-1].strip()[:300] or type(exc).__name__
+
+
+def has_api(prim: Usd.Prim) -> bool:
+    """Whether ``SkinTrackingAPI`` is applied (read from the list op too, so an
+    unregistered schema still finds its requests)."""
+    return API in prim.GetAppliedSchemas() or API in _listed_api_schemas(prim)
+
+
+def _listed_api_schemas(prim: Usd.Prim) -> list[str]:
+    listop = prim.GetMetadata("apiSchemas")
+    return list(listop.ApplyOperations([])) if listop is not None else []
+
+
+def find_requests(stage: Usd.Stage, shot: str, prim_paths: list[str] | None = None) -> list[Usd.Prim]:
+    """The request prims: those named, else every prim with ``SkinTrackingAPI``."""
+    if prim_paths:
+        prims = []
+        for p in prim_paths:
+            prim = stage.GetPrimAtPath(p) if Sdf.Path.IsValidPathString(p) else None
+            if not prim:
+                raise ShotError(f"{shot}: no prim at {p}")
+            if not prim.IsA(UsdGeom.Mesh):
+                raise ShotError(f"{shot}: {p} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
+            prims.append(prim)
+        return prims
+    prims = [p for p in stage.Traverse() if has_api(p)]
+    if not prims:
+        raise ShotError(
+            f"{shot}: no prim has {API} applied; apply it to the reference skin mesh or name one with --prim"
+        )
+    return prims
+
+
+@dataclass(frozen=True)
+class Asset:
+    """An asset path as authored, and where it points on disk (anchored to its layer)."""
+
+    authored: str
+    absolute: str
+
+
+@dataclass(frozen=True)
+class SkinTopology:
+    points_local: np.ndarray  # (N, 3) default-time points, the prim's own space
+    triangulation: Triangulation
+    corner_st: np.ndarray  # (F, 3, 2)
+
+
+@dataclass(frozen=True)
+class Request:
+    """Everything read for one request prim; per-frame data comes from ``ShotReader``."""
+
+    prim_path: str
+    config: TrackingConfig
+    frames: list[int]
+    skin: SkinTopology
+    body_path: str
+    body_triangles: np.ndarray
+    body_point_count: int
+    camera_path: str
+    plates: PlateSequence
+    plates_asset: Asset | None
+    texture_asset: Asset | None
+    texture_source: str  # "attribute" | "material" | "baked"
+
+
+class ShotReader:
+    """Reads requests and per-frame camera, body and skin transforms from an open stage."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.stage = open_stage(path)
+
+    # --------------------------------------------------------------- requests
+    def read_request(self, prim: Usd.Prim, overrides: dict[str, object] | None = None) -> Request:
+        where = f"{self.path}: {prim.GetPath()}"
+        if not prim.IsA(UsdGeom.Mesh):
+            raise ShotError(f"{where} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
+        config = self._config(prim, overrides or {}, where)
+        frames = self._frames(config, where)
+        body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
+        camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
+        proj = UsdGeom.Camera(camera).GetProjectionAttr().Get(Usd.TimeCode(frames[0]))
+        if proj != UsdGeom.Tokens.perspective:
+            raise ShotError(f"{self.path}: camera {camera.GetPath()} is {proj}; skin tracking needs a perspective camera")
+        skin = self._skin(prim, frames[0], where)
+        body_tris, body_n = self._body_topology(body, frames)
+        plates, plates_asset = self._plates(prim, camera, frames, where)
+        texture, source = self._texture(prim, where)
+        return Request(
+            prim_path=str(prim.GetPath()), config=config, frames=frames, skin=skin,
+            body_path=str(body.GetPath()), body_triangles=body_tris, body_point_count=body_n,
+            camera_path=str(camera.GetPath()), plates=plates, plates_asset=plates_asset,
+            texture_asset=texture, texture_source=source,
+        )
+
+    def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
+        def get(name: str) -> object:
+            a = prim.GetAttribute(f"skinTracking:{name}")
+            return a.Get() if a else None
+
+        values: dict[str, object] = {}
+        for key, name, cast in (
+            ("flow", "flow", str), ("lambda_", "lambda", float), ("drift_correction", "driftCorrection", bool),
+            ("body_map", "bodyMap", str), ("init_image", "initImage", str),
+            ("correction_iterations", "correctionIterations", int),
+        ):
+            v = get(name)
+            if v is not None:
+                values[key] = cast(v)
+        fr = get("frameRange")
+        if fr is not None:
+            values["frame_range"] = (int(fr[0]), int(fr[1]))
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        try:
+            return TrackingConfig(**values)  # type: ignore[arg-type]
+        except Exception as exc:
+            raise ShotError(f"{where}: {exc}") from None
+
+    def _frames(self, config: TrackingConfig, where: str) -> list[int]:
+        st = self.stage
+        has_range = st.HasAuthoredTimeCodeRange()
+        start, end = st.GetStartTimeCode(), st.GetEndTimeCode()
+        if config.frame_range is not None:
+            a, b = config.frame_range
+            if has_range and (a < start or b > end):
+                raise ShotError(f"{where}: frame range {a}:{b} lies outside the stage's {int(start)}:{int(end)}")
+        elif has_range:
+            a, b = int(start), int(end)
+        else:
+            raise ShotError(f"{self.path}: stage has no startTimeCode/endTimeCode; give --frames A:B")
+        if b - a < 1:
+            raise ShotError(f"{where}: frame range {a}:{b} needs at least two frames")
+        return list(range(int(a), int(b) + 1))
+
+    def _target(self, prim: Usd.Prim, rel_name: str, schema: type, type_name: str, where: str) -> Usd.Prim:
+        rel = prim.GetRelationship(rel_name)
+        targets = rel.GetForwardedTargets() if rel else []
+        if not targets:
+            raise ShotError(f"{where}: {rel_name} targets nothing")
+        target = self.stage.GetPrimAtPath(targets[0])
+        if not target:
+            raise ShotError(f"{where}: {rel_name} targets {targets[0]}, which does not exist")
+        if not target.IsA(schema):
+            raise ShotError(
+                f"{where}: {rel_name} targets {targets[0]}, a {target.GetTypeName() or 'typeless prim'}, not a {type_name}"
+            )
+        return target
+
+    def _skin(self, prim: Usd.Prim, first: int, where: str) -> SkinTopology:
+        mesh = UsdGeom.Mesh(prim)
+        pts = mesh.GetPointsAttr().Get(Usd.TimeCode.Default())
+        if pts is None:
+            pts = mesh.GetPointsAttr().Get(Usd.TimeCode(first))
+        if pts is None:
+            raise ShotError(f"{where}: reference mesh has no points")
+        points = check_points(np.array(pts), where)
+        counts = np.array(mesh.GetFaceVertexCountsAttr().Get() or [], np.int64)
+        indices = np.array(mesh.GetFaceVertexIndicesAttr().Get() or [], np.int64)
+        left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+        tri = triangulate(counts, indices, len(points), left_handed=left, where=where)
+        degenerate = degenerate_triangles(points, tri.triangles)
+        if degenerate.any():
+            face = int(tri.faces[np.flatnonzero(degenerate)[0]])
+            raise ShotError(f"{where}: face {face} is degenerate (zero area)")
+        pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+        if not pv or not pv.HasValue():
+            raise ShotError(f"{where}: reference mesh has no primvars:st (texture atlas coordinates)")
+        idx = np.array(pv.GetIndices()) if pv.IsIndexed() else None
+        st = st_per_corner(np.array(pv.Get()), str(pv.GetInterpolation()), idx, tri,
+                           len(points), len(indices), where)
+        return SkinTopology(points, tri, st)
+
+    def _body_topology(self, body: Usd.Prim, frames: list[int]) -> tuple[np.ndarray, int]:
+        where = f"{self.path}: body {body.GetPath()}"
+        mesh = UsdGeom.Mesh(body)
+        pts_attr = mesh.GetPointsAttr()
+        samples = pts_attr.GetTimeSamples()
+        if samples and (samples[0] > frames[0] or samples[-1] < frames[-1]):
+            raise ShotError(
+                f"{where}: points are sampled over {samples[0]:g}:{samples[-1]:g}, "
+                f"which does not cover frames {frames[0]}:{frames[-1]}"
+            )
+        first = pts_attr.Get(Usd.TimeCode(frames[0]))
+        if first is None or len(first) == 0:
+            raise ShotError(f"{where}: body mesh has no points at frame {frames[0]}")
+        counts_attr, idx_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
+        counts = np.array(counts_attr.Get(Usd.TimeCode(frames[0])) or [], np.int64)
+        indices = np.array(idx_attr.Get(Usd.TimeCode(frames[0])) or [], np.int64)
+        if counts_attr.GetNumTimeSamples() > 1 or idx_attr.GetNumTimeSamples() > 1:
+            for f in frames[1:]:
+                c = np.array(counts_attr.Get(Usd.TimeCode(f)) or [], np.int64)
+                i = np.array(idx_attr.Get(Usd.TimeCode(f)) or [], np.int64)
+                if not (np.array_equal(c, counts) and np.array_equal(i, indices)):
+                    raise ShotError(f"{where}: topology changes at frame {f}")
+        left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+        tri = triangulate(counts, indices, len(first), left_handed=left, where=where)
+        return tri.triangles, len(first)
+
+    # ---------------------------------------------------------------- assets
+    def _plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
+        attr = prim.GetAttribute("skinTracking:plates")
+        if attr and attr.HasAuthoredValue():
+            asset = anchored_asset(attr, Usd.TimeCode.Default())
+            if asset is None:
+                raise ShotError(f"{where}: skinTracking:plates is empty")
+            return PlateSequence(asset.absolute, frames), asset
+        for bp in UsdGeom.BackPlateAPI.GetAll(camera):
+            img = bp.GetImageAttr()
+            if not img or not img.HasAuthoredValue():
+                continue
+            if img.GetNumTimeSamples() > 0:
+                per_frame = {}
+                for f in frames:
+                    a = anchored_asset(img, Usd.TimeCode(f))
+                    if a is None:
+                        raise MediaError(f"{where}: camera back plate has no image at frame {f}")
+                    per_frame[f] = a.absolute
+                return PlateSequence(None, frames, per_frame=per_frame), None
+            asset = anchored_asset(img, Usd.TimeCode.Default())
+            if asset is not None:
+                return PlateSequence(asset.absolute, frames), asset
+        raise ShotError(
+            f"{where}: no plates: author skinTracking:plates or a UsdGeomBackPlateAPI image on {camera.GetPath()}"
+        )
+
+    def _texture(self, prim: Usd.Prim, where: str) -> tuple[Asset | None, str]:
+        attr = prim.GetAttribute("skinTracking:texture")
+        if attr and attr.HasAuthoredValue():
+            asset = anchored_asset(attr, Usd.TimeCode.Default())
+            if asset is not None:
+                return asset, "attribute"
+        mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+        if mat:
+            for p in Usd.PrimRange(mat.GetPrim()):
+                sh = UsdShade.Shader(p)
+                if sh and sh.GetIdAttr().Get() == "UsdUVTexture":
+                    inp = sh.GetInput("file")
+                    if inp and inp.GetAttr().HasAuthoredValue():
+                        asset = anchored_asset(inp.GetAttr(), Usd.TimeCode.Default())
+                        if asset is not None:
+                            return asset, "material"
+        return None, "baked"
+
+    # ------------------------------------------------------------- per frame
+    def camera(self, camera_path: str, frame: int, size: tuple[int, int]) -> PinholeCamera:
+        """The camera at ``frame`` imaged onto plates of ``size`` (checks the aspect)."""
+        cam = UsdGeom.Camera(self.stage.GetPrimAtPath(camera_path))
+        t = Usd.TimeCode(frame)
+        ha = float(cam.GetHorizontalApertureAttr().Get(t))
+        va = float(cam.GetVerticalApertureAttr().Get(t))
+        f = float(cam.GetFocalLengthAttr().Get(t))
+        if not (ha > 0 and va > 0 and f > 0):
+            raise ShotError(f"{self.path}: camera {camera_path} has a non-positive focal length or aperture at frame {frame}")
+        w, h = size
+        if abs((w / h) / (ha / va) - 1.0) > ASPECT_TOLERANCE:
+            raise MediaError(
+                f"{self.path}: plates are {w}x{h} (aspect {w / h:.4f}) but camera {camera_path} "
+                f"apertures give {ha / va:.4f} at frame {frame}"
+            )
+        return PinholeCamera(
+            camera_to_world=gf_to_np(cam.ComputeLocalToWorldTransform(t)),
+            focal_length=f, horizontal_aperture=ha, vertical_aperture=va,
+            horizontal_aperture_offset=float(cam.GetHorizontalApertureOffsetAttr().Get(t) or 0.0),
+            vertical_aperture_offset=float(cam.GetVerticalApertureOffsetAttr().Get(t) or 0.0),
+            width=int(w), height=int(h),
+        )
+
+    def body_points(self, req: Request, frame: int) -> np.ndarray:
+        """World-space body points ``(Nb, 3)`` at ``frame``."""
+        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(req.body_path))
+        t = Usd.TimeCode(frame)
+        pts = mesh.GetPointsAttr().Get(t)
+        where = f"{self.path}: body {req.body_path}"
+        if pts is None or len(pts) != req.body_point_count:
+            n = 0 if pts is None else len(pts)
+            raise ShotError(f"{where}: has {n} points at frame {frame}, {req.body_point_count} at the first frame (topology changed)")
+        p = np.array(pts, np.float64)
+        if not np.all(np.isfinite(p)):
+            raise ShotError(f"{where}: NaN or infinite points at frame {frame}")
+        m = gf_to_np(mesh.ComputeLocalToWorldTransform(t))
+        return p @ m[:3, :3].T + m[:3, 3]
+
+    def skin_to_world(self, req: Request, frame: int) -> np.ndarray:
+        """The reference mesh's local-to-world 4×4 (column vectors) at ``frame``."""
+        prim = self.stage.GetPrimAtPath(req.prim_path)
+        return gf_to_np(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode(frame)))
+
+
+def anchored_asset(attr: Usd.Attribute, time: Usd.TimeCode) -> Asset | None:
+    """An asset value and its absolute path, anchored to the layer that authored it.
+
+    Frame-token and ``<UDIM>`` paths do not resolve as files, so they are anchored by
+    hand against the authoring layer, as USD anchors relative asset paths.
+    """
+    value = attr.Get(time)
+    if value is None:
+        return None
+    authored = value.path if hasattr(value, "path") else str(value)
+    if not authored:
+        return None
+    resolved = getattr(value, "resolvedPath", "")
+    if resolved:
+        return Asset(authored, os.path.normpath(resolved))
+    stack = attr.GetPropertyStack(time)
+    layer = stack[0].layer if stack else None
+    if layer is not None and not layer.anonymous:
+        return Asset(authored, os.path.normpath(layer.ComputeAbsolutePath(authored)))
+    return Asset(authored, os.path.abspath(authored))
+
+
+@dataclass(frozen=True)
+class TrackedResult:
+    """A tracked prim read back from an output layer (for previews and evaluation)."""
+
+    prim_path: str
+    frames: list[int]
+    triangles: np.ndarray  # (F, 3)
+    edges: np.ndarray  # (E, 2) unique polygon edges of the authored topology
+    plates: PlateSequence
+    camera_path: str
+
+
+class ResultReader(ShotReader):
+    """Reads what ``usdskin track`` wrote: tracked prims, their points and visibility."""
+
+    def tracked(self) -> list[TrackedResult]:
+        out = []
+        for prim in self.stage.Traverse():
+            rel = prim.GetRelationship("skinTracking:source")
+            if not (prim.IsA(UsdGeom.Mesh) and rel and rel.GetTargets()):
+                continue
+            where = f"{self.path}: {prim.GetPath()}"
+            mesh = UsdGeom.Mesh(prim)
+            frames = [int(t) for t in mesh.GetPointsAttr().GetTimeSamples()]
+            if not frames:
+                raise ShotError(f"{where}: tracked prim has no time-sampled points")
+            counts = np.array(mesh.GetFaceVertexCountsAttr().Get(), np.int64)
+            indices = np.array(mesh.GetFaceVertexIndicesAttr().Get(), np.int64)
+            n = len(mesh.GetPointsAttr().Get(Usd.TimeCode(frames[0])))
+            tri = triangulate(counts, indices, n, where=where)
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            nxt = np.arange(indices.size) + 1
+            ends = starts + counts
+            nxt[ends - 1] = starts
+            edges = np.sort(np.stack([indices, indices[nxt]], axis=1), axis=1)
+            camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
+            plates, _ = self._plates(prim, camera, frames, where)
+            out.append(TrackedResult(str(prim.GetPath()), frames, tri.triangles,
+                                     np.unique(edges, axis=0), plates, str(camera.GetPath())))
+        if not out:
+            raise ShotError(f"{self.path}: no tracked skin prim (a Mesh with skinTracking:source) in this layer")
+        return out
+
+    def points_world(self, prim_path: str, frame: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """World points ``(N, 3)`` and per-vertex visibility ``(N,)`` (or None) at ``frame``."""
+        prim = self.stage.GetPrimAtPath(prim_path)
+        t = Usd.TimeCode(frame)
+        p = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(t), np.float64)
+        m = gf_to_np(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t))
+        vis_pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("skinTracking:visible")
+        vis = np.array(vis_pv.Get(t), bool) if vis_pv and vis_pv.HasValue() else None
+        return p @ m[:3, :3].T + m[:3, 3], vis

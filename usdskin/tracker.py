@@ -1,0 +1,260 @@
+"""Algorithm 1 on plain arrays: one call per frame, state carried between frames.
+
+Skin is kept in reduced coordinates: each vertex is a 2D point ``u_t`` on the plate,
+lifted to 3D through the body. Every vertex also keeps its *body-surface coordinates*
+(a body triangle and barycentrics), refreshed whenever it is tracked; a vertex that is
+off the plate, back-facing or occluded is not advected by flow (there is nothing to see)
+but follows the body from its last body-surface coordinates, so it stays on the body
+and picks up tracking where it left off when it comes back into view.
+
+Nothing here imports ``pxr``: the pipeline hands in cameras, body surfaces and plates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .body_map import lift
+from .body_surface import BodySurface
+from .camera import PinholeCamera
+from .config import TrackingConfig
+from .drift_correction import corrective_flow, local_normalize, synthesize
+from .flow import FlowBackend
+from .reconstruct import solve_eq5
+
+#: A vertex whose surface is seen more obliquely than this (cosine of the angle between
+#: the body normal and the view ray) is treated as not visible: flow is meaningless there.
+MIN_VIEW_COSINE = 0.1
+#: Keep tracked points this many pixels inside the plate.
+PLATE_MARGIN_PX = 1.0
+#: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
+OCCLUSION_TOLERANCE = 0.01
+
+
+@dataclass(frozen=True)
+class SkinMesh:
+    """The reference skin mesh, as the tracker needs it.
+
+    rest_points:
+        ``(N, 3)`` world-space points at the first tracked frame (``x̃_0 = 𝕏``).
+    triangles:
+        ``(F, 3)`` vertex indices (front faces counter-clockwise).
+    corner_texel:
+        ``(F, 3, 2)`` atlas position of each triangle corner, in texture pixels.
+    """
+
+    rest_points: np.ndarray
+    triangles: np.ndarray
+    corner_texel: np.ndarray
+
+    def vertex_normals(self) -> np.ndarray:
+        p, t = self.rest_points, self.triangles
+        fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+        n = np.zeros_like(p)
+        for k in range(3):
+            np.add.at(n, t[:, k], fn)
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        return n / np.where(length > 0, length, 1.0)
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``)."""
+
+    frame: int
+    camera: PinholeCamera
+    body: BodySurface
+    plate: np.ndarray
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One tracked frame.
+
+    points: ``(N, 3)`` world-space skin points ``x_t``; uv: ``(N, 2)`` pixels ``u_t``;
+    visible: ``(N,)`` tracked from the plate this frame (else following the body);
+    correction: ``(N,)`` magnitude of ``w_c`` in pixels (0 where not applied).
+    """
+
+    frame: int
+    points: np.ndarray
+    uv: np.ndarray
+    visible: np.ndarray
+    correction: np.ndarray
+
+    @property
+    def mean_correction(self) -> float:
+        c = self.correction[self.visible]
+        return float(c.mean()) if c.size else 0.0
+
+    @property
+    def max_correction(self) -> float:
+        c = self.correction[self.visible]
+        return float(c.max()) if c.size else 0.0
+
+
+class SkinTracker:
+    """Runs Algorithm 1 frame by frame; ``start`` with the first frame, then ``step``."""
+
+    def __init__(
+        self, config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, flow: FlowBackend,
+    ) -> None:
+        self.config = config
+        self.skin = skin
+        self.texture = np.asarray(texture, np.float32)
+        self.flow = flow
+        self._uv: np.ndarray | None = None
+        self._visible: np.ndarray | None = None
+        self._anchor_tri: np.ndarray | None = None
+        self._anchor_bary: np.ndarray | None = None
+        self._prev_plate: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ frames
+    def start(self, first: FrameInput) -> FrameResult:
+        """Initialise: ``u_0 = P(x̃_0)``, ``I_0``, and each vertex's body-surface coordinates."""
+        x0 = self.skin.rest_points
+        tri, bary = self._anchor_rest(first.body, x0)
+        self._anchor_tri, self._anchor_bary = tri, bary
+        visible = self._visibility(first.camera, first.body)
+        uv, _ = first.camera.project(x0)
+        self._uv, self._visible = uv, visible
+        if self.config.init_image == "synthesized":
+            synth = self._synthesize(first.camera, first.body, uv, visible)
+            self._prev_plate = np.where(synth.raster.covered, synth.image, first.plate).astype(np.float32)
+        else:
+            self._prev_plate = first.plate
+        return FrameResult(first.frame, x0.copy(), uv, visible, np.zeros(len(x0)))
+
+    def step(self, fin: FrameInput) -> FrameResult:
+        """Track one more frame (Algorithm 1, lines 3-9)."""
+        assert self._uv is not None and self._visible is not None, "call start() first"
+        cam, body, plate = fin.camera, fin.body, fin.plate
+        anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
+        anchor_uv, _ = cam.project(anchor_pts)
+        visible = self._visibility(cam, body)
+
+        # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
+        tracked = visible & self._visible
+        uv_star = anchor_uv.copy()
+        if tracked.any():
+            wp, ok = self.flow.flow_at(self._prev_plate, plate, self._uv[tracked])
+            idx = np.flatnonzero(tracked)
+            good = ok & np.all(np.isfinite(wp), axis=1)
+            uv_star[idx[good]] = self._uv[idx[good]] + wp[good]
+
+        # lines 5-8: warp the atlas to u*_t, corrective flow w_c, u_t = u*_t + w_c
+        uv_t = uv_star
+        correction = np.zeros(len(uv_t))
+        if self.config.drift_correction and visible.any():
+            for _ in range(self.config.correction_iterations):
+                synth = self._synthesize(cam, body, uv_t, visible)
+                wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
+                applied &= visible
+                uv_t = uv_t + np.where(applied[:, None], wc, 0.0)
+                correction += np.where(applied, np.linalg.norm(wc, axis=1), 0.0)
+
+        # line 9: lift through the body map and solve Eq. 5
+        visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
+        points = anchor_pts.copy()
+        uv_out = anchor_uv.copy()
+        if visible.any():
+            idx = np.flatnonzero(visible)
+            ray = lift("raycast", cam, body, uv_t[idx])
+            near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.valid
+            if self.config.body_map == "raycast":
+                m, mvalid = ray.points, ray.valid
+            else:
+                other = lift(self.config.body_map, cam, body, uv_t[idx])
+                m, mvalid = other.points, other.valid
+            ok = near & mvalid
+            idx, m = idx[ok], m[ok]
+            x = solve_eq5(cam, uv_t[idx], m, self.config.lambda_)
+            finite = np.all(np.isfinite(x), axis=1)
+            idx, x = idx[finite], x[finite]
+            points[idx] = x
+            uv_out[idx] = uv_t[idx]
+            sel = np.flatnonzero(ok)[finite]
+            self._anchor_tri[idx] = ray.triangle[sel]
+            self._anchor_bary[idx] = ray.barycentric[sel]
+            visible = np.zeros_like(visible)
+            visible[idx] = True
+
+        self._uv, self._visible, self._prev_plate = uv_out, visible, plate
+        correction = np.where(visible, correction, 0.0)
+        return FrameResult(fin.frame, points, uv_out, visible, correction)
+
+    # ------------------------------------------------------------------ helpers
+    def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray):
+        anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
+        _, depth = cam.project(anchor_pts)
+        tris = self.skin.triangles
+        enabled = np.all(visible[tris], axis=1)
+        # a triangle seen from behind, or folded over in the image, must not paint
+        a, b, c = uv[tris[:, 0]], uv[tris[:, 1]], uv[tris[:, 2]]
+        signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        enabled &= signed < 0  # CCW in a y-up world reads clockwise in y-down pixels
+        synth = synthesize(uv, depth, tris, self.skin.corner_texel, self.texture,
+                           (cam.width, cam.height), enabled=enabled)
+        return synth
+
+    def _visibility(self, cam: PinholeCamera, body: BodySurface) -> np.ndarray:
+        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded."""
+        pts = body.points_at(self._anchor_tri, self._anchor_bary)
+        uv, depth = cam.project(pts)
+        to_cam = cam.center - pts
+        dist = np.linalg.norm(to_cam, axis=1)
+        normals = body.face_normals[self._anchor_tri]
+        facing = np.einsum("ij,ij->i", normals, to_cam) > MIN_VIEW_COSINE * dist
+        vis = (depth > 0) & cam.in_frame(uv, PLATE_MARGIN_PX) & facing
+        if vis.any():
+            idx = np.flatnonzero(vis)
+            origins = np.broadcast_to(cam.center, (idx.size, 3))
+            dirs = -to_cam[idx] / dist[idx, None]
+            hits = body.raycast(origins, dirs)
+            first = np.where(hits.hit, hits.distance, np.inf)
+            vis[idx] = first >= dist[idx] * (1.0 - OCCLUSION_TOLERANCE)
+        return vis
+
+    @staticmethod
+    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray) -> np.ndarray:
+        """A lifted point must be the vertex's own surface, not an occluder or a far side."""
+        d_hit = np.linalg.norm(hit_pts - cam.center, axis=1)
+        d_anchor = np.linalg.norm(anchor_pts - cam.center, axis=1)
+        with np.errstate(invalid="ignore"):
+            return np.abs(d_hit - d_anchor) <= d_anchor * OCCLUSION_TOLERANCE * 2.0
+
+    @staticmethod
+    def _anchor_rest(body: BodySurface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tri, bary, _ = body_coordinates(body, points)
+        return tri, bary
+
+
+def body_coordinates(
+    body: BodySurface, points: np.ndarray, candidates: int = 8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest body-surface coordinates of world points ``(N, 3)``.
+
+    Returns ``(triangle (N,), barycentric (N, 3), distance (N,))``. The contract puts the
+    reference skin on the body at the first frame, so the distance is ~0 there; the
+    ``candidates`` nearest triangle centroids are searched exactly.
+    """
+    from scipy.spatial import cKDTree
+    from trimesh.triangles import closest_point, points_to_barycentric
+
+    corners = body.vertices[body.triangles]
+    tree = cKDTree(corners.mean(axis=1))
+    k = min(candidates, len(corners))
+    _, cand = tree.query(points, k=k)
+    cand = np.asarray(cand).reshape(len(points), k)
+    rep = np.repeat(points, k, axis=0)
+    closest = closest_point(corners[cand.ravel()], rep)
+    dist = np.linalg.norm(closest - rep, axis=1).reshape(len(points), k)
+    best = np.argmin(dist, axis=1)
+    tri = cand[np.arange(len(points)), best]
+    pts = closest.reshape(len(points), k, 3)[np.arange(len(points)), best]
+    bary = points_to_barycentric(corners[tri], pts)
+    bary = np.clip(bary, 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return tri.astype(np.int64), bary, dist[np.arange(len(points)), best]
