@@ -44,6 +44,9 @@ FALLBACKS = {
     "skinTracking:bodyMap": "raycast",
     "skinTracking:initImage": "plate",
     "skinTracking:correctionIterations": 1,
+    "skinTracking:prediction": "body",
+    "skinTracking:correction": "mesh",
+    "skinTracking:smoothness": 20.0,
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
@@ -56,6 +59,8 @@ ALLOWED_TOKENS = {
     "skinTracking:bodyMap": ["raycast", "linear", "natural"],
     "skinTracking:initImage": ["plate", "synthesized"],
     "skinTracking:textureSource": ["attribute", "material", "baked"],
+    "skinTracking:prediction": ["body", "flow"],
+    "skinTracking:correction": ["mesh", "flow"],
 }
 
 
@@ -326,3 +331,19 @@ def test_plugin_path_setting_forms():
     assert all(folder in plugin_path_setting(shell) for shell in SHELLS)
     with pytest.raises(UsageError, match="unknown shell 'fish'"):
         plugin_path_setting("fish")
+
+
+def test_schema_fallbacks_are_the_tracking_config_defaults():
+    """The schema and TrackingConfig must agree, or a request without attributes would
+    track differently from one that authors the fallbacks."""
+    from usdskin.config import TrackingConfig
+    from usdskin.schema import schema_properties
+
+    props = schema_properties()
+    cfg = TrackingConfig()
+    pairs = {"flow": "flow", "lambda": "lambda_", "driftCorrection": "drift_correction",
+             "bodyMap": "body_map", "initImage": "init_image",
+             "correctionIterations": "correction_iterations", "prediction": "prediction",
+             "correction": "correction", "smoothness": "smoothness"}
+    for attr, field in pairs.items():
+        assert props[f"skinTracking:{attr}"].fallback == pytest.approx(getattr(cfg, field)), attr

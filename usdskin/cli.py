@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
     t.add_argument("--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture")
     t.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
+    t.add_argument("--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body")
+    t.add_argument("--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration")
+    t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
     t.add_argument("--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)")
     t.add_argument("--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer")
     t.add_argument("--preview", metavar="DIR", help="also write QC images of the result into DIR")
@@ -112,6 +115,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
     overrides = dict(
         flow=args.flow, lambda_=args.lambda_, body_map=args.body_map, frame_range=args.frames,
         init_image=args.init_image, correction_iterations=args.correction_iterations,
+        prediction=args.prediction, correction=args.correction, smoothness=args.smoothness,
         drift_correction=False if args.no_drift_correction else None,
     )
     bars: dict[str, Progress] = {}
@@ -163,3 +167,7 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"track": _cmd_track, "preview": _cmd_preview, "plugin-path": _cmd_plugin_path, "flows": _cmd_flows}
+
+
+if __name__ == "__main__":
+    main_entry()

@@ -14,6 +14,8 @@ from .errors import UsageError
 
 BODY_MAPS = ("raycast", "linear", "natural")
 INIT_IMAGES = ("plate", "synthesized")
+PREDICTIONS = ("body", "flow")
+CORRECTIONS = ("mesh", "flow")
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,16 @@ class TrackingConfig:
         warped to ``u_0`` (the paper's initialisation).
     correction_iterations:
         How many times the warp-and-correct step runs per frame (``>= 1``).
+    prediction:
+        ``flow``: ``u*_t = u_{t-1} + w_p`` with the flow backend from plate to plate
+        (Algorithm 1). ``body``: each vertex follows its body-surface point from ``t-1``
+        to ``t`` (the slide so far is kept, the new slide is left to the correction).
+    correction:
+        ``flow``: ``w_c`` by the flow backend between ``I*_t`` and the plate (the paper).
+        ``mesh``: ``w_c`` by registering the atlas to the plate directly on the skin mesh
+        (:mod:`usdskin.mesh_registration`).
+    smoothness:
+        Mesh registration's α, relative to the data weight per vertex (``>= 0``).
     """
 
     flow: str = "dis"
@@ -47,6 +59,9 @@ class TrackingConfig:
     frame_range: tuple[int, int] | None = None
     init_image: str = "plate"
     correction_iterations: int = 1
+    prediction: str = "body"
+    correction: str = "mesh"
+    smoothness: float = 20.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
@@ -55,6 +70,12 @@ class TrackingConfig:
             raise UsageError(f"body map {self.body_map!r} is not one of {', '.join(BODY_MAPS)}")
         if self.init_image not in INIT_IMAGES:
             raise UsageError(f"init image {self.init_image!r} is not one of {', '.join(INIT_IMAGES)}")
+        if self.prediction not in PREDICTIONS:
+            raise UsageError(f"prediction {self.prediction!r} is not one of {', '.join(PREDICTIONS)}")
+        if self.correction not in CORRECTIONS:
+            raise UsageError(f"correction {self.correction!r} is not one of {', '.join(CORRECTIONS)}")
+        if not (0.0 <= self.smoothness < float("inf")):
+            raise UsageError(f"smoothness must be a finite number >= 0, got {self.smoothness}")
         if self.correction_iterations < 1:
             raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
         if self.frame_range is not None:

@@ -63,6 +63,23 @@ def local_normalize(image: np.ndarray, sigma: float = 6.0) -> np.ndarray:
     return np.clip(0.5 + 0.15 * d / std, 0.0, 1.0).astype(np.float32)
 
 
+def masked_normalize(image: np.ndarray, mask: np.ndarray, sigma: float = 6.0) -> np.ndarray:
+    """``local_normalize`` with statistics taken only where ``mask`` holds.
+
+    The warped atlas ends at the skin's border while the plate goes on; normalising each
+    over the skin alone keeps that border from looking like an edge to register.
+    Outside the mask the result is mid-grey.
+    """
+    m = mask.astype(np.float32)
+    img = np.asarray(image, np.float32) * m
+    den = cv2.GaussianBlur(m, (0, 0), sigma) + 1e-6
+    mean = cv2.GaussianBlur(img, (0, 0), sigma) / den
+    d = (image - mean) * m
+    var = cv2.GaussianBlur(d * d, (0, 0), sigma) / den
+    out = 0.5 + 0.15 * d / (np.sqrt(var) + 1e-3)
+    return np.where(mask, np.clip(out, 0.0, 1.0), 0.5).astype(np.float32)
+
+
 def composite(synth: Synthesized, plate: np.ndarray) -> np.ndarray:
     """``I*`` where the skin was warped, the plate elsewhere: the flow sees no false edge there."""
     return np.where(synth.raster.covered, synth.image, plate).astype(np.float32)

@@ -23,10 +23,11 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 def _is_linear(fmt: str, spec: oiio.ImageSpec) -> bool:
     cs = str(spec.getattribute("oiio:ColorSpace") or "").lower()
     if cs:
-        if "linear" in cs or cs.startswith("lin_") or "scene" in cs or cs == "acescg":
-            return True
-        if "srgb" in cs or "rec709" in cs or "gamma" in cs:
+        # OIIO 3 names an sRGB PNG "srgb_rec709_scene": test the encodings first
+        if "srgb" in cs or "gamma" in cs or cs in ("rec709", "g22_rec709", "g18_rec709"):
             return False
+        if "linear" in cs or cs.startswith("lin_") or cs in ("acescg", "aces2065-1", "scene_linear"):
+            return True
     return fmt in _LINEAR_FORMATS or spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
 
 

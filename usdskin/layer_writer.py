@@ -197,6 +197,9 @@ class SkinLayerWriter:
         attr("bodyMap", t.Token, config.body_map)
         attr("initImage", t.Token, config.init_image)
         attr("correctionIterations", t.Int, int(config.correction_iterations))
+        attr("prediction", t.Token, config.prediction)
+        attr("correction", t.Token, config.correction)
+        attr("smoothness", t.Float, float(config.smoothness))
         attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
         attr("version", t.String, __version__)
 

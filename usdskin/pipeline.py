@@ -13,8 +13,8 @@ import numpy as np
 from .body_surface import BodySurface
 from .errors import ShotError
 from .flow import get_backend
-from .schema import ensure_schema_registered
 from .layer_writer import SkinLayerWriter, check_output_path, default_output_path
+from .schema import ensure_schema_registered
 from .shot_reader import Request, ShotReader, find_requests
 from .texture import Texture, bake_texture, load_texture
 from .tracker import FrameInput, FrameResult, SkinMesh, SkinTracker, body_coordinates

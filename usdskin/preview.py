@@ -40,7 +40,7 @@ def write_preview(result: str, out_dir: str, every: int = 1) -> str:
         pick = None
         drawn = [f for i, f in enumerate(tr.frames) if i % max(1, every) == 0]
         tiles = set(np.linspace(0, len(drawn) - 1, min(_SHEET_TILES, len(drawn))).round().astype(int))
-        for i, f in enumerate(tr.frames):
+        for f in tr.frames:
             pts, vis = reader.points_world(tr.prim_path, f)
             cam = reader.camera(tr.camera_path, f, size)
             uv, _ = cam.project(pts)

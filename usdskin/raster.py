@@ -160,7 +160,21 @@ def warp_texture(raster: Raster, corner_texel: np.ndarray, texture: np.ndarray) 
     out = np.zeros(h * w, np.float32)
     vals, pix = interpolate(raster, corner_texel)
     if pix.size:
-        mx = (vals[:, 0] - 0.5).astype(np.float32).reshape(1, -1)
-        my = (vals[:, 1] - 0.5).astype(np.float32).reshape(1, -1)
-        out[pix] = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        out[pix] = sample_image(texture, vals)
     return out.reshape(h, w)
+
+
+def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a single-channel ``image`` at pixel positions ``xy (M, 2)``.
+
+    Pixel centres are at ``(c + 0.5, r + 0.5)``; borders are clamped. The points are
+    laid out in rows for ``cv2.remap``, which refuses maps wider than 32767.
+    """
+    m = len(xy)
+    width = 4096
+    rows = -(-m // width)
+    pad = rows * width - m
+    mx = np.pad(xy[:, 0] - 0.5, (0, pad)).astype(np.float32).reshape(rows, width)
+    my = np.pad(xy[:, 1] - 0.5, (0, pad)).astype(np.float32).reshape(rows, width)
+    out = cv2.remap(np.asarray(image, np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[:m]

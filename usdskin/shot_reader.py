@@ -155,7 +155,8 @@ class ShotReader:
         for key, name, cast in (
             ("flow", "flow", str), ("lambda_", "lambda", float), ("drift_correction", "driftCorrection", bool),
             ("body_map", "bodyMap", str), ("init_image", "initImage", str),
-            ("correction_iterations", "correctionIterations", int),
+            ("correction_iterations", "correctionIterations", int), ("prediction", "prediction", str),
+            ("correction", "correction", str), ("smoothness", "smoothness", float),
         ):
             v = get(name)
             if v is not None:

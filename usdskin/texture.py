@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import MediaError
 from .image_io import read_grey
-from .raster import interpolate, rasterize
+from .raster import interpolate, rasterize, sample_image
 
 _UDIM = re.compile(r"<UDIM>", re.IGNORECASE)
 
@@ -87,7 +87,6 @@ def bake_texture(
     enabled : (F,) bool, optional
         Triangles visible on the plate; the others get the nearest baked texel.
     """
-    import cv2
     from scipy.ndimage import distance_transform_edt
 
     tw, th = int(size[0]), int(size[1])
@@ -98,9 +97,7 @@ def bake_texture(
     img = np.zeros(th * tw, np.float32)
     known = np.zeros(th * tw, bool)
     if pix.size:
-        mx = (uv[:, 0] - 0.5).astype(np.float32).reshape(1, -1)
-        my = (uv[:, 1] - 0.5).astype(np.float32).reshape(1, -1)
-        img[pix] = cv2.remap(plate, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        img[pix] = sample_image(plate, uv)
         known[pix] = True
     if not known.any():
         raise MediaError("cannot bake a texture: no skin triangle is visible on the first plate")

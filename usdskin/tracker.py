@@ -20,13 +20,14 @@ from .body_map import lift
 from .body_surface import BodySurface
 from .camera import PinholeCamera
 from .config import TrackingConfig
-from .drift_correction import corrective_flow, local_normalize, synthesize
+from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
+from .mesh_registration import MeshRegistration, edge_laplacian, register
 from .reconstruct import solve_eq5
 
 #: A vertex whose surface is seen more obliquely than this (cosine of the angle between
 #: the body normal and the view ray) is treated as not visible: flow is meaningless there.
-MIN_VIEW_COSINE = 0.1
+MIN_VIEW_COSINE = 0.05
 #: Keep tracked points this many pixels inside the plate.
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
@@ -110,6 +111,7 @@ class SkinTracker:
         self._anchor_tri: np.ndarray | None = None
         self._anchor_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
+        self._laplacian = edge_laplacian(skin.triangles, len(skin.rest_points))
 
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
@@ -138,7 +140,7 @@ class SkinTracker:
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
         uv_star = anchor_uv.copy()
-        if tracked.any():
+        if tracked.any() and self.config.prediction == "flow":
             wp, ok = self.flow.flow_at(self._prev_plate, plate, self._uv[tracked])
             idx = np.flatnonzero(tracked)
             good = ok & np.all(np.isfinite(wp), axis=1)
@@ -147,7 +149,15 @@ class SkinTracker:
         # lines 5-8: warp the atlas to u*_t, corrective flow w_c, u_t = u*_t + w_c
         uv_t = uv_star
         correction = np.zeros(len(uv_t))
-        if self.config.drift_correction and visible.any():
+        if self.config.drift_correction and visible.any() and self.config.correction == "mesh":
+            settings = MeshRegistration(smoothness=self.config.smoothness)
+            jac = self._tangent_jacobian(cam, body)
+            for _ in range(self.config.correction_iterations):
+                uv_new, _ = register(lambda u: self._synthesize(cam, body, u, visible), plate, uv_t,
+                                     self.skin.triangles, visible, settings, self._laplacian, jac)
+                correction += np.linalg.norm(uv_new - uv_t, axis=1)
+                uv_t = uv_new
+        elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 synth = self._synthesize(cam, body, uv_t, visible)
                 wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
@@ -198,6 +208,16 @@ class SkinTracker:
         synth = synthesize(uv, depth, tris, self.skin.corner_texel, self.texture,
                            (cam.width, cam.height), enabled=enabled)
         return synth
+
+    def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface) -> np.ndarray:
+        """``(N, 2, 2)``: pixels per scene unit of slide along two tangent directions of the body."""
+        pts = body.points_at(self._anchor_tri, self._anchor_bary)
+        n = body.face_normals[self._anchor_tri]
+        helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        e1 = np.cross(n, helper)
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(n, e1)
+        return cam.jacobian(pts) @ np.stack([e1, e2], axis=2)
 
     def _visibility(self, cam: PinholeCamera, body: BodySurface) -> np.ndarray:
         """Vertices whose body-surface point is on the plate, facing the camera and unoccluded."""

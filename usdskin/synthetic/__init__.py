@@ -1,0 +1,118 @@
+"""Synthetic ground-truth shots: a finger or forearm whose skin slides over the body.
+
+:func:`make_shot` writes, under ``out_dir``::
+
+    shot/shot.usda                 the shot layer (SHOT_FORMAT.md)
+    shot/plates/<name>.####.exr    plates (or .png), frame number = time code
+    shot/textures/<name>_albedo.png the reference texture atlas (sRGB)
+    truth/                         ground truth in the benchmark's format
+
+Everything is deterministic from the parameters (the seed included): the same call
+writes byte-identical files. The plates are ray cast (see :mod:`.render`), not made by
+the tracker's own rasterise-and-warp, so they test it from outside.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import os
+import time
+from dataclasses import dataclass
+
+from ..errors import OutputError, UsageError
+from .render import PlateRenderer, write_plate
+from .scene import SCENES, Scene, SceneParams
+from .skin_texture import make_skin_texture, write_texture
+from .truth import Truth, compute_truth, frames_record, write_truth
+
+__all__ = ["SCENES", "Scene", "SceneParams", "ShotFiles", "Truth", "make_shot"]
+
+_DESCRIPTIONS = {
+    "finger": "A finger-like tapered, slightly flat tube with rounded ends that flexes at a "
+              "joint, twists a little and moves, while its skin slides towards the tip over "
+              "the joint and lags the twist (a few mm). Body and skin share a transformed "
+              "parent prim.",
+    "forearm": "A forearm-like tapered tube that pronates (twists towards the wrist) and bends "
+               "gently at the elbow, while its skin lags the twist and slides along it "
+               "(a few mm). Body and skin share a transformed parent prim.",
+}
+
+
+@dataclass(frozen=True)
+class ShotFiles:
+    """What :func:`make_shot` wrote (absolute paths) and how long rendering took."""
+
+    root: str
+    shot: str
+    truth: str
+    plates: tuple[str, ...]
+    texture: str
+    seconds_per_frame: float
+
+
+def _params(params: dict) -> SceneParams:
+    known = {f.name for f in dataclasses.fields(SceneParams)}
+    unknown = sorted(set(params) - known)
+    if unknown:
+        raise UsageError(f"unknown shot parameter(s): {', '.join(unknown)}")
+    for key, cast in (("aperture_offset", float), ("body_resolution", int)):
+        if params.get(key) is not None:
+            params = dict(params, **{key: tuple(cast(v) for v in params[key])})
+    return SceneParams(**params)
+
+
+def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
+    """Generate a synthetic shot with its truth under ``out_dir``; see :class:`SceneParams`.
+
+    Raises :class:`~usdskin.errors.UsageError` for a bad parameter and
+    :class:`~usdskin.errors.OutputError` when ``out_dir`` cannot be written.
+    """
+    p = _params(params)
+    scene = Scene(p)
+    root = os.path.abspath(os.fspath(out_dir))
+    shot_dir, truth_dir = os.path.join(root, "shot"), os.path.join(root, "truth")
+    plate_dir, tex_dir = os.path.join(shot_dir, "plates"), os.path.join(shot_dir, "textures")
+    try:
+        for d in (plate_dir, tex_dir, truth_dir):
+            os.makedirs(d, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create {root}: {exc.strerror}") from exc
+    ext = p.plate_format
+    for stale in glob.glob(os.path.join(plate_dir, f"{glob.escape(p.name)}.*.{ext}")):
+        os.remove(stale)
+    texture = make_skin_texture(scene.texture_width, scene.texture_height, scene.texels_per_cm,
+                                p.seed, scene.patch_rows)
+    tex_name = f"{p.name}_albedo.png"
+    write_texture(os.path.join(tex_dir, tex_name), texture)
+
+    renderer = PlateRenderer(scene, texture)
+    plates = []
+    start = time.perf_counter()
+    for k, tc in enumerate(scene.time_codes):
+        path = os.path.join(plate_dir, f"{p.name}.{tc:04d}.{ext}")
+        write_plate(path, renderer.render(k), ext, p.exr_compression)
+        plates.append(path)
+    seconds = (time.perf_counter() - start) / p.frames
+
+    from .shot_writer import prim_paths, write_shot  # the only pxr user
+
+    shot_path = os.path.join(shot_dir, "shot.usda")
+    plates_rel = f"./plates/{p.name}.####.{ext}"
+    write_shot(shot_path, scene, plates_rel, f"./textures/{tex_name}")
+    truth = compute_truth(scene)
+    render = dict(
+        renderer="usdskin.synthetic ray caster (trimesh + embree, hits re-solved in float64)",
+        supersample=p.supersample, sampling="jittered stratified, K x K per pixel, box filter",
+        shading="Lambert, one directional light fixed in world + ambient; albedo from the "
+                "sRGB atlas converted to linear, bilinear at the slid material coordinates",
+        noise="per channel N(0, s^2), s^2 = (0.004 I)^2 + 1.2e-5 I + 0.0006^2, times "
+              f"{p.noise}; then 12-bit quantisation of scene-linear values",
+        adc_bits=12, background="dark smooth gradient",
+    )
+    rel = dict(shot_layer="../shot/shot.usda", plates=f"../shot/plates/{p.name}.####.{ext}",
+               texture=f"../shot/textures/{tex_name}")
+    record = frames_record(scene, truth, rel, _DESCRIPTIONS[p.scene], render, prim_paths(scene))
+    write_truth(truth_dir, truth, record)
+    return ShotFiles(root=root, shot=shot_path, truth=truth_dir, plates=tuple(plates),
+                     texture=os.path.join(tex_dir, tex_name), seconds_per_frame=seconds)

@@ -1,0 +1,179 @@
+"""The synthetic shot's USD layer, written to the shot contract (SHOT_FORMAT.md).
+
+Layout (``<Group>`` is ``Finger`` or ``Arm``)::
+
+    /World                  Xform, kind assembly, defaultPrim
+      /<Group>              Xform, kind component, static translate + rotateY (double)
+        /Body               Mesh, triangles, time-sampled points and extent
+        /Skin               Mesh, the reference skin: default-time points on the body at
+                            the first frame, tris and quads, primvars:st, SkinTrackingAPI
+      /Looks/SkinMaterial   UsdPreviewSurface <- UsdUVTexture <- UsdPrimvarReader_float2
+      /Looks/BodyMaterial   UsdPreviewSurface, constant colour
+      /Camera               perspective, xformOp:transform (time-sampled with camera motion)
+
+The ``SkinTrackingAPI`` request is authored with ``AddAppliedSchema`` and explicitly
+typed attributes, so the layer is the same whether or not the schema plugin is
+registered in this process. Asset paths are relative to the layer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
+
+from ..errors import OutputError
+from .scene import Scene
+
+#: Colour of the body material and of the body's displayColor (linear RGB).
+BODY_RGB = (0.62, 0.42, 0.34)
+
+
+def group_name(scene: Scene) -> str:
+    """Name of the prim that holds body and skin."""
+    return "Finger" if scene.params.scene == "finger" else "Arm"
+
+
+def prim_paths(scene: Scene) -> dict[str, str]:
+    """Paths of the body, skin and camera prims."""
+    g = f"/World/{group_name(scene)}"
+    return dict(body=f"{g}/Body", skin=f"{g}/Skin", camera="/World/Camera", group=g)
+
+
+def _extent(points: np.ndarray) -> Vt.Vec3fArray:
+    p = np.asarray(points, np.float32)
+    lo, hi = (tuple(float(x) for x in v) for v in (p.min(axis=0), p.max(axis=0)))
+    return Vt.Vec3fArray([Gf.Vec3f(*lo), Gf.Vec3f(*hi)])
+
+
+def _points(points: np.ndarray) -> Vt.Vec3fArray:
+    return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32))
+
+
+def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdShade.Material]:
+    UsdGeom.Scope.Define(stage, "/World/Looks")
+    skin = UsdShade.Material.Define(stage, "/World/Looks/SkinMaterial")
+    surf = UsdShade.Shader.Define(stage, "/World/Looks/SkinMaterial/PreviewSurface")
+    surf.CreateIdAttr("UsdPreviewSurface")
+    surf.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.5)
+    surf.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/SkinMaterial/StReader")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    st_out = reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+    tex = UsdShade.Shader.Define(stage, "/World/Looks/SkinMaterial/AlbedoTexture")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(texture))
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
+    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("repeat")
+    tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
+    rgb = tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+    surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(rgb)
+    skin.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+    body = UsdShade.Material.Define(stage, "/World/Looks/BodyMaterial")
+    bsurf = UsdShade.Shader.Define(stage, "/World/Looks/BodyMaterial/PreviewSurface")
+    bsurf.CreateIdAttr("UsdPreviewSurface")
+    bsurf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*BODY_RGB))
+    bsurf.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.6)
+    body.CreateSurfaceOutput().ConnectToSource(bsurf.ConnectableAPI(), "surface")
+    return skin, body
+
+
+def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -> None:
+    """Author the SkinTrackingAPI request with explicit types (the schema may be unknown)."""
+    prim.AddAppliedSchema("SkinTrackingAPI")
+    prim.CreateRelationship("skinTracking:body", custom=False).SetTargets([paths["body"]])
+    prim.CreateRelationship("skinTracking:camera", custom=False).SetTargets([paths["camera"]])
+    uniform = Sdf.VariabilityUniform
+    names = Sdf.ValueTypeNames
+    for name, type_, value in (
+        ("plates", names.Asset, Sdf.AssetPath(plates)),
+        ("texture", names.Asset, Sdf.AssetPath(texture)),
+        ("flow", names.Token, "dis"),
+        ("lambda", names.Float, 0.1),
+        ("driftCorrection", names.Bool, True),
+        ("bodyMap", names.Token, "raycast"),
+    ):
+        prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
+
+
+def _camera(stage: Usd.Stage, scene: Scene, path: str) -> None:
+    cam = UsdGeom.Camera.Define(stage, path)
+    c0 = scene.camera(0)
+    cam.CreateProjectionAttr(UsdGeom.Tokens.perspective)
+    cam.CreateFocalLengthAttr(c0.focal_length)
+    cam.CreateHorizontalApertureAttr(c0.horizontal_aperture)
+    cam.CreateVerticalApertureAttr(c0.vertical_aperture)
+    cam.CreateHorizontalApertureOffsetAttr(c0.horizontal_aperture_offset)
+    cam.CreateVerticalApertureOffsetAttr(c0.vertical_aperture_offset)
+    cam.CreateClippingRangeAttr(Gf.Vec2f(0.5, 1000.0))
+    target = scene.body_world(0).mean(axis=0)
+    cam.CreateFocusDistanceAttr(float(np.linalg.norm(c0.center - target)))
+    op = cam.AddTransformOp()
+    if scene.params.camera_motion:
+        for k, tc in enumerate(scene.time_codes):
+            op.Set(Gf.Matrix4d(scene.camera_to_world(k).T.tolist()), Usd.TimeCode(tc))
+    else:
+        op.Set(Gf.Matrix4d(c0.camera_to_world.T.tolist()))
+
+
+def write_shot(path: str, scene: Scene, plates: str, texture: str) -> dict[str, str]:
+    """Write the shot layer to ``path``; ``plates``, ``texture`` relative to it; prim paths."""
+    p = scene.params
+    paths = prim_paths(scene)
+    stage = Usd.Stage.CreateInMemory()
+    stage.SetMetadata("metersPerUnit", 0.01)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(scene.time_codes[0])
+    stage.SetEndTimeCode(scene.time_codes[-1])
+    stage.SetTimeCodesPerSecond(p.fps)
+    stage.SetFramesPerSecond(p.fps)
+    world = UsdGeom.Xform.Define(stage, "/World")
+    Usd.ModelAPI(world.GetPrim()).SetKind(Kind.Tokens.assembly)
+    stage.SetDefaultPrim(world.GetPrim())
+    group = UsdGeom.Xform.Define(stage, paths["group"])
+    Usd.ModelAPI(group.GetPrim()).SetKind(Kind.Tokens.component)
+    group.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Vec3d(*scene.parent_translate))
+    group.AddRotateYOp(UsdGeom.XformOp.PrecisionDouble).Set(scene.parent_rotate_y_deg)
+    skin_mat, body_mat = _materials(stage, texture)
+
+    body = UsdGeom.Mesh.Define(stage, paths["body"])
+    faces = scene.shape.faces()
+    body.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+    body.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
+    body.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+    body.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    body.CreateDisplayColorAttr([Gf.Vec3f(*BODY_RGB)])
+    pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
+    for k, tc in enumerate(scene.time_codes):
+        v = scene.body_local(k)
+        pts_attr.Set(_points(v), Usd.TimeCode(tc))
+        ext_attr.Set(_extent(v), Usd.TimeCode(tc))
+    UsdShade.MaterialBindingAPI.Apply(body.GetPrim()).Bind(body_mat)
+
+    skin = UsdGeom.Mesh.Define(stage, paths["skin"])
+    x0, _ = scene.skin_world(0)
+    mp_inv = np.linalg.inv(scene.parent_matrix)
+    local = x0 @ mp_inv[:3, :3].T + mp_inv[:3, 3]
+    skin.CreatePointsAttr(_points(local))
+    skin.CreateExtentAttr(_extent(local))
+    skin.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(scene.skin_face_counts))
+    skin.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(scene.skin_face_indices))
+    skin.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+    skin.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    st = np.ascontiguousarray(scene.skin_st, np.float32)
+    pv_api = UsdGeom.PrimvarsAPI(skin.GetPrim())
+    if p.st_interpolation == "vertex":
+        pv = pv_api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
+        pv.Set(Vt.Vec2fArray.FromNumpy(st))
+    else:
+        pv = pv_api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                  UsdGeom.Tokens.faceVarying)
+        pv.Set(Vt.Vec2fArray.FromNumpy(st))
+        pv.SetIndices(Vt.IntArray.FromNumpy(scene.skin_face_indices))
+    UsdShade.MaterialBindingAPI.Apply(skin.GetPrim()).Bind(skin_mat)
+    _request(skin.GetPrim(), paths, plates, texture)
+    _camera(stage, scene, paths["camera"])
+    if not stage.GetRootLayer().Export(path):
+        raise OutputError(f"cannot write shot layer {path}")
+    return paths
