@@ -40,17 +40,32 @@ class Truth:
             meta = json.load(fh)
         w, h = meta["image_size"]
         cams = [
-            PinholeCamera(np.array(c["cam_to_world"], float), c["focalLength"], c["horizontalAperture"],
-                          c["verticalAperture"], c["horizontalApertureOffset"], c["verticalApertureOffset"], w, h)
+            PinholeCamera(
+                np.array(c["cam_to_world"], float),
+                c["focalLength"],
+                c["horizontalAperture"],
+                c["verticalAperture"],
+                c["horizontalApertureOffset"],
+                c["verticalApertureOffset"],
+                w,
+                h,
+            )
             for c in meta["cameras"]
         ]
 
         def load(name: str) -> np.ndarray:
             return np.load(os.path.join(folder, name + ".npy"))
 
-        return cls([int(t) for t in meta["time_codes"]], load("skin_world"), load("body_attached_world"),
-                   load("uv_px"), load("visibility").astype(bool), float(meta["metersPerUnit"]) * 1000.0,
-                   cams, meta)
+        return cls(
+            [int(t) for t in meta["time_codes"]],
+            load("skin_world"),
+            load("body_attached_world"),
+            load("uv_px"),
+            load("visibility").astype(bool),
+            float(meta["metersPerUnit"]) * 1000.0,
+            cams,
+            meta,
+        )
 
 
 @dataclass(frozen=True)
@@ -93,5 +108,7 @@ def evaluate_layer(result: str, truth_dir: str, prim: str | None = None) -> list
     tr = tracked[0]
     pts = np.stack([reader.points_world(tr.prim_path, f)[0] for f in truth.frames])
     if pts.shape != truth.skin.shape:
-        raise UsageError(f"{result}: {tr.prim_path} has {pts.shape[1]} points, the truth {truth.skin.shape[1]}")
+        raise UsageError(
+            f"{result}: {tr.prim_path} has {pts.shape[1]} points, the truth {truth.skin.shape[1]}"
+        )
     return frame_errors(truth, pts)

@@ -24,7 +24,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import splu
+
+#: Random probes for the trace estimate of the significance test.
+_PROBES = 8
 
 from .drift_correction import Synthesized, masked_normalize
 
@@ -36,9 +39,12 @@ class MeshRegistration:
     smoothness: α relative to the mean data weight per vertex (dimensionless, >= 0).
     blur: Gaussian σ in pixels of each pass, coarse to fine (one pass per entry).
     normalize_sigma: σ in pixels of the local normalisation window.
+    significance: a frame's first pass is applied only if its cost reduction exceeds what
+        fitting pure noise would give by this many standard deviations (0: always apply).
     """
 
     smoothness: float = 0.5
+    significance: float = 3.0
     blur: tuple[float, ...] = (0.0, 0.0, 0.0)
     normalize_sigma: float = 8.0
 
@@ -72,7 +78,7 @@ def register(
     uv = np.asarray(uv, np.float64).copy()
     lap = laplacian if laplacian is not None else edge_laplacian(triangles, n)
     has_data = np.zeros(n, bool)
-    for sigma in settings.blur:
+    for k, sigma in enumerate(settings.blur):
         synth = synthesize(uv)
         mask = synth.raster.covered
         ref = masked_normalize(synth.image, mask, settings.normalize_sigma)
@@ -96,7 +102,12 @@ def register(
         g = np.stack([gx.ravel()[pix], gy.ravel()[pix]], axis=1).astype(np.float64)
         r = (ref.ravel()[pix] - mov.ravel()[pix]).astype(np.float64)
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
-        slide, data_w = _solve(verts, beta, g, r, lap, n, settings.smoothness, jac)
+        slide, data_w, gain, noise_gain = _solve(verts, beta, g, r, lap, n, settings.smoothness, jac,
+                                                 significance=k == 0 and settings.significance > 0)
+        if k == 0 and settings.significance > 0:
+            mean, std = noise_gain
+            if gain <= mean + settings.significance * std:
+                return uv, has_data | (data_w > 0)  # no slide measurable above the noise
         delta = np.einsum("nij,nj->ni", jac, slide)
         has_data |= data_w > 0
         move = active & np.all(np.isfinite(delta), axis=1)
@@ -104,11 +115,17 @@ def register(
     return uv, has_data
 
 
-def _solve(verts, beta, g, r, lap, n, smoothness, jac):
+def _solve(verts, beta, g, r, lap, n, smoothness, jac, significance=False):
     """Normal equations of the linearised problem, as a sparse ``2n × 2n`` system.
 
     Each pixel's image gradient is pulled back through its three vertices' Jacobians,
     so the unknowns are whatever ``jac`` maps to pixels (identity: pixels).
+
+    Returns ``(slide (n, 2), data weight per vertex (n,), gain, (noise mean, noise std))``:
+    ``gain = bᵀ(H + R)⁻¹b`` is the drop in the linearised cost; fitting residuals that are
+    pure noise of variance σ² gains ``σ² tr((H + R)⁻¹H)`` on average, with a standard
+    deviation of ``σ² sqrt(2 tr(((H + R)⁻¹H)²))`` — the trace is estimated with a few
+    Rademacher probes (Hutchinson) through the one factorisation.
     """
     rows, cols, vals = [], [], []
     rhs = np.zeros(2 * n)
@@ -128,5 +145,15 @@ def _solve(verts, beta, g, r, lap, n, smoothness, jac):
     scale = float(np.mean(data_w[data_w > 0])) if np.any(data_w > 0) else 1.0
     reg = sp.kron(lap, sp.eye(2), format="csr") * (smoothness * scale)
     damp = sp.eye(2 * n, format="csr") * (1e-3 * scale)
-    delta = spsolve((h + reg + damp).tocsc(), rhs)
-    return delta.reshape(n, 2), data_w
+    lu = splu((h + reg + damp).tocsc())
+    delta = lu.solve(rhs)
+    gain = float(rhs @ delta)
+    noise = (0.0, 0.0)
+    if significance:
+        sigma2 = float(np.mean(r**2))
+        probes = np.random.default_rng(0).choice([-1.0, 1.0], size=(2 * n, _PROBES))
+        hz = lu.solve(h @ probes)  # (H + R)⁻¹ H z
+        tr1 = float(np.mean(np.sum(probes * hz, axis=0)))
+        tr2 = float(np.mean(np.sum(hz * hz, axis=0)))  # ≈ tr(((H + R)⁻¹H)ᵀ (H + R)⁻¹H)
+        noise = (sigma2 * tr1, sigma2 * np.sqrt(2.0 * max(tr2, 0.0)))
+    return delta.reshape(n, 2), data_w, gain, noise

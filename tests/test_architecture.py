@@ -1,0 +1,47 @@
+"""The shape of the code that STYLE.md asks for, checked rather than hoped for."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NUMERICAL_CORE = [
+    "usdskin.camera", "usdskin.mesh", "usdskin.raster", "usdskin.reconstruct", "usdskin.body_surface",
+    "usdskin.body_map", "usdskin.drift_correction", "usdskin.mesh_registration", "usdskin.tracker",
+    "usdskin.flow", "usdskin.plates", "usdskin.texture", "usdskin.image_io", "usdskin.config",
+]
+
+
+def test_numerical_core_never_imports_pxr():
+    code = (
+        "import sys\n"
+        + "".join(f"import {m}\n" for m in NUMERICAL_CORE)
+        + "assert 'pxr' not in sys.modules, sorted(m for m in sys.modules if m.startswith('pxr'))\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_only_the_reader_and_writer_author_or_read_usd():
+    """One module reads USD, one writes it; the pipeline connects them (and the generator
+    of synthetic shots writes its own shots)."""
+    allowed = {"shot_reader.py", "layer_writer.py", "schema.py", "shot_writer.py"}
+    offenders = []
+    for folder, _, files in os.walk(os.path.join(ROOT, "usdskin")):
+        for f in files:
+            if f.endswith(".py") and f not in allowed:
+                with open(os.path.join(folder, f), encoding="utf-8") as fh:
+                    text = fh.read()
+                if "from pxr import" in text or "import pxr" in text:
+                    offenders.append(f)
+    assert not offenders
+
+
+@pytest.mark.skipif(shutil.which("ruff") is None and not os.path.exists(
+    os.path.join(os.path.dirname(sys.executable), "ruff")), reason="ruff not installed")
+def test_ruff_is_clean():
+    ruff = shutil.which("ruff", path=os.path.dirname(sys.executable)) or shutil.which("ruff")
+    res = subprocess.run([ruff, "check", "--output-format", "concise", ROOT], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout[-3000:]

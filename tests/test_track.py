@@ -1,0 +1,60 @@
+"""The whole tracker on generated shots with known truth (plates ray cast, not warped)."""
+
+import numpy as np
+import pytest
+
+from usdskin.evaluation import evaluate_layer
+from usdskin.pipeline import track_shot
+from usdskin.synthetic import make_shot
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def finger(tmp_path_factory):
+    root = tmp_path_factory.mktemp("finger")
+    return make_shot(str(root), scene="finger", width=128, height=128, frames=8, seed=1)
+
+
+def _run(shot, out, **overrides):
+    track_shot(shot.shot, str(out), overrides=overrides or None)
+    return evaluate_layer(str(out), shot.truth)
+
+
+def test_tracking_recovers_the_slide(finger, tmp_path):
+    rows = _run(finger, tmp_path / "out.usda")
+    px = np.array([r.px_rmse for r in rows])
+    base = np.array([r.baseline_px_rmse for r in rows])
+    assert px[0] == pytest.approx(0.0, abs=1e-4)  # u_0 = P(x̃_0)
+    # measured 0.95 px against 4.38 px at the last frame, 0.44 against 1.81 on average
+    assert px[-1] < 0.35 * base[-1]
+    assert px[1:].mean() < 0.4 * base[1:].mean()
+    mm = np.array([r.mm_rmse for r in rows])
+    assert np.all(np.isfinite(mm))
+    assert mm[1:].mean() < 0.4 * np.array([r.baseline_mm_rmse for r in rows])[1:].mean()
+
+
+def test_without_drift_correction_the_skin_follows_the_body(finger, tmp_path):
+    """With the body predictor and no correction, nothing measures the slide: the result
+    is the body-attached baseline, to float32 precision."""
+    rows = _run(finger, tmp_path / "nodrift.usda", drift_correction=False)
+    for r in rows:
+        assert r.px_rmse == pytest.approx(r.baseline_px_rmse, abs=2e-3)
+
+
+def test_tracking_is_deterministic(finger, tmp_path):
+    a, b = tmp_path / "a.usda", tmp_path / "b.usda"
+    track_shot(finger.shot, str(a))
+    track_shot(finger.shot, str(b))
+    strip = [ln for ln in a.read_text().splitlines() if "tmp" not in ln]
+    assert strip == [ln for ln in b.read_text().splitlines() if "tmp" not in ln]
+
+
+def test_still_shot_stays_put(tmp_path):
+    """No body motion, no slide, no noise: the tracker must not invent motion. What it
+    finds is the disagreement between the ray-cast, lit plate and the warped atlas
+    (measured 0.157 px at 128 px, 0.067 px at 256 px)."""
+    shot = make_shot(str(tmp_path / "still"), scene="finger", width=128, height=128, frames=3, seed=2,
+                     slide_scale=0.0, body_motion_scale=0.0, noise=0.0)
+    rows = _run(shot, tmp_path / "still.usda")
+    assert max(r.px_rmse for r in rows) < 0.25
