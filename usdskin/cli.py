@@ -45,13 +45,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
     t.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
     t.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
-    t.add_argument("--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture")
+    t.add_argument(
+        "--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture"
+    )
     t.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
-    t.add_argument("--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body")
-    t.add_argument("--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration")
+    t.add_argument(
+        "--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body"
+    )
+    t.add_argument(
+        "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
+    )
     t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
-    t.add_argument("--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)")
-    t.add_argument("--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer")
+    t.add_argument(
+        "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
+    )
+    t.add_argument(
+        "--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer"
+    )
     t.add_argument("--preview", metavar="DIR", help="also write QC images of the result into DIR")
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
@@ -62,7 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--every", type=int, default=1, metavar="N", help="draw every N-th frame")
     v.add_argument("-v", "--verbose", action="store_true")
 
-    pp = sub.add_parser("plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools")
+    pp = sub.add_parser(
+        "plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools"
+    )
     pp.add_argument("--shell", choices=("sh", "csh", "powershell", "plain"), default="sh")
 
     fl = sub.add_parser("flows", help="list the optical-flow backends")
@@ -74,14 +86,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code (never raises for user errors)."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     verbose = "-v" in args_list or "--verbose" in args_list
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="usdskin: %(message)s",
-                        stream=sys.stderr, force=True)
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="usdskin: %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
     try:
         args = build_parser().parse_args(args_list)
         if args.command is None:
             build_parser().print_help(sys.stderr)
             return EXIT_USAGE
         return _COMMANDS[args.command](args)
+    except SystemExit as exc:  # argparse's --help and --version print, then exit 0
+        return exc.code if isinstance(exc.code, int) else EXIT_OK
     except UsdSkinError as exc:
         if verbose:
             log.exception("error")
@@ -93,13 +111,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # a bug: say so in one line unless asked for more
         if verbose:
             log.exception("internal error")
-        print(f"usdskin: internal error: {type(exc).__name__}: {exc} (run with -v for a traceback)",
-              file=sys.stderr)
+        print(
+            f"usdskin: internal error: {type(exc).__name__}: {exc} (run with -v for a traceback)",
+            file=sys.stderr,
+        )
         return EXIT_INTERNAL
 
 
 def main_entry() -> None:
     """Console-script entry: SIGTERM ends the run like Ctrl-C, cleaning up temporary files."""
+
     def _term(signum, frame):  # noqa: ARG001
         raise KeyboardInterrupt
 
@@ -113,9 +134,15 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from .progress import Progress
 
     overrides = dict(
-        flow=args.flow, lambda_=args.lambda_, body_map=args.body_map, frame_range=args.frames,
-        init_image=args.init_image, correction_iterations=args.correction_iterations,
-        prediction=args.prediction, correction=args.correction, smoothness=args.smoothness,
+        flow=args.flow,
+        lambda_=args.lambda_,
+        body_map=args.body_map,
+        frame_range=args.frames,
+        init_image=args.init_image,
+        correction_iterations=args.correction_iterations,
+        prediction=args.prediction,
+        correction=args.correction,
+        smoothness=args.smoothness,
         drift_correction=False if args.no_drift_correction else None,
     )
     bars: dict[str, Progress] = {}
@@ -126,13 +153,21 @@ def _cmd_track(args: argparse.Namespace) -> int:
             bar = bars[prim] = Progress(total, prim, enabled=not args.quiet)
         bar.update(done, f"correction {res.mean_correction:.2f} px" if done > 1 else "")
 
-    summary = track_shot(args.shot, args.output, prims=args.prim, overrides=overrides,
-                         sublayer=not args.no_sublayer, on_frame=on_frame)
+    summary = track_shot(
+        args.shot,
+        args.output,
+        prims=args.prim,
+        overrides=overrides,
+        sublayer=not args.no_sublayer,
+        on_frame=on_frame,
+    )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)
-        print(f"{r.output_prim}: {r.frames} frames, {spf:.3f} s/frame, correction mean "
-              f"{r.mean_correction_px:.3f} px, max {r.max_correction_px:.3f} px, "
-              f"{100 * r.visible_fraction:.1f}% of vertices tracked")
+        print(
+            f"{r.output_prim}: {r.frames} frames, {spf:.3f} s/frame, correction mean "
+            f"{r.mean_correction_px:.3f} px, max {r.max_correction_px:.3f} px, "
+            f"{100 * r.visible_fraction:.1f}% of vertices tracked"
+        )
     print(f"wrote {summary.output}")
     if args.preview:
         from .preview import write_preview
@@ -166,7 +201,12 @@ def _cmd_flows(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-_COMMANDS = {"track": _cmd_track, "preview": _cmd_preview, "plugin-path": _cmd_plugin_path, "flows": _cmd_flows}
+_COMMANDS = {
+    "track": _cmd_track,
+    "preview": _cmd_preview,
+    "plugin-path": _cmd_plugin_path,
+    "flows": _cmd_flows,
+}
 
 
 if __name__ == "__main__":

@@ -24,9 +24,19 @@ from .shot_reader import API, Asset
 
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
 _COPIED_ATTRS = (
-    "faceVertexCounts", "faceVertexIndices", "holeIndices", "cornerIndices", "cornerSharpnesses",
-    "creaseIndices", "creaseLengths", "creaseSharpnesses", "interpolateBoundary",
-    "faceVaryingLinearInterpolation", "triangleSubdivisionRule", "doubleSided", "purpose",
+    "faceVertexCounts",
+    "faceVertexIndices",
+    "holeIndices",
+    "cornerIndices",
+    "cornerSharpnesses",
+    "creaseIndices",
+    "creaseLengths",
+    "creaseSharpnesses",
+    "interpolateBoundary",
+    "faceVaryingLinearInterpolation",
+    "triangleSubdivisionRule",
+    "doubleSided",
+    "purpose",
 )
 
 
@@ -38,15 +48,14 @@ def default_output_path(shot: str) -> str:
 
 def check_output_path(out: str, shot: str) -> None:
     """Fail before tracking if ``out`` is the input or cannot be written."""
-    if os.path.abspath(out) == os.path.abspath(shot) or (
-        os.path.exists(out) and os.path.samefile(out, shot)
-    ):
+    if os.path.abspath(out) == os.path.abspath(shot) or (os.path.exists(out) and os.path.samefile(out, shot)):
         raise OutputError(f"output {out} is the input shot itself; choose another path with -o")
     if not Sdf.FileFormat.FindByExtension(os.path.splitext(out)[1].lstrip(".") or "x"):
         raise OutputError(f"output {out} has no USD extension (.usda, .usdc, .usd)")
     folder = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(folder):
-        raise OutputError(f"output folder does not exist: {folder}")
+        what = "is not a folder" if os.path.exists(folder) else "does not exist"
+        raise OutputError(f"output folder {what}: {folder}")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"output folder is not writable: {folder}")
     if os.path.isdir(out):
@@ -75,7 +84,9 @@ class TrackedPrim:
 class SkinLayerWriter:
     """Builds the output layer over the input shot and commits it atomically."""
 
-    def __init__(self, shot_stage: Usd.Stage, shot_path: str, out_path: str, *, sublayer: bool = True) -> None:
+    def __init__(
+        self, shot_stage: Usd.Stage, shot_path: str, out_path: str, *, sublayer: bool = True
+    ) -> None:
         self.shot = shot_stage
         self.shot_path = os.path.abspath(shot_path)
         self.out_path = os.path.abspath(out_path)
@@ -102,40 +113,71 @@ class SkinLayerWriter:
         UsdGeom.SetStageUpAxis(self.stage, UsdGeom.GetStageUpAxis(self.shot))
         if src.defaultPrim:
             lay.defaultPrim = src.defaultPrim
-        lay.documentation = f"Sliding skin tracked by usdskin {__version__} from {os.path.basename(self.shot_path)}"
+        lay.documentation = (
+            f"Sliding skin tracked by usdskin {__version__} from {os.path.basename(self.shot_path)}"
+        )
 
     # ----------------------------------------------------------------- prims
     def define(
-        self, reference_path: str, out_prim_path: str, *, config: TrackingConfig, frames: list[int],
-        body_path: str, camera_path: str, plates: Asset | None,
-        texture: Asset | None, texture_source: str, flow_params: dict[str, object],
+        self,
+        reference_path: str,
+        out_prim_path: str,
+        *,
+        config: TrackingConfig,
+        frames: list[int],
+        body_path: str,
+        camera_path: str,
+        plates: Asset | None,
+        texture: Asset | None,
+        texture_source: str,
+        flow_params: dict[str, object],
         to_local: dict[int, np.ndarray],
     ) -> TrackedPrim:
         ref = self.stage.GetPrimAtPath(reference_path)
         if self.stage.GetPrimAtPath(out_prim_path):
-            raise OutputError(f"output prim {out_prim_path} already exists in the shot; remove it or rename the request")
+            raise OutputError(
+                f"output prim {out_prim_path} already exists in the shot; remove it or rename the request"
+            )
         out = self.stage.DefinePrim(out_prim_path, "Mesh")
         rmesh, omesh = UsdGeom.Mesh(ref), UsdGeom.Mesh(out)
         for name in _COPIED_ATTRS:
             a = ref.GetAttribute(name)
             if a and a.HasAuthoredValue():
-                out.CreateAttribute(name, a.GetTypeName(), a.GetVariability() == Sdf.VariabilityVarying).Set(a.Get())
+                out.CreateAttribute(name, a.GetTypeName(), a.GetVariability() == Sdf.VariabilityVarying).Set(
+                    a.Get()
+                )
         omesh.CreateOrientationAttr().Set(rmesh.GetOrientationAttr().Get())
         omesh.CreateSubdivisionSchemeAttr().Set(rmesh.GetSubdivisionSchemeAttr().Get())
         self._copy_st(ref, out)
         self._copy_binding(ref, out)
         self._copy_xform(ref, out)
-        self._record(out, reference_path, config, frames, body_path, camera_path, plates,
-                     texture, texture_source, flow_params)
+        self._record(
+            out,
+            reference_path,
+            config,
+            frames,
+            body_path,
+            camera_path,
+            plates,
+            texture,
+            texture_source,
+            flow_params,
+        )
         vis = UsdGeom.PrimvarsAPI(out).CreatePrimvar(
-            "skinTracking:visible", Sdf.ValueTypeNames.BoolArray, UsdGeom.Tokens.vertex)
-        vis.GetAttr().SetDocumentation("Per vertex and frame: tracked from the plate (else following the body).")
-        return TrackedPrim(out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local)
+            "skinTracking:visible", Sdf.ValueTypeNames.BoolArray, UsdGeom.Tokens.vertex
+        )
+        vis.GetAttr().SetDocumentation(
+            "Per vertex and frame: tracked from the plate (else following the body)."
+        )
+        return TrackedPrim(
+            out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local
+        )
 
     def _copy_st(self, ref: Usd.Prim, out: Usd.Prim) -> None:
         src = UsdGeom.PrimvarsAPI(ref).GetPrimvar("st")
-        dst = UsdGeom.PrimvarsAPI(out).CreatePrimvar("st", src.GetTypeName(), src.GetInterpolation(),
-                                                     src.GetElementSize())
+        dst = UsdGeom.PrimvarsAPI(out).CreatePrimvar(
+            "st", src.GetTypeName(), src.GetInterpolation(), src.GetElementSize()
+        )
         dst.Set(src.Get())
         if src.IsIndexed():
             dst.SetIndices(src.GetIndices())
@@ -168,8 +210,19 @@ class SkinLayerWriter:
         if order and order.HasAuthoredValue():
             dst.CreateXformOpOrderAttr().Set(order.Get())
 
-    def _record(self, out, reference_path, config, frames, body_path, camera_path, plates,
-                texture, texture_source, flow_params) -> None:
+    def _record(
+        self,
+        out,
+        reference_path,
+        config,
+        frames,
+        body_path,
+        camera_path,
+        plates,
+        texture,
+        texture_source,
+        flow_params,
+    ) -> None:
         out.AddAppliedSchema(API)
         t = Sdf.ValueTypeNames
 
@@ -191,7 +244,8 @@ class SkinLayerWriter:
         attr("textureSource", t.Token, texture_source)
         flow = attr("flow", t.Token, config.flow)
         if flow_params:
-            flow.SetCustomData({"usdskin:params": {k: _plain(v) for k, v in flow_params.items()}})
+            # a key path: customData {usdskin: {params: {...}}}, read back with GetCustomDataByKey
+            flow.SetCustomDataByKey("usdskin:params", {k: _plain(v) for k, v in flow_params.items()})
         attr("lambda", t.Float, float(config.lambda_))
         attr("driftCorrection", t.Bool, bool(config.drift_correction))
         attr("bodyMap", t.Token, config.body_map)
@@ -204,7 +258,9 @@ class SkinLayerWriter:
         attr("version", t.String, __version__)
 
     # ---------------------------------------------------------------- frames
-    def write_frame(self, prim: TrackedPrim, frame: int, points_world: np.ndarray, visible: np.ndarray) -> None:
+    def write_frame(
+        self, prim: TrackedPrim, frame: int, points_world: np.ndarray, visible: np.ndarray
+    ) -> None:
         """Author ``points`` (in the prim's own space), ``extent`` and visibility at ``frame``."""
         m = prim.to_local[frame]
         local = (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)

@@ -26,10 +26,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from .drift_correction import Synthesized, masked_normalize
+
 #: Random probes for the trace estimate of the significance test.
 _PROBES = 8
-
-from .drift_correction import Synthesized, masked_normalize
 
 
 @dataclass(frozen=True)
@@ -60,9 +60,14 @@ def edge_laplacian(triangles: np.ndarray, n: int) -> sp.csr_matrix:
 
 
 def register(
-    synthesize: Callable[[np.ndarray], Synthesized], plate: np.ndarray, uv: np.ndarray,
-    triangles: np.ndarray, active: np.ndarray, settings: MeshRegistration,
-    laplacian: sp.csr_matrix | None = None, tangent_jacobian: np.ndarray | None = None,
+    synthesize: Callable[[np.ndarray], Synthesized],
+    plate: np.ndarray,
+    uv: np.ndarray,
+    triangles: np.ndarray,
+    active: np.ndarray,
+    settings: MeshRegistration,
+    laplacian: sp.csr_matrix | None = None,
+    tangent_jacobian: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine vertex positions ``uv (N, 2)`` so the warped atlas matches ``plate``.
 
@@ -102,8 +107,17 @@ def register(
         g = np.stack([gx.ravel()[pix], gy.ravel()[pix]], axis=1).astype(np.float64)
         r = (ref.ravel()[pix] - mov.ravel()[pix]).astype(np.float64)
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
-        slide, data_w, gain, noise_gain = _solve(verts, beta, g, r, lap, n, settings.smoothness, jac,
-                                                 significance=k == 0 and settings.significance > 0)
+        slide, data_w, gain, noise_gain = _solve(
+            verts,
+            beta,
+            g,
+            r,
+            lap,
+            n,
+            settings.smoothness,
+            jac,
+            significance=k == 0 and settings.significance > 0,
+        )
         if k == 0 and settings.significance > 0:
             mean, std = noise_gain
             if gain <= mean + settings.significance * std:
@@ -138,8 +152,9 @@ def _solve(verts, beta, g, r, lap, n, smoothness, jac, significance=False):
                     rows.append(2 * verts[:, a] + p)
                     cols.append(2 * verts[:, b] + q)
                     vals.append(beta[:, a] * beta[:, b] * gv[a][:, p] * gv[b][:, q])
-    h = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(2 * n, 2 * n)).tocsr()
+    h = sp.coo_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(2 * n, 2 * n)
+    ).tocsr()
     diag = h.diagonal()
     data_w = diag[0::2] + diag[1::2]
     scale = float(np.mean(data_w[data_w > 0])) if np.any(data_w > 0) else 1.0

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .body_surface import BodySurface
+from .config import TrackingConfig
 from .errors import ShotError
 from .flow import get_backend
 from .layer_writer import SkinLayerWriter, check_output_path, default_output_path
@@ -56,8 +57,12 @@ FrameCallback = Callable[[str, int, int, FrameResult], None]
 
 
 def track_shot(
-    shot: str, out: str | None = None, *, prims: list[str] | None = None,
-    overrides: dict[str, object] | None = None, sublayer: bool = True,
+    shot: str,
+    out: str | None = None,
+    *,
+    prims: list[str] | None = None,
+    overrides: dict[str, object] | None = None,
+    sublayer: bool = True,
     on_frame: FrameCallback | None = None,
 ) -> TrackSummary:
     """Track every request in ``shot`` and write the skin layer to ``out``.
@@ -66,9 +71,10 @@ def track_shot(
     layer's ``skinTracking:*`` values (the command line's flags).
     """
     ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))  # a bad flag is a usage error, whatever the shot says
+    reader = ShotReader(shot)  # a missing shot is reported as such, not as its missing output folder
     out = out or default_output_path(shot)
     check_output_path(out, shot)
-    reader = ShotReader(shot)
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
     summaries = [_track_request(reader, writer, req, on_frame) for req in requests]
@@ -76,8 +82,9 @@ def track_shot(
     return TrackSummary(out, summaries)
 
 
-def _track_request(reader: ShotReader, writer: SkinLayerWriter, req: Request,
-                   on_frame: FrameCallback | None) -> RequestSummary:
+def _track_request(
+    reader: ShotReader, writer: SkinLayerWriter, req: Request, on_frame: FrameCallback | None
+) -> RequestSummary:
     cfg = req.config
     size = req.plates.check()
     cameras = {f: reader.camera(req.camera_path, f, size) for f in req.frames}
@@ -94,9 +101,17 @@ def _track_request(reader: ShotReader, writer: SkinLayerWriter, req: Request,
     out_prim = f"{parent[0]}/{parent[1]}_tracked"
     to_local = {f: np.linalg.inv(reader.skin_to_world(req, f)) for f in req.frames}
     handle = writer.define(
-        req.prim_path, out_prim, config=cfg, frames=req.frames, body_path=req.body_path,
-        camera_path=req.camera_path, plates=req.plates_asset, texture=req.texture_asset,
-        texture_source=req.texture_source, flow_params=backend.params(), to_local=to_local,
+        req.prim_path,
+        out_prim,
+        config=cfg,
+        frames=req.frames,
+        body_path=req.body_path,
+        camera_path=req.camera_path,
+        plates=req.plates_asset,
+        texture=req.texture_asset,
+        texture_source=req.texture_source,
+        flow_params=backend.params(),
+        to_local=to_local,
     )
     start = time.perf_counter()
     corrections: list[float] = []
@@ -115,9 +130,13 @@ def _track_request(reader: ShotReader, writer: SkinLayerWriter, req: Request,
             on_frame(req.prim_path, k + 1, len(req.frames), res)
     seconds = time.perf_counter() - start
     return RequestSummary(
-        prim=req.prim_path, output_prim=out_prim, frames=len(req.frames), seconds=seconds,
+        prim=req.prim_path,
+        output_prim=out_prim,
+        frames=len(req.frames),
+        seconds=seconds,
         mean_correction_px=float(np.mean(corrections)) if corrections else 0.0,
-        max_correction_px=max_corr, visible_fraction=vis_total / len(req.frames),
+        max_correction_px=max_corr,
+        visible_fraction=vis_total / len(req.frames),
         corrections=corrections,
     )
 
@@ -128,7 +147,8 @@ def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np
     worst = float(dist.max())
     if worst > ON_BODY_TOLERANCE * scale:
         raise ShotError(
-            f"{reader.path}: {req.prim_path}: reference points lie up to {worst:.4g} scene units off the body "
+            f"{reader.path}: {req.prim_path}: reference points lie up to {worst:.4g} scene units "
+            f"off the body "
             f"{req.body_path} at frame {req.frames[0]} (the contract puts them on it)"
         )
 
@@ -143,5 +163,6 @@ def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) ->
     signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     side = min(4096, max(camera.width, camera.height))
     log.info("%s: no texture given; baking a %dx%d atlas from the first plate", req.prim_path, side, side)
-    return bake_texture(req.skin.corner_st, corner_uv, depth[tris], first_plate, (side, side),
-                        enabled=signed < 0)
+    return bake_texture(
+        req.skin.corner_st, corner_uv, depth[tris], first_plate, (side, side), enabled=signed < 0
+    )

@@ -10,6 +10,7 @@ texture (the attribute, else the bound ``UsdPreviewSurface``'s ``UsdUVTexture``)
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +49,12 @@ def open_stage(path: str) -> Usd.Stage:
 
 
 def _tf_message(exc: Exception) -> str:
+    """The first diagnostic's own words, without the C++ function, file and line that
+    ``Tf`` puts before it (``Error in 'f' at line N in file F : 'text'``)."""
     text = " ".join(str(exc).split())
+    quoted = re.findall(r" in file \S+ : '(.*?)'(?= Error in |$)", text)
+    if quoted:
+        return quoted[0][:300]
     return text.rsplit("--", 1)[-1].strip()[:300] or type(exc).__name__
 
 
@@ -134,16 +140,26 @@ class ShotReader:
         camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
         proj = UsdGeom.Camera(camera).GetProjectionAttr().Get(Usd.TimeCode(frames[0]))
         if proj != UsdGeom.Tokens.perspective:
-            raise ShotError(f"{self.path}: camera {camera.GetPath()} is {proj}; skin tracking needs a perspective camera")
+            raise ShotError(
+                f"{self.path}: camera {camera.GetPath()} is {proj}; skin tracking needs a perspective camera"
+            )
         skin = self._skin(prim, frames[0], where)
         body_tris, body_n = self._body_topology(body, frames)
         plates, plates_asset = self._plates(prim, camera, frames, where)
         texture, source = self._texture(prim, where)
         return Request(
-            prim_path=str(prim.GetPath()), config=config, frames=frames, skin=skin,
-            body_path=str(body.GetPath()), body_triangles=body_tris, body_point_count=body_n,
-            camera_path=str(camera.GetPath()), plates=plates, plates_asset=plates_asset,
-            texture_asset=texture, texture_source=source,
+            prim_path=str(prim.GetPath()),
+            config=config,
+            frames=frames,
+            skin=skin,
+            body_path=str(body.GetPath()),
+            body_triangles=body_tris,
+            body_point_count=body_n,
+            camera_path=str(camera.GetPath()),
+            plates=plates,
+            plates_asset=plates_asset,
+            texture_asset=texture,
+            texture_source=source,
         )
 
     def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
@@ -153,10 +169,15 @@ class ShotReader:
 
         values: dict[str, object] = {}
         for key, name, cast in (
-            ("flow", "flow", str), ("lambda_", "lambda", float), ("drift_correction", "driftCorrection", bool),
-            ("body_map", "bodyMap", str), ("init_image", "initImage", str),
-            ("correction_iterations", "correctionIterations", int), ("prediction", "prediction", str),
-            ("correction", "correction", str), ("smoothness", "smoothness", float),
+            ("flow", "flow", str),
+            ("lambda_", "lambda", float),
+            ("drift_correction", "driftCorrection", bool),
+            ("body_map", "bodyMap", str),
+            ("init_image", "initImage", str),
+            ("correction_iterations", "correctionIterations", int),
+            ("prediction", "prediction", str),
+            ("correction", "correction", str),
+            ("smoothness", "smoothness", float),
         ):
             v = get(name)
             if v is not None:
@@ -177,7 +198,9 @@ class ShotReader:
         if config.frame_range is not None:
             a, b = config.frame_range
             if has_range and (a < start or b > end):
-                raise ShotError(f"{where}: frame range {a}:{b} lies outside the stage's {int(start)}:{int(end)}")
+                raise ShotError(
+                    f"{where}: frame range {a}:{b} lies outside the stage's {int(start)}:{int(end)}"
+                )
         elif has_range:
             a, b = int(start), int(end)
         else:
@@ -196,7 +219,8 @@ class ShotReader:
             raise ShotError(f"{where}: {rel_name} targets {targets[0]}, which does not exist")
         if not target.IsA(schema):
             raise ShotError(
-                f"{where}: {rel_name} targets {targets[0]}, a {target.GetTypeName() or 'typeless prim'}, not a {type_name}"
+                f"{where}: {rel_name} targets {targets[0]}, "
+                f"a {target.GetTypeName() or 'typeless prim'}, not a {type_name}"
             )
         return target
 
@@ -220,8 +244,9 @@ class ShotReader:
         if not pv or not pv.HasValue():
             raise ShotError(f"{where}: reference mesh has no primvars:st (texture atlas coordinates)")
         idx = np.array(pv.GetIndices()) if pv.IsIndexed() else None
-        st = st_per_corner(np.array(pv.Get()), str(pv.GetInterpolation()), idx, tri,
-                           len(points), len(indices), where)
+        st = st_per_corner(
+            np.array(pv.Get()), str(pv.GetInterpolation()), idx, tri, len(points), len(indices), where
+        )
         return SkinTopology(points, tri, st)
 
     def _body_topology(self, body: Usd.Prim, frames: list[int]) -> tuple[np.ndarray, int]:
@@ -274,7 +299,8 @@ class ShotReader:
             if asset is not None:
                 return PlateSequence(asset.absolute, frames), asset
         raise ShotError(
-            f"{where}: no plates: author skinTracking:plates or a UsdGeomBackPlateAPI image on {camera.GetPath()}"
+            f"{where}: no plates: author skinTracking:plates or a UsdGeomBackPlateAPI image "
+            f"on {camera.GetPath()}"
         )
 
     def _texture(self, prim: Usd.Prim, where: str) -> tuple[Asset | None, str]:
@@ -304,7 +330,10 @@ class ShotReader:
         va = float(cam.GetVerticalApertureAttr().Get(t))
         f = float(cam.GetFocalLengthAttr().Get(t))
         if not (ha > 0 and va > 0 and f > 0):
-            raise ShotError(f"{self.path}: camera {camera_path} has a non-positive focal length or aperture at frame {frame}")
+            raise ShotError(
+                f"{self.path}: camera {camera_path} has a non-positive focal length or aperture "
+                f"at frame {frame}"
+            )
         w, h = size
         if abs((w / h) / (ha / va) - 1.0) > ASPECT_TOLERANCE:
             raise MediaError(
@@ -313,10 +342,13 @@ class ShotReader:
             )
         return PinholeCamera(
             camera_to_world=gf_to_np(cam.ComputeLocalToWorldTransform(t)),
-            focal_length=f, horizontal_aperture=ha, vertical_aperture=va,
+            focal_length=f,
+            horizontal_aperture=ha,
+            vertical_aperture=va,
             horizontal_aperture_offset=float(cam.GetHorizontalApertureOffsetAttr().Get(t) or 0.0),
             vertical_aperture_offset=float(cam.GetVerticalApertureOffsetAttr().Get(t) or 0.0),
-            width=int(w), height=int(h),
+            width=int(w),
+            height=int(h),
         )
 
     def body_points(self, req: Request, frame: int) -> np.ndarray:
@@ -327,7 +359,10 @@ class ShotReader:
         where = f"{self.path}: body {req.body_path}"
         if pts is None or len(pts) != req.body_point_count:
             n = 0 if pts is None else len(pts)
-            raise ShotError(f"{where}: has {n} points at frame {frame}, {req.body_point_count} at the first frame (topology changed)")
+            raise ShotError(
+                f"{where}: has {n} points at frame {frame}, {req.body_point_count} at the first frame "
+                "(topology changed)"
+            )
         p = np.array(pts, np.float64)
         if not np.all(np.isfinite(p)):
             raise ShotError(f"{where}: NaN or infinite points at frame {frame}")
@@ -372,6 +407,8 @@ class TrackedResult:
     edges: np.ndarray  # (E, 2) unique polygon edges of the authored topology
     plates: PlateSequence
     camera_path: str
+    body_path: str
+    body_triangles: np.ndarray  # (Fb, 3)
 
 
 class ResultReader(ShotReader):
@@ -398,12 +435,34 @@ class ResultReader(ShotReader):
             nxt[ends - 1] = starts
             edges = np.sort(np.stack([indices, indices[nxt]], axis=1), axis=1)
             camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
+            body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
             plates, _ = self._plates(prim, camera, frames, where)
-            out.append(TrackedResult(str(prim.GetPath()), frames, tri.triangles,
-                                     np.unique(edges, axis=0), plates, str(camera.GetPath())))
+            body_tris, _ = self._body_topology(body, frames)
+            out.append(
+                TrackedResult(
+                    str(prim.GetPath()),
+                    frames,
+                    tri.triangles,
+                    np.unique(edges, axis=0),
+                    plates,
+                    str(camera.GetPath()),
+                    str(body.GetPath()),
+                    body_tris,
+                )
+            )
         if not out:
-            raise ShotError(f"{self.path}: no tracked skin prim (a Mesh with skinTracking:source) in this layer")
+            raise ShotError(
+                f"{self.path}: no tracked skin prim (a Mesh with skinTracking:source) in this layer"
+            )
         return out
+
+    def body_world(self, body_path: str, frame: int) -> np.ndarray:
+        """World-space points ``(Nb, 3)`` of the body mesh at ``frame``."""
+        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path))
+        t = Usd.TimeCode(frame)
+        p = np.array(mesh.GetPointsAttr().Get(t), np.float64)
+        m = gf_to_np(mesh.ComputeLocalToWorldTransform(t))
+        return p @ m[:3, :3].T + m[:3, 3]
 
     def points_world(self, prim_path: str, frame: int) -> tuple[np.ndarray, np.ndarray | None]:
         """World points ``(N, 3)`` and per-vertex visibility ``(N,)`` (or None) at ``frame``."""
