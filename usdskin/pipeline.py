@@ -18,6 +18,7 @@ from .layer_writer import SkinLayerWriter, check_output_path, default_output_pat
 from .schema import ensure_schema_registered
 from .shot_reader import Request, ShotReader, find_requests
 from .texture import Texture, bake_texture, load_texture
+from .timing import StageTimes
 from .tracker import FrameInput, FrameResult, SkinMesh, SkinTracker, body_coordinates
 
 log = logging.getLogger("usdskin")
@@ -64,12 +65,17 @@ def track_shot(
     overrides: dict[str, object] | None = None,
     sublayer: bool = True,
     on_frame: FrameCallback | None = None,
+    times: StageTimes | None = None,
+    eq5_solver: str = "gauss-newton",
 ) -> TrackSummary:
     """Track every request in ``shot`` and write the skin layer to ``out``.
 
     ``overrides`` are :class:`~usdskin.config.TrackingConfig` fields that win over the
-    layer's ``skinTracking:*`` values (the command line's flags).
+    layer's ``skinTracking:*`` values (the command line's flags). ``times`` collects
+    seconds per stage (the speed benchmark); ``eq5_solver`` picks the batched
+    Gauss-Newton (default) or the paper's per-vertex quasi-Newton (``"bfgs"``).
     """
+    times = times if times is not None else StageTimes()
     ensure_schema_registered()
     TrackingConfig().replace(**(overrides or {}))  # a bad flag is a usage error, whatever the shot says
     reader = ShotReader(shot)  # a missing shot is reported as such, not as its missing output folder
@@ -77,13 +83,18 @@ def track_shot(
     check_output_path(out, shot)
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
-    summaries = [_track_request(reader, writer, req, on_frame) for req in requests]
+    summaries = [_track_request(reader, writer, req, on_frame, times, eq5_solver) for req in requests]
     writer.commit()
     return TrackSummary(out, summaries)
 
 
 def _track_request(
-    reader: ShotReader, writer: SkinLayerWriter, req: Request, on_frame: FrameCallback | None
+    reader: ShotReader,
+    writer: SkinLayerWriter,
+    req: Request,
+    on_frame: FrameCallback | None,
+    times: StageTimes,
+    eq5_solver: str,
 ) -> RequestSummary:
     cfg = req.config
     size = req.plates.check()
@@ -96,7 +107,8 @@ def _track_request(
     texture = _texture(req, cameras[first], rest, req.plates.read(first))
     skin = SkinMesh(rest, req.skin.triangulation.triangles, texture.st_to_texel(req.skin.corner_st))
     backend = get_backend(cfg.flow)
-    tracker = SkinTracker(cfg, skin, texture.image, backend)
+    tracker = SkinTracker(cfg, skin, texture.image, backend, times=times)
+    tracker.eq5_solver = eq5_solver
     parent = req.prim_path.rsplit("/", 1)
     out_prim = f"{parent[0]}/{parent[1]}_tracked"
     to_local = {f: np.linalg.inv(reader.skin_to_world(req, f)) for f in req.frames}
@@ -117,11 +129,16 @@ def _track_request(
     corrections: list[float] = []
     max_corr = 0.0
     vis_total = 0.0
-    for k, (f, plate) in enumerate(req.plates.iter_read_ahead()):
-        body = body0 if k == 0 else BodySurface(reader.body_points(req, f), req.body_triangles)
+    for k, (f, plate) in enumerate(req.plates.iter_read_ahead(times=times)):
+        if k == 0:
+            body = body0
+        else:
+            with times("body map"):
+                body = BodySurface(reader.body_points(req, f), req.body_triangles)
         fin = FrameInput(f, cameras[f], body, plate)
         res = tracker.start(fin) if k == 0 else tracker.step(fin)
-        writer.write_frame(handle, f, res.points, res.visible)
+        with times("usd write"):
+            writer.write_frame(handle, f, res.points, res.visible)
         if k > 0:
             corrections.append(res.mean_correction)
             max_corr = max(max_corr, res.max_correction)

@@ -9,6 +9,7 @@ decompression overlap with the flow computation.
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from .errors import MediaError
 from .image_io import image_size, read_grey
+from .timing import StageTimes
 
 _TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
 
@@ -87,24 +89,41 @@ class PlateSequence:
         """Display-encoded grey plate ``(H, W)`` float32."""
         return read_grey(self.path(frame), f"plate of frame {frame}")
 
-    def iter_read_ahead(self, read_ahead: int = 3) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(frame, plate)`` in order while decoding up to ``read_ahead`` frames ahead."""
+    def iter_read_ahead(
+        self, read_ahead: int = 3, times: StageTimes | None = None
+    ) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(frame, plate)`` in order while decoding up to ``read_ahead`` frames ahead.
+
+        ``times`` gets ``plate decode`` (seconds decoding, on the reader thread, overlapped
+        with tracking) and ``plate wait`` (seconds the caller waited for a plate).
+        """
+
+        def read(frame: int) -> np.ndarray:
+            start = time.perf_counter()
+            plate = self.read(frame)
+            if times is not None:
+                times.add("plate decode", time.perf_counter() - start)
+            return plate
+
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="usdskin-plates") as pool:
             pending: list[tuple[int, Future[np.ndarray]]] = []
             it = iter(self.frames)
             for f in it:
-                pending.append((f, pool.submit(self.read, f)))
+                pending.append((f, pool.submit(read, f)))
                 if len(pending) > read_ahead:
                     break
             while pending:
                 f, fut = pending.pop(0)
                 nxt = next(it, None)
                 if nxt is not None:
-                    pending.append((nxt, pool.submit(self.read, nxt)))
+                    pending.append((nxt, pool.submit(read, nxt)))
+                waited = time.perf_counter()
                 try:
                     plate = fut.result()
                 except BaseException:
                     for _, p in pending:
                         p.cancel()
                     raise
+                if times is not None:
+                    times.add("plate wait", time.perf_counter() - waited)
                 yield f, plate

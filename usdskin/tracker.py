@@ -24,6 +24,7 @@ from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
 from .mesh_registration import MeshRegistration, edge_laplacian, register
 from .reconstruct import solve_eq5
+from .timing import StageTimes
 
 #: A vertex whose surface is seen more obliquely than this (cosine of the angle between
 #: the body normal and the view ray) is treated as not visible: flow is meaningless there.
@@ -101,7 +102,11 @@ class SkinTracker:
 
     def __init__(
         self, config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, flow: FlowBackend,
+        times: StageTimes | None = None,
     ) -> None:
+        self.times = times if times is not None else StageTimes()
+        #: "gauss-newton" (batched, default) or "bfgs" (the paper's per-vertex quasi-Newton).
+        self.eq5_solver = "gauss-newton"
         self.config = config
         self.skin = skin
         self.texture = np.asarray(texture, np.float32)
@@ -133,15 +138,18 @@ class SkinTracker:
         """Track one more frame (Algorithm 1, lines 3-9)."""
         assert self._uv is not None and self._visible is not None, "call start() first"
         cam, body, plate = fin.camera, fin.body, fin.plate
-        anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
-        anchor_uv, _ = cam.project(anchor_pts)
-        visible = self._visibility(cam, body)
+        times = self.times
+        with times("body map"):
+            anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
+            anchor_uv, _ = cam.project(anchor_pts)
+            visible = self._visibility(cam, body)
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
         uv_star = anchor_uv.copy()
         if tracked.any() and self.config.prediction == "flow":
-            wp, ok = self.flow.flow_at(self._prev_plate, plate, self._uv[tracked])
+            with times("predictive flow"):
+                wp, ok = self.flow.flow_at(self._prev_plate, plate, self._uv[tracked])
             idx = np.flatnonzero(tracked)
             good = ok & np.all(np.isfinite(wp), axis=1)
             uv_star[idx[good]] = self._uv[idx[good]] + wp[good]
@@ -152,15 +160,23 @@ class SkinTracker:
         if self.config.drift_correction and visible.any() and self.config.correction == "mesh":
             settings = MeshRegistration(smoothness=self.config.smoothness)
             jac = self._tangent_jacobian(cam, body)
+
+            def warp(u: np.ndarray):
+                with times("warp"):
+                    return self._synthesize(cam, body, u, visible)
+
             for _ in range(self.config.correction_iterations):
-                uv_new, _ = register(lambda u: self._synthesize(cam, body, u, visible), plate, uv_t,
-                                     self.skin.triangles, visible, settings, self._laplacian, jac)
+                with times("corrective flow"):
+                    uv_new, _ = register(warp, plate, uv_t, self.skin.triangles, visible, settings,
+                                         self._laplacian, jac)
                 correction += np.linalg.norm(uv_new - uv_t, axis=1)
                 uv_t = uv_new
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
-                synth = self._synthesize(cam, body, uv_t, visible)
-                wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
+                with times("warp"):
+                    synth = self._synthesize(cam, body, uv_t, visible)
+                with times("corrective flow"):
+                    wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
                 applied &= visible
                 uv_t = uv_t + np.where(applied[:, None], wc, 0.0)
                 correction += np.where(applied, np.linalg.norm(wc, axis=1), 0.0)
@@ -171,16 +187,18 @@ class SkinTracker:
         uv_out = anchor_uv.copy()
         if visible.any():
             idx = np.flatnonzero(visible)
-            ray = lift("raycast", cam, body, uv_t[idx])
-            near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.valid
-            if self.config.body_map == "raycast":
-                m, mvalid = ray.points, ray.valid
-            else:
-                other = lift(self.config.body_map, cam, body, uv_t[idx])
-                m, mvalid = other.points, other.valid
+            with times("body map"):
+                ray = lift("raycast", cam, body, uv_t[idx])
+                near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.valid
+                if self.config.body_map == "raycast":
+                    m, mvalid = ray.points, ray.valid
+                else:
+                    other = lift(self.config.body_map, cam, body, uv_t[idx])
+                    m, mvalid = other.points, other.valid
             ok = near & mvalid
             idx, m = idx[ok], m[ok]
-            x = solve_eq5(cam, uv_t[idx], m, self.config.lambda_)
+            with times("eq5"):
+                x = solve_eq5(cam, uv_t[idx], m, self.config.lambda_, solver=self.eq5_solver)
             finite = np.all(np.isfinite(x), axis=1)
             idx, x = idx[finite], x[finite]
             points[idx] = x
