@@ -12,6 +12,7 @@ NUMERICAL_CORE = [
     "usdskin.camera", "usdskin.mesh", "usdskin.raster", "usdskin.reconstruct", "usdskin.body_surface",
     "usdskin.body_map", "usdskin.drift_correction", "usdskin.mesh_registration", "usdskin.tracker",
     "usdskin.flow", "usdskin.plates", "usdskin.texture", "usdskin.image_io", "usdskin.config",
+    "usdskin.frame_quality", "usdskin.checkpoint", "usdskin.timing",
 ]
 
 

@@ -374,7 +374,9 @@ def test_points_are_in_the_references_own_space(tracked: Tracked, out: Usd.Stage
 
 
 # ------------------------------------------------------------------ golden file
-_SAMPLED = re.compile(r"(points|extent|primvars:skinTracking:visible)\.timeSamples = \{$")
+_SAMPLED = re.compile(
+    r"(points|extent|primvars:skinTracking:visible|skinTracking:confidence)\.timeSamples = \{$"
+)
 _SAMPLE = re.compile(r"^(\s*-?[0-9.e+]+): \[.*\],?$")
 
 

@@ -52,7 +52,10 @@ FALLBACKS = {
     "skinTracking:plates": None,
     "skinTracking:texture": None,
     "skinTracking:version": None,
+    "skinTracking:confidence": None,
 }
+#: Time-sampled record properties (every other attribute is uniform).
+VARYING = ("skinTracking:confidence",)
 RELATIONSHIPS = ("skinTracking:body", "skinTracking:camera", "skinTracking:source")
 ALLOWED_TOKENS = {
     "skinTracking:flow": ["dis", "deepflow", "tvl1", "farneback", "rlof", "klt"],
@@ -241,7 +244,8 @@ def test_applied_api_has_every_property_with_its_fallback(stage):
         attr = prim.GetAttribute(name)
         assert attr.IsValid() and not attr.HasAuthoredValue(), name
         assert attr.Get() == fallback, name
-        assert attr.GetVariability() == Sdf.VariabilityUniform, name
+        want = Sdf.VariabilityVarying if name in VARYING else Sdf.VariabilityUniform
+        assert attr.GetVariability() == want, name
         assert list(attr.GetMetadata("allowedTokens") or []) == ALLOWED_TOKENS.get(name, []), name
     for name in RELATIONSHIPS:
         rel = prim.GetRelationship(name)
@@ -264,6 +268,7 @@ def test_every_property_and_the_class_have_a_doc(stage):
     assert ">= 0" in docs["skinTracking:lambda"] and "pixels" in docs["skinTracking:lambda"]
     assert ">= 1" in docs["skinTracking:correctionIterations"]
     assert "usdskin.flow_backends" in docs["skinTracking:flow"]
+    assert "[0, 1]" in docs["skinTracking:confidence"]
 
 
 def test_schema_can_only_apply_to_meshes(stage):

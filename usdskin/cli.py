@@ -63,6 +63,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer"
     )
     t.add_argument("--preview", metavar="DIR", help="also write QC images of the result into DIR")
+    t.add_argument(
+        "--checkpoint-every", type=int, metavar="N",
+        help="save progress every N frames beside the output, for --resume (0: never; default 25)",
+    )
+    t.add_argument(
+        "--resume", action="store_true", help="continue from the checkpoint an interrupted run left"
+    )
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
 
@@ -71,6 +78,18 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("-o", "--output", metavar="DIR", help="folder for the images (default: RESULT_preview/)")
     v.add_argument("--every", type=int, default=1, metavar="N", help="draw every N-th frame")
     v.add_argument("-v", "--verbose", action="store_true")
+
+    e = sub.add_parser("eval", help="score a tracked result against a ground-truth folder (Table I, plots)")
+    e.add_argument("result", help="a layer written by `usdskin track`")
+    e.add_argument("truth", help="the shot's truth folder (frames.json, skin_world.npy, ...)")
+    e.add_argument("--json", metavar="FILE", help="also write every figure as JSON")
+    e.add_argument("--plots", metavar="DIR", help="write error-vs-frame plots and a heat map (PNG)")
+    e.add_argument(
+        "--compare", metavar="RESULT2", help="a second result (e.g. --no-drift-correction) to set beside"
+    )
+    e.add_argument("--prim", metavar="PATH", help="the tracked prim to score (default: found by point count)")
+    e.add_argument("--per-frame", action="store_true", help="a row for every frame, not only Table I's")
+    e.add_argument("-v", "--verbose", action="store_true")
 
     pp = sub.add_parser(
         "plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools"
@@ -130,6 +149,7 @@ def main_entry() -> None:
 
 # ------------------------------------------------------------------- commands
 def _cmd_track(args: argparse.Namespace) -> int:
+    from .checkpoint import DEFAULT_EVERY
     from .pipeline import track_shot
     from .progress import Progress
 
@@ -160,6 +180,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         overrides=overrides,
         sublayer=not args.no_sublayer,
         on_frame=on_frame,
+        checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
+        resume=args.resume,
     )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)
@@ -168,6 +190,12 @@ def _cmd_track(args: argparse.Namespace) -> int:
             f"{r.mean_correction_px:.3f} px, max {r.max_correction_px:.3f} px, "
             f"{100 * r.visible_fraction:.1f}% of vertices tracked"
         )
+        if r.flagged:
+            log.warning(
+                "warning: %s: %d of %d frames flagged, %d of them followed the body (see the warnings "
+                "above; skinTracking:confidence holds every frame's confidence)",
+                r.output_prim, len(r.flagged), r.frames, len(r.fell_back),
+            )
     print(f"wrote {summary.output}")
     if args.preview:
         from .preview import write_preview
@@ -183,6 +211,25 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     out = args.output or args.result.rsplit(".", 1)[0] + "_preview"
     sheet = write_preview(args.result, out, every=args.every)
     print(f"wrote previews to {out} (contact sheet {sheet})")
+    return EXIT_OK
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .evaluation import Truth, evaluate, write_json
+    from .evaluation_report import format_report, report_json
+
+    truth = Truth.load(args.truth)
+    result = evaluate(args.result, args.truth, args.prim, truth=truth)
+    compare = evaluate(args.compare, args.truth, args.prim, truth=truth) if args.compare else None
+    print(format_report(result, compare, per_frame=args.per_frame))
+    if args.json:
+        write_json(args.json, report_json(result, compare))
+        print(f"wrote {args.json}")
+    if args.plots:
+        from .evaluation_plots import write_plots
+
+        paths = write_plots(result, truth, args.plots, compare)
+        print(f"wrote {len(paths)} plots to {args.plots}")
     return EXIT_OK
 
 
@@ -204,6 +251,7 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 _COMMANDS = {
     "track": _cmd_track,
     "preview": _cmd_preview,
+    "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,
     "flows": _cmd_flows,
 }

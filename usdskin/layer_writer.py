@@ -79,6 +79,7 @@ class TrackedPrim:
     extent: Usd.Attribute
     visible: Usd.Attribute
     to_local: dict[int, np.ndarray]
+    confidence: Usd.Attribute | None = None
 
 
 class SkinLayerWriter:
@@ -169,8 +170,12 @@ class SkinLayerWriter:
         vis.GetAttr().SetDocumentation(
             "Per vertex and frame: tracked from the plate (else following the body)."
         )
+        conf = out.GetAttribute("skinTracking:confidence")  # the schema's, when it is registered
+        if not conf:
+            conf = out.CreateAttribute("skinTracking:confidence", Sdf.ValueTypeNames.Float, False)
         return TrackedPrim(
-            out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local
+            out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local,
+            conf,
         )
 
     def _copy_st(self, ref: Usd.Prim, out: Usd.Prim) -> None:
@@ -259,12 +264,27 @@ class SkinLayerWriter:
 
     # ---------------------------------------------------------------- frames
     def write_frame(
-        self, prim: TrackedPrim, frame: int, points_world: np.ndarray, visible: np.ndarray
-    ) -> None:
-        """Author ``points`` (in the prim's own space), ``extent`` and visibility at ``frame``."""
+        self, prim: TrackedPrim, frame: int, points_world: np.ndarray, visible: np.ndarray,
+        confidence: float | None = None,
+    ) -> np.ndarray:
+        """Author ``points`` (in the prim's own space), ``extent``, visibility and the
+        frame's confidence at ``frame``; returns the authored points, float32 ``(N, 3)``."""
         m = prim.to_local[frame]
         local = (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        self.author_frame(prim, frame, local, visible, confidence)
+        return local
+
+    def author_frame(
+        self, prim: TrackedPrim, frame: int, local: np.ndarray, visible: np.ndarray,
+        confidence: float | None = None,
+    ) -> None:
+        """Author already-local float32 points ``(N, 3)`` (a checkpoint's) at ``frame``."""
+        local = np.asarray(local, np.float32)
+        if not np.all(np.isfinite(local)):
+            raise RuntimeError(f"{prim.path}: non-finite points at frame {frame}")  # never written
         t = Usd.TimeCode(frame)
+        if confidence is not None and prim.confidence is not None:
+            prim.confidence.Set(float(np.float32(round(float(confidence), 3))), t)
         prim.points.Set(Vt.Vec3fArray.FromNumpy(local), t)
         lo, hi = local.min(axis=0), local.max(axis=0)
         prim.extent.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), t)

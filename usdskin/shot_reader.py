@@ -20,10 +20,13 @@ from .camera import PinholeCamera
 from .config import TrackingConfig
 from .errors import MediaError, ShotError
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
-from .plates import PlateSequence
+from .plates import _TOKEN, PlateSequence
 
 API = "SkinTrackingAPI"
 ASPECT_TOLERANCE = 1e-3
+#: Longest frame range tracked in one run, and widest frame-number padding of a plate path.
+MAX_FRAMES = 1_000_000
+MAX_FRAME_DIGITS = 16
 
 
 def gf_to_np(m: object) -> np.ndarray:
@@ -207,6 +210,8 @@ class ShotReader:
             raise ShotError(f"{self.path}: stage has no startTimeCode/endTimeCode; give --frames A:B")
         if b - a < 1:
             raise ShotError(f"{where}: frame range {a}:{b} needs at least two frames")
+        if b - a >= MAX_FRAMES:
+            raise ShotError(f"{where}: frame range {a}:{b} has {b - a + 1} frames; at most {MAX_FRAMES}")
         return list(range(int(a), int(b) + 1))
 
     def _target(self, prim: Usd.Prim, rel_name: str, schema: type, type_name: str, where: str) -> Usd.Prim:
@@ -244,9 +249,12 @@ class ShotReader:
         if not pv or not pv.HasValue():
             raise ShotError(f"{where}: reference mesh has no primvars:st (texture atlas coordinates)")
         idx = np.array(pv.GetIndices()) if pv.IsIndexed() else None
-        st = st_per_corner(
-            np.array(pv.Get()), str(pv.GetInterpolation()), idx, tri, len(points), len(indices), where
-        )
+        values = np.array(pv.Get())
+        if values.ndim != 2 or values.shape[1] != 2 or not np.issubdtype(values.dtype, np.number):
+            raise ShotError(
+                f"{where}: primvars:st is {pv.GetTypeName()}, not an array of 2D texture coordinates"
+            )
+        st = st_per_corner(values, str(pv.GetInterpolation()), idx, tri, len(points), len(indices), where)
         return SkinTopology(points, tri, st)
 
     def _body_topology(self, body: Usd.Prim, frames: list[int]) -> tuple[np.ndarray, int]:
@@ -282,6 +290,7 @@ class ShotReader:
             asset = anchored_asset(attr, Usd.TimeCode.Default())
             if asset is None:
                 raise ShotError(f"{where}: skinTracking:plates is empty")
+            _check_frame_padding(asset.authored, where)
             return PlateSequence(asset.absolute, frames), asset
         for bp in UsdGeom.BackPlateAPI.GetAll(camera):
             img = bp.GetImageAttr()
@@ -297,6 +306,7 @@ class ShotReader:
                 return PlateSequence(None, frames, per_frame=per_frame), None
             asset = anchored_asset(img, Usd.TimeCode.Default())
             if asset is not None:
+                _check_frame_padding(asset.authored, where)
                 return PlateSequence(asset.absolute, frames), asset
         raise ShotError(
             f"{where}: no plates: author skinTracking:plates or a UsdGeomBackPlateAPI image "
@@ -329,24 +339,41 @@ class ShotReader:
         ha = float(cam.GetHorizontalApertureAttr().Get(t))
         va = float(cam.GetVerticalApertureAttr().Get(t))
         f = float(cam.GetFocalLengthAttr().Get(t))
-        if not (ha > 0 and va > 0 and f > 0):
+        if not (0 < ha < np.inf and 0 < va < np.inf and 0 < f < np.inf):
             raise ShotError(
-                f"{self.path}: camera {camera_path} has a non-positive focal length or aperture "
-                f"at frame {frame}"
+                f"{self.path}: camera {camera_path} has a non-positive or infinite focal length or "
+                f"aperture at frame {frame}"
             )
+        proj = cam.GetProjectionAttr().Get(t)
+        if proj != UsdGeom.Tokens.perspective:
+            raise ShotError(
+                f"{self.path}: camera {camera_path} is {proj} at frame {frame}; skin tracking needs a "
+                "perspective camera"
+            )
+        oh = float(cam.GetHorizontalApertureOffsetAttr().Get(t) or 0.0)
+        ov = float(cam.GetVerticalApertureOffsetAttr().Get(t) or 0.0)
+        to_world = gf_to_np(cam.ComputeLocalToWorldTransform(t))
+        if not (np.isfinite(oh) and np.isfinite(ov)):
+            raise ShotError(f"{self.path}: camera {camera_path} has a NaN or infinite aperture offset "
+                            f"at frame {frame}")
+        if not _invertible(to_world):
+            raise ShotError(f"{self.path}: camera {camera_path} has a singular or non-finite transform "
+                            f"at frame {frame}")
         w, h = size
+        if w <= 0 or h <= 0:
+            raise MediaError(f"{self.path}: plates are {w}x{h} pixels")
         if abs((w / h) / (ha / va) - 1.0) > ASPECT_TOLERANCE:
             raise MediaError(
                 f"{self.path}: plates are {w}x{h} (aspect {w / h:.4f}) but camera {camera_path} "
                 f"apertures give {ha / va:.4f} at frame {frame}"
             )
         return PinholeCamera(
-            camera_to_world=gf_to_np(cam.ComputeLocalToWorldTransform(t)),
+            camera_to_world=to_world,
             focal_length=f,
             horizontal_aperture=ha,
             vertical_aperture=va,
-            horizontal_aperture_offset=float(cam.GetHorizontalApertureOffsetAttr().Get(t) or 0.0),
-            vertical_aperture_offset=float(cam.GetVerticalApertureOffsetAttr().Get(t) or 0.0),
+            horizontal_aperture_offset=oh,
+            vertical_aperture_offset=ov,
             width=int(w),
             height=int(h),
         )
@@ -372,7 +399,43 @@ class ShotReader:
     def skin_to_world(self, req: Request, frame: int) -> np.ndarray:
         """The reference mesh's local-to-world 4×4 (column vectors) at ``frame``."""
         prim = self.stage.GetPrimAtPath(req.prim_path)
-        return gf_to_np(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode(frame)))
+        m = gf_to_np(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode(frame)))
+        if not _invertible(m):
+            raise ShotError(
+                f"{self.path}: {req.prim_path} has a singular or non-finite transform at frame {frame}"
+            )
+        return m
+
+    def world_to_skin(self, req: Request, frame: int) -> np.ndarray:
+        """The inverse of :meth:`skin_to_world`: world to the reference mesh's own space."""
+        return np.linalg.inv(self.skin_to_world(req, frame))
+
+    def layer_files(self) -> list[str]:
+        """Absolute paths of the layer files the stage is composed of (for fingerprints)."""
+        paths = {os.path.abspath(layer.realPath) for layer in self.stage.GetUsedLayers()
+                 if not layer.anonymous and layer.realPath and os.path.isfile(layer.realPath)}
+        return sorted(paths)
+
+
+def _invertible(m: np.ndarray) -> bool:
+    """A finite 4×4 whose linear part can be inverted (no zero scale)."""
+    if not np.all(np.isfinite(m)):
+        return False
+    lin = m[:3, :3]
+    scale = float(np.abs(lin).max())
+    return scale > 0 and abs(float(np.linalg.det(lin / scale))) > 1e-12
+
+
+def _check_frame_padding(pattern: str, where: str) -> None:
+    """Refuse frame tokens padded beyond :data:`MAX_FRAME_DIGITS` digits (``%0999d``)."""
+    for m in _TOKEN.finditer(pattern):
+        tok = m.group(0)
+        width = len(tok) if tok.startswith("#") else int(m.group(1) or m.group(2) or 0)
+        if width > MAX_FRAME_DIGITS:
+            raise ShotError(
+                f"{where}: plate path {pattern} pads frame numbers to {width} digits "
+                f"(at most {MAX_FRAME_DIGITS})"
+            )
 
 
 def anchored_asset(attr: Usd.Attribute, time: Usd.TimeCode) -> Asset | None:

@@ -12,6 +12,7 @@ Nothing here imports ``pxr``: the pipeline hands in cameras, body surfaces and p
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ from .camera import PinholeCamera
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
-from .mesh_registration import MeshRegistration, edge_laplacian, register
+from .mesh_registration import MeshRegistrar, MeshRegistration
 from .reconstruct import solve_eq5
 from .timing import StageTimes
 
@@ -116,7 +117,7 @@ class SkinTracker:
         self._anchor_tri: np.ndarray | None = None
         self._anchor_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
-        self._laplacian = edge_laplacian(skin.triangles, len(skin.rest_points))
+        self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points))
 
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
@@ -166,9 +167,10 @@ class SkinTracker:
                     return self._synthesize(cam, body, u, visible)
 
             for _ in range(self.config.correction_iterations):
-                with times("corrective flow"):
-                    uv_new, _ = register(warp, plate, uv_t, self.skin.triangles, visible, settings,
-                                         self._laplacian, jac)
+                start, warped = time.perf_counter(), times.total("warp")
+                uv_new, _ = self._registrar.register(warp, plate, uv_t, visible, settings, jac)
+                # the registration's own time, without the warps it asked for
+                times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
                 correction += np.linalg.norm(uv_new - uv_t, axis=1)
                 uv_t = uv_new
         elif self.config.drift_correction and visible.any():
@@ -267,6 +269,65 @@ class SkinTracker:
     def _anchor_rest(body: BodySurface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tri, bary, _ = body_coordinates(body, points)
         return tri, bary
+
+    # ------------------------------------------ state, confidence and fallback (issue 5)
+    #: Everything ``step`` carries from one frame to the next, besides the previous plate.
+    STATE_ARRAYS = ("uv", "visible", "anchor_tri", "anchor_bary")
+
+    def export_state(self) -> dict[str, np.ndarray]:
+        """Copies of the state carried between frames (for checkpoints and fallbacks).
+
+        ``uv (N, 2)`` pixels ``u_{t-1}``; ``visible (N,)`` bool; ``anchor_tri (N,)``
+        body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
+        body-surface coordinates. The previous plate is not included: it is a plate on
+        disk (:meth:`previous_plate` gives it).
+        """
+        assert self._uv is not None, "call start() first"
+        return {
+            "uv": np.array(self._uv),
+            "visible": np.array(self._visible),
+            "anchor_tri": np.array(self._anchor_tri),
+            "anchor_bary": np.array(self._anchor_bary),
+        }
+
+    def import_state(self, state: dict[str, np.ndarray], prev_plate: np.ndarray) -> None:
+        """Continue from :meth:`export_state`'s arrays and the plate of their frame.
+
+        Raises ``ValueError`` when the arrays do not fit this skin.
+        """
+        n = len(self.skin.rest_points)
+        shapes = {"uv": (n, 2), "visible": (n,), "anchor_tri": (n,), "anchor_bary": (n, 3)}
+        for key, shape in shapes.items():
+            if key not in state or np.shape(state[key]) != shape:
+                raise ValueError(f"tracker state {key!r} must have shape {shape}")
+        # the dtypes as exported: a resumed run must compute bit for bit as before
+        self._uv = np.array(state["uv"])
+        self._visible = np.array(state["visible"], bool)
+        self._anchor_tri = np.array(state["anchor_tri"])
+        self._anchor_bary = np.array(state["anchor_bary"])
+        self._prev_plate = prev_plate
+
+    def previous_plate(self) -> np.ndarray:
+        """The image the next frame's predictive flow starts from (``I_{t-1}``)."""
+        assert self._prev_plate is not None, "call start() first"
+        return self._prev_plate
+
+    def synthesized(self, fin: FrameInput, uv: np.ndarray, visible: np.ndarray):
+        """``I*`` at ``uv (N, 2)`` for the vertices ``visible (N,)`` on ``fin``'s plate."""
+        return self._synthesize(fin.camera, fin.body, uv, visible)
+
+    def follow_body(self, fin: FrameInput) -> FrameResult:
+        """Take nothing from this frame's plate: every vertex follows its body-surface point.
+
+        The result marks no vertex as tracked; the next :meth:`step` starts from these
+        positions with the body-surface coordinates (and so the slide) found so far.
+        """
+        assert self._anchor_tri is not None, "call start() first"
+        points = fin.body.points_at(self._anchor_tri, self._anchor_bary)
+        uv, _ = fin.camera.project(points)
+        none = np.zeros(len(points), bool)
+        self._uv, self._visible, self._prev_plate = uv, none, fin.plate
+        return FrameResult(fin.frame, points, uv, none.copy(), np.zeros(len(points)))
 
 
 def body_coordinates(

@@ -1,9 +1,15 @@
 """``python -m usdskin.synthetic``: write a synthetic ground-truth shot.
 
-Example::
+Examples::
 
     python -m usdskin.synthetic --scene finger --out studio_examples/finger \\
         --width 256 --height 256 --frames 16 --seed 0
+    python -m usdskin.synthetic --preset finger-flexing --out out/finger-flexing
+    python -m usdskin.synthetic --preset eye-region --out /tmp/eye --width 320 --height 192 \\
+        --frames 6 --fast
+
+Without ``--preset`` every option defaults to :class:`SceneParams`'s value; with one, to
+the preset's, and the options given override it.
 """
 
 from __future__ import annotations
@@ -13,69 +19,93 @@ import sys
 
 from ..errors import UsdSkinError
 from . import make_shot
-from .scene import PLATE_FORMATS, SCENES, ST_INTERPOLATIONS, SceneParams
+from .params import (
+    MITSUBA_VARIANTS,
+    PLATE_FORMATS,
+    RENDERERS,
+    SCENES,
+    ST_INTERPOLATIONS,
+    TEXTURES,
+    SceneParams,
+)
+from .presets import PRESETS
 
 _DEFAULTS = SceneParams()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command's argument parser."""
+    """The command's argument parser (defaults are None: the preset's or SceneParams')."""
+    d = _DEFAULTS
     ap = argparse.ArgumentParser(
         prog="python -m usdskin.synthetic",
         description="Write a synthetic skin-tracking shot (shot.usda, plates, texture) and "
                     "its ground truth (truth/) under --out.",
+        epilog="presets: " + "; ".join(f"{k}: {v[1]}" for k, v in PRESETS.items()),
     )
-    ap.add_argument("--scene", choices=SCENES, default=_DEFAULTS.scene)
+    ap.add_argument("--preset", choices=list(PRESETS), help="a named accuracy scene (see below)")
+    ap.add_argument("--scene", choices=SCENES, help=f"body and motion (default {d.scene})")
     ap.add_argument("--out", required=True, help="output folder (shot/ and truth/ go in it)")
-    ap.add_argument("--width", type=int, default=_DEFAULTS.width, help="plate width, pixels")
-    ap.add_argument("--height", type=int, default=_DEFAULTS.height, help="plate height, pixels")
-    ap.add_argument("--frames", type=int, default=_DEFAULTS.frames)
-    ap.add_argument("--seed", type=int, default=_DEFAULTS.seed)
-    ap.add_argument("--format", choices=PLATE_FORMATS, default=_DEFAULTS.plate_format,
-                    help="exr: scene-linear half float; png: 8-bit sRGB")
-    ap.add_argument("--compression", default=_DEFAULTS.exr_compression,
-                    help="OpenEXR compression (zip, piz, dwaa, ...)")
-    ap.add_argument("--supersample", type=int, default=_DEFAULTS.supersample,
-                    help="K: K x K rays per pixel")
-    ap.add_argument("--camera-motion", action="store_true", help="orbit and dolly the camera")
-    ap.add_argument("--slide-scale", type=float, default=_DEFAULTS.slide_scale,
-                    help="factor on the skin slide (0: glued to the body)")
-    ap.add_argument("--body-motion-scale", type=float, default=_DEFAULTS.body_motion_scale,
-                    help="factor on the body's motion (0: a still body)")
-    ap.add_argument("--noise", type=float, default=_DEFAULTS.noise,
-                    help="factor on the sensor noise (0: none)")
+    ap.add_argument("--width", type=int, help=f"plate width, pixels (default {d.width})")
+    ap.add_argument("--height", type=int, help=f"plate height, pixels (default {d.height})")
+    ap.add_argument("--frames", type=int, help=f"number of frames (default {d.frames})")
+    ap.add_argument("--seed", type=int, help=f"seed of every random choice (default {d.seed})")
+    ap.add_argument("--format", dest="plate_format", choices=PLATE_FORMATS,
+                    help="exr: scene-linear half float (default); png: 8-bit sRGB")
+    ap.add_argument("--compression", dest="exr_compression",
+                    help=f"OpenEXR compression (zip, piz, dwaa, ...; default {d.exr_compression})")
+    ap.add_argument("--renderer", choices=RENDERERS,
+                    help="raycast: usdskin's ray caster (default); mitsuba: Mitsuba 3 path tracer")
+    ap.add_argument("--supersample", type=int, help=f"ray caster: K x K rays per pixel (default "
+                                                     f"{d.supersample})")
+    ap.add_argument("--spp", type=int, help=f"Mitsuba: samples per pixel (default {d.spp})")
+    ap.add_argument("--mitsuba-variant", choices=MITSUBA_VARIANTS,
+                    help="scalar_rgb (default, any CPU) or llvm_ad_rgb (needs libLLVM >= 16)")
+    ap.add_argument("--fast", action="store_true",
+                    help="quick look: 1 ray per pixel (ray caster), 4 samples per pixel (Mitsuba)")
+    ap.add_argument("--texture", dest="texture_source", choices=TEXTURES,
+                    help="procedural (default) or photo (scikit-image photographs + pores)")
+    ap.add_argument("--camera-motion", action=argparse.BooleanOptionalAction, default=None,
+                    help="orbit and dolly the camera")
+    ap.add_argument("--slide-scale", type=float, help="factor on the skin slide (0: glued to the body)")
+    ap.add_argument("--body-motion-scale", type=float, help="factor on the body's motion (0: still)")
+    ap.add_argument("--motion-cycles", type=float, help="flex-and-return cycles instead of one ramp")
+    ap.add_argument("--noise", type=float, help="factor on the sensor noise (0: none)")
     ap.add_argument("--aperture-offset", type=float, nargs=2, metavar=("OH", "OV"),
-                    default=_DEFAULTS.aperture_offset, help="lens aperture offsets, mm")
-    ap.add_argument("--st-interpolation", choices=ST_INTERPOLATIONS,
-                    default=_DEFAULTS.st_interpolation)
-    ap.add_argument("--texture-width", type=int, default=None, help="atlas width, texels")
+                    help="lens aperture offsets, mm")
+    ap.add_argument("--st-interpolation", choices=ST_INTERPOLATIONS)
+    ap.add_argument("--texture-width", type=int, help="atlas width, texels")
     ap.add_argument("--body-resolution", type=int, nargs=2, metavar=("AROUND", "ALONG"),
-                    default=None, help="body mesh grid cells")
-    ap.add_argument("--patch-angle", type=float, default=None,
+                    help="body mesh grid cells (x and y cells for eye-region)")
+    ap.add_argument("--patch-angle", dest="patch_angle_deg", type=float,
                     help="half-angle of the skin patch around the tube, degrees")
+    ap.add_argument("--skin-vertices", type=int,
+                    help="about this many reference skin vertices (e.g. 50000 for the speed benchmark)")
+    ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
+
+
+_KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_compression", "renderer",
+         "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
+         "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
+         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "name")
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command; returns the exit status."""
     args = build_parser().parse_args(argv)
+    params = {k: getattr(args, k) for k in _KEYS if getattr(args, k) is not None}
+    if args.fast:
+        params.setdefault("supersample", 1)
+        params.setdefault("spp", 4)
     try:
-        files = make_shot(
-            args.out, scene=args.scene, width=args.width, height=args.height,
-            frames=args.frames, seed=args.seed, plate_format=args.format,
-            exr_compression=args.compression, supersample=args.supersample,
-            camera_motion=args.camera_motion, slide_scale=args.slide_scale, noise=args.noise,
-            body_motion_scale=args.body_motion_scale,
-            aperture_offset=tuple(args.aperture_offset), st_interpolation=args.st_interpolation,
-            texture_width=args.texture_width, body_resolution=args.body_resolution,
-            patch_angle_deg=args.patch_angle,
-        )
+        files = make_shot(args.out, preset=args.preset, **params)
     except UsdSkinError as exc:
         print(f"usdskin.synthetic: error: {exc}", file=sys.stderr)
         return exc.exit_code
     print(f"shot  {files.shot}")
     print(f"truth {files.truth}")
-    print(f"{len(files.plates)} plates, {files.seconds_per_frame:.2f} s per frame")
+    scale = f", {files.mm_per_px:.3f} mm per px on the skin" if files.mm_per_px else ""
+    print(f"{len(files.plates)} plates, {files.seconds_per_frame:.2f} s per frame{scale}")
     return 0
 
 

@@ -26,9 +26,8 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from ..camera import PinholeCamera
 from ..errors import OutputError
-from .scene import Scene
+from .scene_base import SceneBase
 from .skin_texture import srgb_to_linear
-from .slide import wrap_angle
 from .tube import vertex_normals
 
 #: Lighting: ambient and diffuse gains on the linear albedo.
@@ -39,7 +38,7 @@ ADC_BITS = 12
 _RAYS_PER_CHUNK = 1 << 19
 
 
-def light_direction(scene: Scene) -> np.ndarray:
+def light_direction(scene: SceneBase) -> np.ndarray:
     """Unit world direction towards the light ``(3,)``: above and left of the first camera."""
     m = scene.camera_to_world(0)
     d = m[:3, 2] + 0.6 * m[:3, 1] - 0.45 * m[:3, 0]
@@ -111,9 +110,9 @@ def sample_atlas(atlas: np.ndarray, st: np.ndarray) -> np.ndarray:
 
 
 class PlateRenderer:
-    """Renders the plates of one :class:`Scene` with the albedo atlas ``texture`` (sRGB uint8)."""
+    """Renders the plates of one scene with the albedo atlas ``texture`` (sRGB uint8)."""
 
-    def __init__(self, scene: Scene, texture: np.ndarray) -> None:
+    def __init__(self, scene: SceneBase, texture: np.ndarray) -> None:
         self.scene = scene
         self.faces = scene.shape.faces()
         self.corner_params = scene.shape.face_corner_params()
@@ -154,7 +153,7 @@ class PlateRenderer:
         corners = self.faces[f]
         bary = _solve_hits(o, d, verts[corners])
         params = np.einsum("nk,nkd->nd", bary, self.corner_params[f])
-        alpha, sigma = self.scene.slide.inverse(wrap_angle(params[:, 0]), params[:, 1], weight)
+        alpha, sigma = self.scene.hit_material(params, weight)
         albedo = sample_atlas(self.albedo, self.scene.material_to_st(alpha, sigma))
         n = np.einsum("nk,nkd->nd", bary, normals[corners])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -165,13 +164,20 @@ class PlateRenderer:
     def render(self, k: int) -> np.ndarray:
         """Frame ``k`` as written, ``(H, W, 3)`` float32: radiance, seeded sensor noise, 12 bits."""
         p = self.scene.params
-        img = self.radiance(k)
-        if p.noise > 0:
-            rng = np.random.default_rng([p.seed, 41, k])
-            var = (GAIN * img) ** 2 + SHOT * img + READ**2
-            img = img + p.noise * np.sqrt(var) * rng.standard_normal(img.shape)
-        step = 1.0 / (1 << ADC_BITS)
-        return (np.clip(np.round(img / step), 0, None) * step).astype(np.float32)
+        return sensor(self.radiance(k), p.noise, [p.seed, 41, k])
+
+
+def sensor(img: np.ndarray, noise: float, seed: list[int]) -> np.ndarray:
+    """Seeded sensor noise and 12-bit quantisation of scene-linear ``img (H, W, 3)``: float32.
+
+    Per channel ``N(0, s^2)``, ``s^2 = (GAIN I)^2 + SHOT I + READ^2``, times ``noise``.
+    """
+    if noise > 0:
+        rng = np.random.default_rng(seed)
+        var = (GAIN * img) ** 2 + SHOT * img + READ**2
+        img = img + noise * np.sqrt(var) * rng.standard_normal(img.shape)
+    step = 1.0 / (1 << ADC_BITS)
+    return (np.clip(np.round(img / step), 0, None) * step).astype(np.float32)
 
 
 def linear_to_srgb(linear: np.ndarray) -> np.ndarray:

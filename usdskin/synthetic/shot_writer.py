@@ -1,6 +1,6 @@
 """The synthetic shot's USD layer, written to the shot contract (SHOT_FORMAT.md).
 
-Layout (``<Group>`` is ``Finger`` or ``Arm``)::
+Layout (``<Group>`` is ``Finger``, ``Arm``, ``Hand`` or ``Face``)::
 
     /World                  Xform, kind assembly, defaultPrim
       /<Group>              Xform, kind component, static translate + rotateY (double)
@@ -22,18 +22,22 @@ import numpy as np
 from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ..errors import OutputError
-from .scene import Scene
+from .scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
 BODY_RGB = (0.62, 0.42, 0.34)
 
 
-def group_name(scene: Scene) -> str:
+_GROUPS = {"finger": "Finger", "forearm": "Arm", "finger-flexing": "Finger", "hand-grasping": "Hand",
+           "eye-region": "Face"}
+
+
+def group_name(scene: SceneBase) -> str:
     """Name of the prim that holds body and skin."""
-    return "Finger" if scene.params.scene == "finger" else "Arm"
+    return _GROUPS[scene.params.scene]
 
 
-def prim_paths(scene: Scene) -> dict[str, str]:
+def prim_paths(scene: SceneBase) -> dict[str, str]:
     """Paths of the body, skin and camera prims."""
     g = f"/World/{group_name(scene)}"
     return dict(body=f"{g}/Body", skin=f"{g}/Skin", camera="/World/Camera", group=g)
@@ -97,7 +101,7 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -
         prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
 
 
-def _camera(stage: Usd.Stage, scene: Scene, path: str) -> None:
+def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
     cam = UsdGeom.Camera.Define(stage, path)
     c0 = scene.camera(0)
     cam.CreateProjectionAttr(UsdGeom.Tokens.perspective)
@@ -117,7 +121,7 @@ def _camera(stage: Usd.Stage, scene: Scene, path: str) -> None:
         op.Set(Gf.Matrix4d(c0.camera_to_world.T.tolist()))
 
 
-def write_shot(path: str, scene: Scene, plates: str, texture: str) -> dict[str, str]:
+def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[str, str]:
     """Write the shot layer to ``path``; ``plates``, ``texture`` relative to it; prim paths."""
     p = scene.params
     paths = prim_paths(scene)

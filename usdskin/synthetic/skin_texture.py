@@ -53,10 +53,11 @@ def _spots(rng: np.random.Generator, shape: tuple[int, int], count: int,
 
 
 def _ink_lines(rng: np.random.Generator, shape: tuple[int, int], texels_per_cm: float,
-               rows: tuple[float, float]) -> np.ndarray:
+               rows: tuple[float, float], centre: float = 0.5) -> np.ndarray:
     """Anti-aliased coverage ``(H, W)`` in [0, 1] of a few smooth curves facing the camera.
 
-    ``rows`` is the fraction range of rows (top = 0) the curves stay within.
+    ``rows`` is the fraction range of rows (top = 0) the curves stay within; ``centre``
+    the column fraction (left = 0) they are drawn around.
     """
     h, w = shape
     scale = 4
@@ -65,14 +66,14 @@ def _ink_lines(rng: np.random.Generator, shape: tuple[int, int], texels_per_cm: 
     for n in range(5):
         t = np.linspace(0.0, 1.0, 200)
         if n == 4:  # a diagonal stroke
-            u = 0.5 + rng.uniform(-0.05, 0.05) + 0.2 * (t - 0.5)
+            u = centre + rng.uniform(-0.05, 0.05) + 0.2 * (t - 0.5)
             v = rows[0] + (rows[1] - rows[0]) * (0.5 + 0.5 * (t - 0.5) + 0.05 * np.sin(6 * t))
         elif n % 2 == 0:  # a wave running along the tube
-            u = 0.5 + rng.uniform(-0.14, 0.14) + 0.03 * np.sin(2 * np.pi * (rng.uniform(1, 3) * t
+            u = centre + rng.uniform(-0.14, 0.14) + 0.03 * np.sin(2 * np.pi * (rng.uniform(1, 3) * t
                                                                              + rng.uniform()))
             v = rows[0] + (rows[1] - rows[0]) * (0.1 + 0.8 * t)
         else:  # an arc running around it
-            u = 0.5 + rng.uniform(-0.05, 0.05) + 0.17 * (t - 0.5)
+            u = centre + rng.uniform(-0.05, 0.05) + 0.17 * (t - 0.5)
             v = rows[0] + (rows[1] - rows[0]) * (rng.uniform(0.15, 0.85)
                                                  + 0.06 * np.sin(2 * np.pi * 1.5 * t))
         pts = np.stack([u * w * scale, v * h * scale], axis=1)
@@ -82,30 +83,38 @@ def _ink_lines(rng: np.random.Generator, shape: tuple[int, int], texels_per_cm: 
 
 
 def make_skin_texture(width: int, height: int, texels_per_cm: float, seed: int,
-                      patch_rows: tuple[float, float] = (0.2, 0.8)) -> np.ndarray:
+                      patch_rows: tuple[float, float] = (0.2, 0.8),
+                      patch_column: float = 0.5, detail: np.ndarray | None = None) -> np.ndarray:
     """The atlas as sRGB-encoded uint8 ``(height, width, 3)``.
 
     texels_per_cm: texel density (texels per scene cm) that sets the physical size of the
     marks (pores ~0.3 mm, freckles ~1 mm, lines ~0.35 mm wide). patch_rows: row fraction
-    range (top = 0) where the ink lines are drawn, where the tracked skin is.
+    range (top = 0) where the ink lines are drawn, where the tracked skin is;
+    patch_column: the column fraction (left = 0) they are centred on. detail: a relative
+    brightness modulation ``(height, width)`` (e.g. from photographs) that replaces the
+    procedural mid-scale and fine noise; the tone, pores, freckles and lines stay.
     """
     rng = np.random.default_rng([seed, 23])
     shape = (height, width)
     area_cm2 = width * height / texels_per_cm**2
     tpc = texels_per_cm
     tone = 0.6 * _band_noise(rng, shape, 1.5 * tpc) + 0.4 * _band_noise(rng, shape, 0.7 * tpc)
-    mid = _band_noise(rng, shape, 0.22 * tpc)
-    fine = _band_noise(rng, shape, max(2.0, 0.06 * tpc))
+    if detail is None:
+        mid = _band_noise(rng, shape, 0.22 * tpc)
+        fine = _band_noise(rng, shape, max(2.0, 0.06 * tpc))
+        gain = 1.0 + 0.04 * tone + 0.07 * mid + 0.035 * fine
+    else:
+        gain = 1.0 + 0.04 * tone + detail
     img = np.broadcast_to(_BASE, shape + (3,)).copy()
     img += _REDDER * tone[..., None]
-    img *= (1.0 + 0.04 * tone + 0.07 * mid + 0.035 * fine)[..., None]
+    img *= gain[..., None]
     pores = np.clip(_spots(rng, shape, int(70 * area_cm2), max(0.7, 0.015 * tpc)), 0, 1)
     img += (_PORE - img) * (0.55 * pores)[..., None]
     freckles = sum(
         _spots(rng, shape, int(n * area_cm2), r * tpc) for n, r in ((3.0, 0.03), (1.2, 0.06))
     )
     img += (_FRECKLE - img) * np.clip(0.8 * freckles, 0, 0.9)[..., None]
-    ink = _ink_lines(rng, shape, tpc, patch_rows)
+    ink = _ink_lines(rng, shape, tpc, patch_rows, patch_column)
     img += (_INK - img) * (0.85 * ink)[..., None]
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 

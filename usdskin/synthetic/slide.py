@@ -34,7 +34,10 @@ class SkinSlide:
     """Parameters of the slide; see the module docstring. Lengths in cm, angles in rad.
 
     tip_twist: the body's twist at the tip at weight 1 (rad), over the rest length
-    ``length``; the lag is measured against it.
+    ``length``; the lag is measured against it. skew_phase: the angle ``a`` (rad) where
+    the skew makes the slide largest (``cos(a - skew_phase)``). periodic: ``a`` is an
+    angle and wraps into ``[-pi, pi)``; ``False`` for a chart whose first coordinate is a
+    length (the eye region's ``x``, cm), where it is left as it is.
     """
 
     length: float
@@ -47,6 +50,11 @@ class SkinSlide:
     s_hi: float
     stretch: float
     skew: float
+    skew_phase: float = 0.0
+    periodic: bool = True
+
+    def _wrap(self, a: np.ndarray) -> np.ndarray:
+        return wrap_angle(a) if self.periodic else np.asarray(a, np.float64)
 
     def angular_offset(self, sigma: np.ndarray, weight: float) -> np.ndarray:
         """Step 1's offset ``a - alpha`` (rad) at material ``sigma`` (cm), shape of ``sigma``."""
@@ -56,14 +64,15 @@ class SkinSlide:
         return weight * (-self.lag * twist + self.swirl * g)
 
     def _k(self, a: np.ndarray, weight: float) -> np.ndarray:
-        return weight * self.stretch * (1.0 + self.skew * np.cos(a)) / (1.0 + abs(self.skew))
+        return weight * self.stretch * (1.0 + self.skew * np.cos(a - self.skew_phase)) / (
+            1.0 + abs(self.skew))
 
     def forward(
         self, alpha: np.ndarray, sigma: np.ndarray, weight: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """Material ``(alpha, sigma)`` to body parameters ``(a, s)`` at ``weight``; shapes kept."""
         sigma = np.asarray(sigma, np.float64)
-        a = wrap_angle(np.asarray(alpha, np.float64) + self.angular_offset(sigma, weight))
+        a = self._wrap(np.asarray(alpha, np.float64) + self.angular_offset(sigma, weight))
         span = self.s_hi - self.s_lo
         x = (sigma - self.s_lo) / span
         inside = (x >= 0.0) & (x <= 1.0)
@@ -87,5 +96,5 @@ class SkinSlide:
         disc = np.sqrt(np.maximum((1.0 + k) ** 2 - 4.0 * k * np.clip(y, 0.0, 1.0), 0.0))
         x = 2.0 * y / (1.0 + k + disc)
         sigma = np.where(inside, self.s_lo + span * x, s)
-        alpha = wrap_angle(a - self.angular_offset(sigma, weight))
+        alpha = self._wrap(a - self.angular_offset(sigma, weight))
         return alpha, sigma

@@ -26,7 +26,8 @@ import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from .._version import __version__
-from .scene import Scene
+from .params import LATER_FIELDS, SceneParams
+from .scene_base import SceneBase
 from .tube import face_normals
 
 #: How ``visibility.npy`` is decided, recorded in ``frames.json``.
@@ -48,7 +49,7 @@ class Truth:
     skin_chart: np.ndarray
 
 
-def visible(scene: Scene, k: int, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def visible(scene: SceneBase, k: int, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Visibility ``(N,)`` of world ``points (N, 3)`` on body ``faces (N,)`` at frame ``k``."""
     cam = scene.camera(k)
     uv, depth = cam.project(points)
@@ -73,7 +74,7 @@ def visible(scene: Scene, k: int, points: np.ndarray, faces: np.ndarray) -> np.n
     return (depth > 0) & cam.in_frame(uv) & facing & unoccluded
 
 
-def compute_truth(scene: Scene) -> Truth:
+def compute_truth(scene: SceneBase) -> Truth:
     """Every truth array of ``scene``."""
     xs, gs, uvs, vis, chart = [], [], [], [], []
     for k in range(scene.params.frames):
@@ -88,7 +89,7 @@ def compute_truth(scene: Scene) -> Truth:
     return Truth(np.stack(xs), np.stack(gs), np.stack(uvs), np.stack(vis), np.stack(chart))
 
 
-def camera_record(scene: Scene, k: int) -> dict:
+def camera_record(scene: SceneBase, k: int) -> dict:
     """frames.json camera entry of frame ``k`` (cam_to_world column-vector 4 x 4, lens, pixels)."""
     cam = scene.camera(k)
     w, h = cam.width, cam.height
@@ -106,7 +107,7 @@ def camera_record(scene: Scene, k: int) -> dict:
     )
 
 
-def baseline_px(truth: Truth, scene: Scene) -> list[float]:
+def baseline_px(truth: Truth, scene: SceneBase) -> list[float]:
     """Per-frame RMSE (px) over visible vertices of the body-attached baseline against truth."""
     out = []
     for k in range(scene.params.frames):
@@ -116,22 +117,22 @@ def baseline_px(truth: Truth, scene: Scene) -> list[float]:
     return out
 
 
-def frames_record(scene: Scene, truth: Truth, paths: dict[str, str], description: str,
+def frames_record(scene: SceneBase, truth: Truth, paths: dict[str, str], description: str,
                   render: dict, prims: dict[str, str]) -> dict:
     """Everything frames.json holds; ``paths`` are relative to the truth folder."""
     p = scene.params
     slide_mm = np.linalg.norm(truth.skin_world - truth.body_attached_world, axis=2) * 10.0
     sizes = sorted({int(c) for c in scene.skin_face_counts})
-    return dict(
+    original = is_original(p)
+    defaults = SceneParams()
+    params = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(p).items()
+              if not (k in LATER_FIELDS and getattr(defaults, k) == v)}
+    record = dict(
         scene=p.name,
         description=description,
         generator=dict(
-            tool="usdskin.synthetic", version=__version__,
-            params={k: list(v) if isinstance(v, tuple) else v
-                    for k, v in dataclasses.asdict(p).items()},
-            texture_width=scene.texture_width,
-            body_resolution=[scene.shape.n_around, scene.shape.n_along],
-            patch_angle_deg=float(np.degrees(scene.patch_alpha)),
+            tool="usdskin.synthetic", version=__version__, params=params,
+            **scene.generator_extras(),
         ),
         time_codes=scene.time_codes,
         frame_numbering="frame k (1-based) = time code startTimeCode + k - 1",
@@ -155,11 +156,39 @@ def frames_record(scene: Scene, truth: Truth, paths: dict[str, str], description
         slide_rms_mm=np.sqrt(np.mean(slide_mm**2, axis=1)).tolist(),
         baseline_rmse_px=baseline_px(truth, scene),
         visible_fraction=truth.visibility.mean(axis=1).tolist(),
-        skin_chart="skin_chart.npy: body parameters (a [rad] around the axis, a = 0 facing the "
-                   "parent's +Z; s [cm] along the rest axis) under each skin vertex per frame",
+        skin_chart=scene.chart_description,
         render=render,
         visibility_rule=VISIBILITY_RULE,
     )
+    if not original:
+        per_frame = skin_mm_per_px(scene, truth)
+        record["mm_per_px"] = float(np.nanmedian(per_frame))
+        record["mm_per_px_per_frame"] = [None if not np.isfinite(v) else float(v) for v in per_frame]
+    return record
+
+
+def is_original(p: SceneParams) -> bool:
+    """Whether ``p`` uses only what the first release had (its frames.json is written as
+    that release wrote it, without the later keys)."""
+    defaults = SceneParams()
+    return p.scene in ("finger", "forearm") and all(
+        getattr(p, k) == getattr(defaults, k) for k in LATER_FIELDS)
+
+
+def skin_edges(scene: SceneBase) -> np.ndarray:
+    """Unique polygon edges ``(E, 2)`` of the reference skin mesh."""
+    counts, idx = scene.skin_face_counts.astype(np.int64), scene.skin_face_indices.astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    nxt = np.arange(idx.size) + 1
+    nxt[starts + counts - 1] = starts
+    return np.unique(np.sort(np.stack([idx, idx[nxt]], axis=1), axis=1), axis=0)
+
+
+def skin_mm_per_px(scene: SceneBase, truth: Truth) -> np.ndarray:
+    """Per-frame median mm per pixel on the skin, ``(T,)``, over edges with both ends visible."""
+    from ..evaluation import mm_per_px
+
+    return mm_per_px(truth.skin_world, truth.uv_px, truth.visibility, skin_edges(scene), 10.0)
 
 
 def write_truth(folder: str, truth: Truth, record: dict) -> None:

@@ -147,7 +147,9 @@ class BodyPose:
     local -Y, spread smoothly over ``[joint - bend_half_width, joint + bend_half_width]``
     along the axis (a circular arc there, so the surface stays smooth).
     yaw: rigid rotation about local +Y through the base (rad). translate: rigid translation
-    (cm), shape ``(3,)``.
+    (cm), shape ``(3,)``. extra_bends: more joints, each ``(joint, bend, bend_half_width)``
+    like the first; all bends are applied from the most distal joint to the most proximal,
+    so each rigidly carries the segments beyond it (each bend must stay under 90 degrees).
     """
 
     twist: float
@@ -156,6 +158,21 @@ class BodyPose:
     bend_half_width: float
     yaw: float
     translate: tuple[float, float, float]
+    extra_bends: tuple[tuple[float, float, float], ...] = ()
+
+
+def _bend(x: np.ndarray, y: np.ndarray, joint: float, bend: float,
+          half_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """One joint's bend of axial ``x`` and ``y`` (cm): a circular arc over the joint's span."""
+    lo = joint - half_width
+    span = 2.0 * half_width
+    big_r = span / bend
+    theta = bend * np.clip((x - lo) / span, 0.0, 1.0)
+    past = np.maximum(x - (lo + span), 0.0)
+    before = x < lo
+    nx = lo + (big_r + y) * np.sin(theta) + past * np.cos(theta)
+    ny = -big_r + (big_r + y) * np.cos(theta) - past * np.sin(theta)
+    return np.where(before, x, nx), np.where(before, y, ny)
 
 
 def deform(shape: TubeShape, pose: BodyPose, rest: np.ndarray) -> np.ndarray:
@@ -163,16 +180,10 @@ def deform(shape: TubeShape, pose: BodyPose, rest: np.ndarray) -> np.ndarray:
     x, y, z = rest[:, 0], rest[:, 1], rest[:, 2]
     phi = pose.twist * x / shape.length
     y, z = y * np.cos(phi) - z * np.sin(phi), y * np.sin(phi) + z * np.cos(phi)
-    if abs(pose.bend) > 1e-12:
-        lo = pose.joint - pose.bend_half_width
-        span = 2.0 * pose.bend_half_width
-        big_r = span / pose.bend
-        theta = pose.bend * np.clip((x - lo) / span, 0.0, 1.0)
-        past = np.maximum(x - (lo + span), 0.0)
-        before = x < lo
-        nx = lo + (big_r + y) * np.sin(theta) + past * np.cos(theta)
-        ny = -big_r + (big_r + y) * np.cos(theta) - past * np.sin(theta)
-        x, y = np.where(before, x, nx), np.where(before, y, ny)
+    bends = sorted([(pose.joint, pose.bend, pose.bend_half_width), *pose.extra_bends], reverse=True)
+    for joint, bend, half_width in bends:
+        if abs(bend) > 1e-12:
+            x, y = _bend(x, y, joint, bend, half_width)
     c, s_ = np.cos(pose.yaw), np.sin(pose.yaw)
     x, z = c * x + s_ * z, -s_ * x + c * z
     return np.stack([x, y, z], axis=1) + np.asarray(pose.translate, np.float64)

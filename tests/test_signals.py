@@ -1,0 +1,134 @@
+"""SIGINT and SIGTERM sent to a real ``usdskin track`` process in the middle of a run.
+
+Either ends the run with exit code 130 and one line saying nothing was written; the
+previous output stays byte for byte as it was and no partial or temporary file is left.
+A checkpoint the run had written is kept, holding only complete files, and the last
+line before the message says how to resume from it. (SIGKILL, which nothing can catch,
+is ``tests/test_resume.py``'s.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REFERENCE, script_path
+
+from usdskin.checkpoint import MANIFEST, checkpoint_folder
+from usdskin.errors import EXIT_INTERRUPTED
+from usdskin.pipeline import track_shot
+from usdskin.synthetic import make_shot
+
+FRAMES = 24
+SHOT = dict(scene="finger", width=128, height=96, frames=FRAMES, seed=1, supersample=1,
+            body_resolution=(24, 32))
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory: pytest.TempPathFactory):
+    """A 24-frame shot with a previous output (three frames tracked) beside it."""
+    files = make_shot(tmp_path_factory.mktemp("signals"), **SHOT)
+    track_shot(files.shot, overrides=dict(frame_range=(1001, 1003)))
+    return files
+
+
+def snapshot(folder: str) -> dict[str, bytes]:
+    files = {}
+    for root, _, names in os.walk(folder):
+        for n in names:
+            p = os.path.join(root, n)
+            files[os.path.relpath(p, folder)] = Path(p).read_bytes()
+    return files
+
+
+class Run:
+    """``usdskin track`` in a subprocess, its stderr collected line by line."""
+
+    def __init__(self, *argv: str) -> None:
+        self.proc = subprocess.Popen([script_path(), "track", *argv], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, ready, what: str, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                code, lines, _ = self.finish()
+                pytest.fail(f"no {what} before the run ended (exit {code}) or {timeout} s: {lines}")
+            time.sleep(0.005)
+
+    def finish(self) -> tuple[int, list[str], str]:
+        try:
+            code = self.proc.wait(timeout=60)
+            self._reader.join(timeout=10)
+            return code, self.lines, self.proc.stdout.read()
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self.proc.stdout.close()
+            self.proc.stderr.close()
+
+
+@pytest.fixture
+def copy(shot, tmp_path) -> str:
+    shutil.copytree(os.path.dirname(shot.shot), tmp_path / "shot")
+    out = tmp_path / "shot" / "shot.skin.usda"
+    assert out.is_file()  # the previous output
+    return str(tmp_path / "shot" / "shot.usda")
+
+
+def test_sigint_mid_run_leaves_the_previous_output(copy: str) -> None:
+    folder = os.path.dirname(copy)
+    before = snapshot(folder)
+    run = Run(copy, "--checkpoint-every", "0")
+    run.wait_for(lambda: any(line.startswith(f"{REFERENCE} 1/{FRAMES} frames") for line in run.lines),
+                 "the first frame")
+    run.proc.send_signal(signal.SIGINT)
+    code, lines, out = run.finish()
+    assert code == EXIT_INTERRUPTED, lines
+    assert lines[-1] == "usdskin: interrupted; no output was written", lines
+    assert "Traceback" not in "\n".join(lines) and out == ""
+    assert snapshot(folder) == before  # the previous output untouched, nothing new
+
+
+def test_sigterm_mid_run_keeps_a_complete_checkpoint(copy: str) -> None:
+    folder = os.path.dirname(copy)
+    before = snapshot(folder)
+    out = os.path.join(folder, "shot.skin.usda")
+    manifest = Path(checkpoint_folder(out), MANIFEST)
+    run = Run(copy, "--checkpoint-every", "2")
+    run.wait_for(manifest.is_file, "a checkpoint")
+    run.proc.send_signal(signal.SIGTERM)
+    code, lines, stdout = run.finish()
+    assert code == EXIT_INTERRUPTED, lines
+    assert lines[-1] == "usdskin: interrupted; no output was written", lines
+    assert "rerun with --resume to continue from it" in lines[-2], lines
+    assert stdout == "" and "Traceback" not in "\n".join(lines)
+    after = snapshot(folder)
+    ckpt = os.path.relpath(checkpoint_folder(out), folder)
+    # everything but the checkpoint is as it was: the previous output too
+    assert {k: v for k, v in after.items() if not k.startswith(ckpt + os.sep)} == before
+    names = sorted(os.listdir(checkpoint_folder(out)))
+    assert not [n for n in names if n.endswith(".tmp")], names
+    m = json.loads(manifest.read_text())
+    listed = {MANIFEST, m["requests"][0]["state"]["file"], *(c["file"] for c in m["requests"][0]["chunks"])}
+    assert set(names) == listed  # nothing but what the manifest names
+    for name in names:
+        if name.endswith(".npz"):
+            with np.load(os.path.join(checkpoint_folder(out), name), allow_pickle=False) as z:
+                assert z.files

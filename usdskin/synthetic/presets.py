@@ -1,0 +1,47 @@
+"""Named ground-truth shots: the accuracy issue's scenes, each a set of :class:`SceneParams`.
+
+``python -m usdskin.synthetic --preset NAME --out DIR`` writes one; any other option on
+the command line overrides the preset's value (``--width 128 --frames 5`` for a quick
+look). Every preset is deterministic from ``--seed``. docs/scenes.md describes each.
+"""
+
+from __future__ import annotations
+
+from ..errors import UsageError
+
+_OUTSIDE = dict(renderer="mitsuba", texture_source="photo", spp=16)
+
+#: name -> (SceneParams values, one-line description)
+PRESETS: dict[str, tuple[dict, str]] = {
+    "finger-flexing": (
+        dict(scene="finger-flexing", width=1024, height=1024, frames=25, **_OUTSIDE),
+        "an 8 cm finger flexing at three joints, seen from the back of the hand by a static "
+        "camera; the dorsal skin slides ~3 mm towards the knuckles (~0.08 mm per px)",
+    ),
+    "hand-grasping": (
+        dict(scene="hand-grasping", width=1024, height=1024, frames=40, camera_motion=True,
+             **_OUTSIDE),
+        "a flatter 12 cm hand-and-finger tube curling into a grasp (up to 125 degrees) while "
+        "the camera orbits 36 degrees and dollies in; the dorsal skin slides ~5 mm",
+    ),
+    "eye-region": (
+        dict(scene="eye-region", width=1024, height=640, frames=40, **_OUTSIDE),
+        "a fixed skull-like surround with the globe in its socket; the eyelid skin slides "
+        "over the globe in one blink (upper lid ~2 mm down, lower lid up); 1024 x 640 plates",
+    ),
+    "long": (
+        dict(scene="finger-flexing", width=1024, height=1024, frames=240, motion_cycles=4.5,
+             name="long", **_OUTSIDE),
+        "the finger-flexing scene over 240 frames: four and a half flex-and-return cycles, "
+        "to measure drift (frame 25 and the last frame are both near full flexion)",
+    ),
+}
+
+
+def preset_params(name: str, **overrides: object) -> dict:
+    """The :class:`SceneParams` values of preset ``name`` with ``overrides`` applied."""
+    if name not in PRESETS:
+        raise UsageError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    values = dict(PRESETS[name][0])
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return values
