@@ -157,7 +157,7 @@ def _print(results: list[dict], markdown: bool) -> None:
     from usdskin.timing import STAGES
 
     stages = list(STAGES) + ["plate wait"]
-    head = ["stage (median s/frame)"] + [r["name"] for r in results]
+    head = ["stage (s/frame: mean per stage, median end to end)"] + [r["name"] for r in results]
     rows = [[s] + [f"{r['stages'].get(s, 0.0):.4f}" for r in results] for s in stages]
     rows.append(["flow calls alone"] + [
         f"{r['stages'].get('predictive flow', 0.0) + r['stages'].get('corrective flow', 0.0):.4f}"

@@ -8,7 +8,6 @@ the contract's formula from the truth's cameras, not with usdskin's camera.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -34,6 +33,14 @@ from usdskin.evaluation_report import format_report
 
 OFFSET_CM = 0.05  # 0.5 mm
 DIRECTION = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+
+
+def has_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def contract_project(x: np.ndarray, cam: dict, w: int, h: int) -> np.ndarray:
@@ -165,11 +172,10 @@ def test_mm_per_px_of_a_fronto_parallel_grid():
 
 
 # ------------------------------------------------------------------ the command
-def test_eval_command_prints_table_one_and_writes_json_and_plots(cli, copied, offset, exact, tmp_path):
-    pytest.importorskip("matplotlib")
+def test_eval_command_prints_table_one_and_writes_json(cli, copied, offset, exact, tmp_path):
     truth_dir = copied[1]
-    out_json, plots = tmp_path / "r.json", tmp_path / "plots"
-    runs = cli.both("eval", offset, truth_dir, "--json", out_json, "--plots", plots, "--compare", exact)
+    out_json = tmp_path / "r.json"
+    runs = cli.both("eval", offset, truth_dir, "--json", out_json, "--compare", exact)
     for r in runs:
         assert r.code == EXIT_OK, r.err
         assert "Table I form" in r.out and "5 (last)" in r.out and "mm per px" in r.out
@@ -186,6 +192,13 @@ def test_eval_command_prints_table_one_and_writes_json_and_plots(cli, copied, of
     assert row["mm"]["rmse"] == pytest.approx(0.5, abs=2e-4)
     assert data["summary"]["mm_rmse_mean"] == pytest.approx(0.5, abs=2e-4)
     assert data["compare"]["frames"][-1]["mm"]["rmse"] < 2e-4
+
+
+def test_eval_command_draws_the_plots(cli, copied, offset, exact, tmp_path):
+    pytest.importorskip("matplotlib")
+    plots = tmp_path / "plots"
+    r = cli.inproc("eval", offset, copied[1], "--plots", plots, "--compare", exact)
+    assert r.code == EXIT_OK and "wrote 3 plots" in r.out, r.err
     for name in ("error_px.png", "error_mm.png", "heatmap_mm.png"):
         with open(plots / name, "rb") as fh:
             head = fh.read(8)
@@ -207,7 +220,7 @@ def test_eval_command_exit_codes(cli, copied, offset, tmp_path):
         (("eval", offset), EXIT_USAGE, "truth"),
     ]
     (tmp_path / "file").write_text("x")
-    if importlib.util.find_spec("matplotlib") is not None:
+    if has_matplotlib():
         cases.append((("eval", offset, truth_dir, "--plots", tmp_path / "file"), EXIT_OUTPUT, "file"))
     for argv, code, fragment in cases:
         for r in cli.both(*argv):

@@ -8,7 +8,6 @@ those optional packages.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -253,7 +252,9 @@ def test_mitsuba_plates_are_deterministic_shaded_skin():
 def test_mitsuba_missing_or_present_is_a_clean_usage_error(tmp_path):
     params = dict(preset="finger-flexing", width=32, height=32, frames=2, supersample=1,
                   body_resolution=(16, 16), skin_vertices=50, texture_source="procedural")
-    if importlib.util.find_spec("mitsuba") is None:
+    try:
+        import mitsuba  # noqa: F401
+    except ImportError:
         with pytest.raises(UsageError, match="pip install"):
             make_shot(tmp_path / "m", **params)
         assert not (tmp_path / "m").exists()

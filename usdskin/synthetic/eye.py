@@ -15,6 +15,8 @@ tubes'. Numpy only; conventions are :mod:`.scene_base`'s.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from .params import SceneParams
@@ -38,12 +40,14 @@ class HeightfieldShape:
     """A height field over the rectangle ``|x| <= x_half``, ``|y| <= y_half`` (cm).
 
     Vertex ``i * (n_x + 1) + j`` sits at ``x_j = -x_half + 2 x_half j / n_x`` and
-    ``y_i = -y_half + 2 y_half i / n_y``. Cell ``(i, j)`` gives faces ``2 c`` (corners
+    ``y_i = -y_half + 2 y_half i / n_y``; ``height(x, y)`` gives ``z`` (cm). The mesh's
+    vertices are ``(x, y, height(x, y))``. Cell ``(i, j)`` gives faces ``2 c`` (corners
     ``v00, v01, v11``, where the in-cell fractions satisfy ``fx >= fy``) and ``2 c + 1``
     (``v00, v11, v10``), ``c = i n_x + j``, counter-clockwise seen from +z.
     """
 
-    def __init__(self, x_half: float, y_half: float, n_x: int, n_y: int, height) -> None:
+    def __init__(self, x_half: float, y_half: float, n_x: int, n_y: int,
+                 height: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> None:
         self.x_half, self.y_half, self.n_x, self.n_y = x_half, y_half, n_x, n_y
         self.height = height
 

@@ -16,12 +16,12 @@ PRESETS: dict[str, tuple[dict, str]] = {
     "finger-flexing": (
         dict(scene="finger-flexing", width=1024, height=1024, frames=25, **_OUTSIDE),
         "an 8 cm finger flexing at three joints, seen from the back of the hand by a static "
-        "camera; the dorsal skin slides ~3 mm towards the knuckles (~0.08 mm per px)",
+        "camera; the dorsal skin slides ~3 mm towards the knuckles (~0.1 mm per px)",
     ),
     "hand-grasping": (
         dict(scene="hand-grasping", width=1024, height=1024, frames=40, camera_motion=True,
              **_OUTSIDE),
-        "a flatter 12 cm hand-and-finger tube curling into a grasp (up to 125 degrees) while "
+        "a flatter 12 cm hand-and-finger tube curling into a grasp (123 degrees in all) while "
         "the camera orbits 36 degrees and dollies in; the dorsal skin slides ~5 mm",
     ),
     "eye-region": (
