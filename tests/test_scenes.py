@@ -141,7 +141,7 @@ def test_skin_density_gives_a_fifty_thousand_vertex_mesh():
 def test_shot_of_a_preset_records_its_scale_and_original_shots_do_not(tmp_path):
     files = make_shot(tmp_path / "eye", preset="eye-region", width=96, height=58, frames=2,
                       renderer="raycast", texture_source="procedural", supersample=1,
-                      body_resolution=(32, 24), skin_vertices=200)
+                      body_resolution=(32, 24), skin_vertices=200, texture_width=256)
     with open(os.path.join(files.truth, "frames.json")) as fh:
         meta = json.load(fh)
     assert meta["image_size"] == [96, 58] and meta["skin_prim"] == "/World/Face/Skin"
@@ -162,7 +162,8 @@ def test_command_line_preset_with_overrides(tmp_path, capsys):
     out = tmp_path / "cli"
     assert main(["--preset", "hand-grasping", "--out", str(out), "--width", "48", "--height", "48",
                  "--frames", "2", "--renderer", "raycast", "--texture", "procedural", "--fast",
-                 "--body-resolution", "24", "24", "--skin-vertices", "100", "--no-camera-motion"]) == 0
+                 "--body-resolution", "24", "24", "--skin-vertices", "100", "--no-camera-motion",
+                 "--texture-width", "128"]) == 0
     assert "mm per px" in capsys.readouterr().out
     with open(out / "truth" / "frames.json") as fh:
         meta = json.load(fh)

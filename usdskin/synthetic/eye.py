@@ -24,7 +24,7 @@ from .scene_base import SceneBase, grid_skin, skin_grid_size
 from .slide import SkinSlide
 
 _PRESET = dict(
-    half_extent=(4.4, 3.0), n_cells=(176, 120), globe_radius=1.2, globe_depth=1.1,
+    half_extent=(5.0, 3.4), n_cells=(200, 136), globe_radius=1.2, globe_depth=1.1,
     socket_depth=0.75, socket_size=(1.55, 1.05), brow=0.45, blend=0.08,
     skin_x=(-1.9, 1.9), skin_y=(-1.5, 1.8), cell=0.12,
     upper=dict(window=(-0.7, 2.1), stretch=-0.22, drift=0.03),
