@@ -45,15 +45,17 @@ class MeshRegistration:
     """Settings of the mesh registration.
 
     smoothness: α relative to the mean data weight per vertex (dimensionless, >= 0).
-    passes: Gauss-Newton passes per frame (the first rasterises, the others remap).
+    passes: at most this many Gauss-Newton passes per frame (the first rasterises, the others
+        remap); each pass is kept only if it passes the significance test, and the first that
+        does not ends the frame, so noisy plates stop early and fast slides keep converging.
     normalize_sigma: σ in pixels of the local normalisation window.
-    significance: a frame's first pass is applied only if its cost reduction exceeds what
-        fitting pure noise would give by this many standard deviations (0: always apply).
+    significance: a pass is applied only if its cost reduction exceeds what fitting pure
+        noise would give by this many standard deviations (0: always apply, every pass).
     """
 
     smoothness: float = 20.0
     significance: float = 3.0
-    passes: int = 3
+    passes: int = 10
     normalize_sigma: float = 8.0
 
 
@@ -166,12 +168,12 @@ class MeshRegistrar:
             gx = cv2.Sobel(ref, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             r = (ref.ravel()[pix] - mov.ravel()[pix]).astype(np.float64)
-            test = k == 0 and settings.significance > 0
+            test = settings.significance > 0  # every pass: stop once what is left is noise
             slide, data_w, gain, noise = self._solve(tri, verts, beta, gx, gy, r, jac, settings, test,
                                                      slide0)
             has_data |= data_w > 0
             if test and gain <= noise[0] + settings.significance * noise[1]:
-                return uv, has_data  # no slide measurable above the noise
+                return uv, has_data  # what is left to fit is noise
             delta = np.einsum("nij,nj->ni", jac, slide)
             move = active & np.all(np.isfinite(delta), axis=1)
             uv[move] += delta[move]
