@@ -52,15 +52,6 @@ class SkinMesh:
     triangles: np.ndarray
     corner_texel: np.ndarray
 
-    def vertex_normals(self) -> np.ndarray:
-        p, t = self.rest_points, self.triangles
-        fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
-        n = np.zeros_like(p)
-        for k in range(3):
-            np.add.at(n, t[:, k], fn)
-        length = np.linalg.norm(n, axis=1, keepdims=True)
-        return n / np.where(length > 0, length, 1.0)
-
 
 @dataclass(frozen=True)
 class FrameInput:
