@@ -70,6 +70,20 @@ def relative_asset(path: str, folder: str) -> str:
     return rel if rel.startswith("../") else "./" + rel
 
 
+@dataclass(frozen=True)
+class Provenance:
+    """What the output's ``SkinTrackingAPI`` records about how a prim was tracked."""
+
+    config: TrackingConfig
+    frames: list[int]
+    body_path: str
+    camera_path: str
+    plates: Asset | None
+    texture: Asset | None
+    texture_source: str
+    flow_params: dict[str, object]
+
+
 @dataclass
 class TrackedPrim:
     """A handle on one output prim being written."""
@@ -120,19 +134,7 @@ class SkinLayerWriter:
 
     # ----------------------------------------------------------------- prims
     def define(
-        self,
-        reference_path: str,
-        out_prim_path: str,
-        *,
-        config: TrackingConfig,
-        frames: list[int],
-        body_path: str,
-        camera_path: str,
-        plates: Asset | None,
-        texture: Asset | None,
-        texture_source: str,
-        flow_params: dict[str, object],
-        to_local: dict[int, np.ndarray],
+        self, reference_path: str, out_prim_path: str, provenance: Provenance, to_local: dict[int, np.ndarray]
     ) -> TrackedPrim:
         ref = self.stage.GetPrimAtPath(reference_path)
         if self.stage.GetPrimAtPath(out_prim_path):
@@ -152,18 +154,7 @@ class SkinLayerWriter:
         self._copy_st(ref, out)
         self._copy_binding(ref, out)
         self._copy_xform(ref, out)
-        self._record(
-            out,
-            reference_path,
-            config,
-            frames,
-            body_path,
-            camera_path,
-            plates,
-            texture,
-            texture_source,
-            flow_params,
-        )
+        self._record(out, reference_path, provenance)
         vis = UsdGeom.PrimvarsAPI(out).CreatePrimvar(
             "skinTracking:visible", Sdf.ValueTypeNames.BoolArray, UsdGeom.Tokens.vertex
         )
@@ -215,20 +206,9 @@ class SkinLayerWriter:
         if order and order.HasAuthoredValue():
             dst.CreateXformOpOrderAttr().Set(order.Get())
 
-    def _record(
-        self,
-        out,
-        reference_path,
-        config,
-        frames,
-        body_path,
-        camera_path,
-        plates,
-        texture,
-        texture_source,
-        flow_params,
-    ) -> None:
+    def _record(self, out: Usd.Prim, reference_path: str, prov: Provenance) -> None:
         out.AddAppliedSchema(API)
+        config, frames, plates, texture = prov.config, prov.frames, prov.plates, prov.texture
         t = Sdf.ValueTypeNames
 
         def attr(name: str, typ: Sdf.ValueTypeName, value: object) -> Usd.Attribute:
@@ -239,18 +219,18 @@ class SkinLayerWriter:
             a.Set(value)
             return a
 
-        out.CreateRelationship("skinTracking:body", False).SetTargets([Sdf.Path(body_path)])
-        out.CreateRelationship("skinTracking:camera", False).SetTargets([Sdf.Path(camera_path)])
+        out.CreateRelationship("skinTracking:body", False).SetTargets([Sdf.Path(prov.body_path)])
+        out.CreateRelationship("skinTracking:camera", False).SetTargets([Sdf.Path(prov.camera_path)])
         out.CreateRelationship("skinTracking:source", False).SetTargets([Sdf.Path(reference_path)])
         if plates is not None:  # plates from a time-sampled back plate stay on the camera
             attr("plates", t.Asset, Sdf.AssetPath(relative_asset(plates.absolute, self.out_dir)))
         if texture is not None:
             attr("texture", t.Asset, Sdf.AssetPath(relative_asset(texture.absolute, self.out_dir)))
-        attr("textureSource", t.Token, texture_source)
+        attr("textureSource", t.Token, prov.texture_source)
         flow = attr("flow", t.Token, config.flow)
-        if flow_params:
+        if prov.flow_params:
             # a key path: customData {usdskin: {params: {...}}}, read back with GetCustomDataByKey
-            flow.SetCustomDataByKey("usdskin:params", {k: _plain(v) for k, v in flow_params.items()})
+            flow.SetCustomDataByKey("usdskin:params", {k: _plain(v) for k, v in prov.flow_params.items()})
         attr("lambda", t.Float, float(config.lambda_))
         attr("driftCorrection", t.Bool, bool(config.drift_correction))
         attr("bodyMap", t.Token, config.body_map)

@@ -18,7 +18,7 @@ from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow import get_backend
 from .frame_quality import ForwardBackwardFlow, FrameGuard
-from .layer_writer import SkinLayerWriter, check_output_path, default_output_path
+from .layer_writer import Provenance, SkinLayerWriter, check_output_path, default_output_path
 from .plates import PlateSequence
 from .schema import ensure_schema_registered
 from .shot_reader import Request, ShotReader, find_requests
@@ -177,19 +177,9 @@ def _track_request(
     parent = req.prim_path.rsplit("/", 1)
     out_prim = f"{parent[0]}/{parent[1]}_tracked"
     to_local = {f: reader.world_to_skin(req, f) for f in req.frames}
-    handle = writer.define(
-        req.prim_path,
-        out_prim,
-        config=cfg,
-        frames=req.frames,
-        body_path=req.body_path,
-        camera_path=req.camera_path,
-        plates=req.plates_asset,
-        texture=req.texture_asset,
-        texture_source=req.texture_source,
-        flow_params=backend.params(),
-        to_local=to_local,
-    )
+    provenance = Provenance(cfg, req.frames, req.body_path, req.camera_path, req.plates_asset,
+                            req.texture_asset, req.texture_source, backend.params())
+    handle = writer.define(req.prim_path, out_prim, provenance, to_local)
     for rec in restored:  # frames tracked before the checkpoint, authored as they were
         writer.author_frame(handle, rec.frame, rec.points, rec.visible, rec.confidence)
     done = prog.done
