@@ -150,7 +150,7 @@ class MeshRegistrar:
         h, w = mask.shape
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        slide0 = None
+        traces = None  # tr((H+R)⁻¹H) and tr(((H+R)⁻¹H)²), estimated on the first pass
         for k in range(settings.passes):
             if k == 0:
                 image = image0
@@ -169,23 +169,29 @@ class MeshRegistrar:
             gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             r = (ref.ravel()[pix] - mov.ravel()[pix]).astype(np.float64)
             test = settings.significance > 0  # every pass: stop once what is left is noise
-            slide, data_w, gain, noise = self._solve(tri, verts, beta, gx, gy, r, jac, settings, test,
-                                                     slide0)
+            slide, data_w, gain, traces = self._solve(tri, verts, beta, gx, gy, r, jac, settings,
+                                                      test and traces is None, traces)
             has_data |= data_w > 0
-            if test and gain <= noise[0] + settings.significance * noise[1]:
-                return uv, has_data  # what is left to fit is noise
+            if test:
+                sigma2 = float(np.mean(r**2))
+                noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
+                if gain <= noise_mean + settings.significance * noise_std:
+                    return uv, has_data  # what is left to fit is noise
             delta = np.einsum("nij,nj->ni", jac, slide)
             move = active & np.all(np.isfinite(delta), axis=1)
             uv[move] += delta[move]
         return uv, has_data
 
-    def _solve(self, tri, verts, beta, gx, gy, r, jac, settings, significance, x0):
+    def _solve(self, tri, verts, beta, gx, gy, r, jac, settings, estimate_traces, traces):
         """Normal equations, summed per triangle and scattered into the fixed pattern.
 
-        Returns ``(slide (n, 2), data weight per vertex (n,), gain, (noise mean, std))``:
-        ``gain = bᵀ(H + R)⁻¹b`` is the drop in the linearised cost; fitting residuals that
-        are pure noise of variance σ² gains ``σ² tr((H + R)⁻¹H)`` on average, with a
-        standard deviation ``σ² sqrt(2 tr(((H + R)⁻¹H)²))`` (Hutchinson estimates).
+        Returns ``(slide (n, 2), data weight per vertex (n,), gain, traces)``: ``gain =
+        bᵀ(H + R)⁻¹b`` is the drop in the linearised cost; fitting residuals that are pure
+        noise of variance σ² gains ``σ² tr((H + R)⁻¹H)`` on average, with a standard
+        deviation ``σ² sqrt(2 tr(((H + R)⁻¹H)²))``. With ``estimate_traces`` the two traces
+        are estimated (Hutchinson probes, solved in the same block as the correction);
+        otherwise ``traces`` from the frame's first pass are returned unchanged: later passes
+        see nearly the same pixels and gradients, so ``H + R`` barely changes.
         """
         n, f = self.n, len(self.triangles)
         gg = (gx * gx, gx * gy, gy * gy)
@@ -218,20 +224,16 @@ class MeshRegistrar:
         a_mat = self.matrix(full)
         inv_diag = 1.0 / a_mat.diagonal()
         columns = [rhs]
-        if significance:  # the noise statistic's probes ride along in the same solve
+        if estimate_traces:  # the noise statistic's probes ride along in the same solve
             z = np.random.default_rng(0).choice([-1.0, 1.0], size=(2 * n, _PROBES))
             columns.append(h @ z)
         sol = block_pcg(a_mat, np.column_stack(columns), inv_diag, _CG_TOL, _CG_MAXITER)
         delta = sol[:, 0]
         gain = float(rhs @ delta)
-        noise = (0.0, 0.0)
-        if significance:
-            sigma2 = float(np.mean(r**2))
+        if estimate_traces:
             hz = sol[:, 1:]
-            tr1 = float(np.mean(np.sum(z * hz, axis=0)))
-            tr2 = float(np.mean(np.sum(hz * hz, axis=0)))
-            noise = (sigma2 * tr1, sigma2 * np.sqrt(2.0 * max(tr2, 0.0)))
-        return delta.reshape(n, 2), data_w, gain, noise
+            traces = (float(np.mean(np.sum(z * hz, axis=0))), float(np.mean(np.sum(hz * hz, axis=0))))
+        return delta.reshape(n, 2), data_w, gain, traces
 
 
 def block_pcg(
