@@ -134,7 +134,7 @@ class SkinTracker:
         with times("body map"):
             anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
             anchor_uv, _ = cam.project(anchor_pts)
-            visible = self._visibility(cam, body)
+            visible = self._visibility(cam, body, anchor_pts)
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
@@ -151,11 +151,11 @@ class SkinTracker:
         correction = np.zeros(len(uv_t))
         if self.config.drift_correction and visible.any() and self.config.correction == "mesh":
             settings = MeshRegistration(smoothness=self.config.smoothness)
-            jac = self._tangent_jacobian(cam, body)
+            jac = self._tangent_jacobian(cam, body, anchor_pts)
 
             def warp(u: np.ndarray):
                 with times("warp"):
-                    return self._synthesize(cam, body, u, visible)
+                    return self._synthesize(cam, body, u, visible, anchor_pts)
 
             for _ in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
@@ -167,7 +167,7 @@ class SkinTracker:
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
-                    synth = self._synthesize(cam, body, uv_t, visible)
+                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts)
                 with times("corrective flow"):
                     wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
                 applied &= visible
@@ -207,9 +207,13 @@ class SkinTracker:
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
     # ------------------------------------------------------------------ helpers
-    def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray):
-        anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
-        _, depth = cam.project(anchor_pts)
+    def _anchor_points(self, body: BodySurface, anchor_pts: np.ndarray | None) -> np.ndarray:
+        """The vertices' body-surface points on ``body``; ``step`` computes them once per frame."""
+        return anchor_pts if anchor_pts is not None else body.points_at(self._anchor_tri, self._anchor_bary)
+
+    def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray,
+                    anchor_pts: np.ndarray | None = None):
+        _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
         enabled = np.all(visible[tris], axis=1)
         # a triangle seen from behind, or folded over in the image, must not paint
@@ -220,9 +224,10 @@ class SkinTracker:
                            (cam.width, cam.height), enabled=enabled)
         return synth
 
-    def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface) -> np.ndarray:
+    def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface,
+                          anchor_pts: np.ndarray | None = None) -> np.ndarray:
         """``(N, 2, 2)``: pixels per scene unit of slide along two tangent directions of the body."""
-        pts = body.points_at(self._anchor_tri, self._anchor_bary)
+        pts = self._anchor_points(body, anchor_pts)
         n = body.face_normals[self._anchor_tri]
         helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
         e1 = np.cross(n, helper)
@@ -230,9 +235,10 @@ class SkinTracker:
         e2 = np.cross(n, e1)
         return cam.jacobian(pts) @ np.stack([e1, e2], axis=2)
 
-    def _visibility(self, cam: PinholeCamera, body: BodySurface) -> np.ndarray:
+    def _visibility(self, cam: PinholeCamera, body: BodySurface,
+                    anchor_pts: np.ndarray | None = None) -> np.ndarray:
         """Vertices whose body-surface point is on the plate, facing the camera and unoccluded."""
-        pts = body.points_at(self._anchor_tri, self._anchor_bary)
+        pts = self._anchor_points(body, anchor_pts)
         uv, depth = cam.project(pts)
         to_cam = cam.center - pts
         dist = np.linalg.norm(to_cam, axis=1)
