@@ -231,7 +231,8 @@ def test_the_format_is_plain_data(copy: str) -> None:
         assert np.all((z["confidence"] >= 0) & (z["confidence"] <= 1))
     with np.load(os.path.join(folder, "r0-state-1006.npz"), allow_pickle=False) as z:
         assert sorted(z.files) == ["anchor_bary", "anchor_tri", "uv", "visible"]
-        assert z["uv"].shape == (n, 2) and z["anchor_bary"].shape == (n, 3)
+        tracked = len(z["uv"])  # the reference's vertices first, then the refined skin's
+        assert tracked > n and z["uv"].shape == (tracked, 2) and z["anchor_bary"].shape == (tracked, 3)
 
 
 def test_checkpoint_every_default_is_documented(cli: Cli) -> None:

@@ -47,6 +47,8 @@ FALLBACKS = {
     "skinTracking:prediction": "body",
     "skinTracking:correction": "mesh",
     "skinTracking:smoothness": 20.0,
+    "skinTracking:gridSpacing": 10.0,
+    "skinTracking:refineEdge": 4.0,
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
@@ -349,6 +351,7 @@ def test_schema_fallbacks_are_the_tracking_config_defaults():
     pairs = {"flow": "flow", "lambda": "lambda_", "driftCorrection": "drift_correction",
              "bodyMap": "body_map", "initImage": "init_image",
              "correctionIterations": "correction_iterations", "prediction": "prediction",
-             "correction": "correction", "smoothness": "smoothness"}
+             "correction": "correction", "smoothness": "smoothness", "gridSpacing": "grid_spacing",
+             "refineEdge": "refine_edge"}
     for attr, field in pairs.items():
         assert props[f"skinTracking:{attr}"].fallback == pytest.approx(getattr(cfg, field)), attr

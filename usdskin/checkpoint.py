@@ -28,8 +28,9 @@ own space, exactly as authored), ``visible (K, N)`` bool, ``confidence (K,)`` fl
 ``stats (K, 3)`` float64 (mean and max correction in pixels, fraction of vertices
 tracked) and ``flags (K,)`` int8 (0 a good frame, 1 flagged, 2 flagged and fell back to
 the body). A state holds the arrays of :meth:`usdskin.tracker.SkinTracker.export_state`
-(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``); the previous plate is read again
-from disk.
+(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``), one row per vertex the tracker
+works on (the reference's first, then those of :mod:`usdskin.refine`); the previous
+plate is read again from disk.
 
 The fingerprint is the shot's path and the SHA-256 of every layer file the stage uses,
 the output path and ``--no-sublayer``, and for every request its prim, resolved

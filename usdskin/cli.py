@@ -56,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
     )
     t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
+    t.add_argument("--refine-edge", type=float, metavar="PX",
+                   help="split skin triangles internally to at most PX on the plate (0: off)")
+    t.add_argument("--grid-spacing", type=float, metavar="PX",
+                   help="plate pixels between the registration's lattice nodes on dense meshes "
+                        "(0: one per vertex)")
     t.add_argument(
         "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
     )
@@ -163,6 +168,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         prediction=args.prediction,
         correction=args.correction,
         smoothness=args.smoothness,
+        grid_spacing=args.grid_spacing,
+        refine_edge=args.refine_edge,
         drift_correction=False if args.no_drift_correction else None,
     )
     bars: dict[str, Progress] = {}

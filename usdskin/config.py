@@ -49,7 +49,16 @@ class TrackingConfig:
         ``mesh``: ``w_c`` by registering the atlas to the plate directly on the skin mesh
         (:mod:`usdskin.mesh_registration`).
     smoothness:
-        Mesh registration's α, relative to the data weight per vertex (``>= 0``).
+        Mesh registration's α, relative to the data weight per unknown (``>= 0``).
+    grid_spacing:
+        Plate pixels between the nodes of the atlas lattice that carries the mesh
+        registration's unknowns when the skin mesh is denser than that
+        (:mod:`usdskin.control_grid`); ``0``: one unknown per vertex whatever the mesh.
+    refine_edge:
+        The tracker splits the skin's triangles (internally; the output keeps the
+        reference's topology) until their median edge on the first plate is at most this
+        many pixels, so the affine atlas warp follows the curved body
+        (:mod:`usdskin.refine`); ``0``: track the reference mesh as it is.
     """
 
     flow: str = "dis"
@@ -62,6 +71,8 @@ class TrackingConfig:
     prediction: str = "body"
     correction: str = "mesh"
     smoothness: float = 20.0
+    grid_spacing: float = 10.0
+    refine_edge: float = 4.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
@@ -76,6 +87,11 @@ class TrackingConfig:
             raise UsageError(f"correction {self.correction!r} is not one of {', '.join(CORRECTIONS)}")
         if not (0.0 <= self.smoothness < float("inf")):
             raise UsageError(f"smoothness must be a finite number >= 0, got {self.smoothness}")
+        if not (0.0 <= self.grid_spacing < float("inf")):
+            raise UsageError(f"grid spacing must be a finite number of pixels >= 0, got {self.grid_spacing}")
+        if not (0.0 <= self.refine_edge < float("inf")) or 0.0 < self.refine_edge < 1.0:
+            raise UsageError(
+                f"refine edge must be 0 (off) or a finite number of pixels >= 1, got {self.refine_edge}")
         if self.correction_iterations < 1:
             raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
         if self.frame_range is not None:

@@ -239,6 +239,8 @@ class SkinLayerWriter:
         attr("prediction", t.Token, config.prediction)
         attr("correction", t.Token, config.correction)
         attr("smoothness", t.Float, float(config.smoothness))
+        attr("gridSpacing", t.Float, float(config.grid_spacing))
+        attr("refineEdge", t.Float, float(config.refine_edge))
         attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
         attr("version", t.String, __version__)
 

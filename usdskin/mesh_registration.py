@@ -31,8 +31,12 @@ import cv2
 import numpy as np
 import scipy.sparse as sp
 
+from .control_grid import BlockPattern, ControlGrid
 from .drift_correction import Synthesized, masked_normalize
+from .raster import sample_image
 
+#: The atlas lattice has at least this many cells across the skin's extent on the plate.
+MIN_CELLS_ACROSS = 20
 #: Random probes for the trace estimate of the significance test.
 _PROBES = 8
 #: Relative residual at which the conjugate-gradient solves stop.
@@ -51,60 +55,61 @@ class MeshRegistration:
     normalize_sigma: σ in pixels of the local normalisation window.
     significance: a pass is applied only if its cost reduction exceeds what fitting pure
         noise would give by this many standard deviations (0: always apply, every pass).
+    grid_px: node spacing in plate pixels of the atlas lattice (:mod:`usdskin.control_grid`)
+        that carries the unknowns when the mesh is denser than that; 0: one per vertex.
     """
 
     smoothness: float = 20.0
     significance: float = 3.0
     passes: int = 10
     normalize_sigma: float = 8.0
-
-
-def edge_laplacian(triangles: np.ndarray, n: int) -> sp.csr_matrix:
-    """Unweighted graph Laplacian ``(n, n)`` of the triangle mesh's edges."""
-    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    w = np.ones(len(e))
-    adj = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
-    deg = np.asarray(adj.sum(axis=1)).ravel()
-    return (sp.diags(deg) - adj).tocsr()
+    grid_px: float = 0.0
 
 
 class MeshRegistrar:
-    """The registration's sparse pattern for one skin mesh, built once and reused every frame.
+    """The registration's unknowns and sparse pattern for one skin mesh, built once.
 
-    Unknowns are two per vertex (``2n``); every pair of vertices sharing a triangle gets a
-    2×2 block. ``slot`` maps each triangle's ``(a, b, p, q)`` entry to its place in the
-    CSR data array, so a frame's matrix is one ``bincount``.
+    Per vertex (``2n`` unknowns, every pair of vertices sharing a triangle coupled) or,
+    when the mesh is denser than ``grid_px`` plate pixels per vertex and the atlas
+    positions ``corner_texel (F, 3, 2)`` are given, on a :class:`ControlGrid` over the
+    atlas (the choice is made on the first frame and kept for the shot, so every frame
+    is solved alike).
     """
 
-    def __init__(self, triangles: np.ndarray, n: int) -> None:
+    def __init__(self, triangles: np.ndarray, n: int, corner_texel: np.ndarray | None = None) -> None:
         self.triangles = np.asarray(triangles, np.int64)
         self.n = n
+        self.corner_texel = corner_texel
         t = self.triangles
-        a_idx, b_idx = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-        vi = t[:, a_idx.ravel()]  # (F, 9)
-        vj = t[:, b_idx.ravel()]
-        p, q = np.meshgrid(np.arange(2), np.arange(2), indexing="ij")
-        rows = (2 * vi[:, :, None] + p.ravel()[None, None, :]).ravel()  # (F*9*4,)
-        cols = (2 * vj[:, :, None] + q.ravel()[None, None, :]).ravel()
-        diag = np.arange(2 * n)
-        key = np.concatenate([rows, diag]) * (2 * n) + np.concatenate([cols, diag])
-        ukey, inverse = np.unique(key, return_inverse=True)
-        self.slot = inverse[: rows.size]
-        self.diag_slot = inverse[rows.size:]
-        r, c = np.divmod(ukey, 2 * n)
-        self.pattern = sp.csr_matrix((np.zeros(len(ukey)), (r, c)), shape=(2 * n, 2 * n))
-        self.pattern.sort_indices()
-        # CSR order equals sorted-key order, so slots index .data directly
-        lap = sp.kron(edge_laplacian(t, n), sp.eye(2), format="coo")
-        lkey = lap.row.astype(np.int64) * (2 * n) + lap.col
-        self.lap_data = np.zeros(len(ukey))
-        np.add.at(self.lap_data, np.searchsorted(ukey, lkey), lap.data)
+        self.vertex_system = BlockPattern(t, n, np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]))
+        self.grid: ControlGrid | None = None
+        self._grid_decided = False
 
-    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
-        m = self.pattern.copy()
-        m.data = data
-        return m
+    def control_grid(self, uv: np.ndarray, grid_px: float) -> ControlGrid | None:
+        """The lattice to solve on, or ``None`` for per-vertex unknowns (decided once)."""
+        if self._grid_decided:
+            return self.grid
+        self._grid_decided = True
+        if grid_px <= 0 or self.corner_texel is None:
+            return None
+        px = np.asarray(uv, np.float64)
+        finite = np.all(np.isfinite(px), axis=1)
+        if not finite.any():
+            return None
+        # never coarser than MIN_CELLS_ACROSS cells over the skin's longer side on the plate
+        grid_px = min(grid_px, float(np.ptp(px[finite], axis=0).max()) / MIN_CELLS_ACROSS)
+        corners = px[self.triangles]
+        edge_px = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)
+        ok = np.all(np.isfinite(edge_px), axis=1)
+        edge = float(np.median(edge_px[ok])) if ok.any() else 0.0
+        if edge <= 0 or edge >= grid_px:
+            return None  # the mesh is no finer than the lattice would be
+        texel = np.asarray(self.corner_texel, np.float64)
+        edge_tx = np.linalg.norm(texel - np.roll(texel, 1, axis=1), axis=2)
+        good = ok[:, None] & (edge_px > 1e-6)
+        texels_per_px = float(np.median(edge_tx[good] / edge_px[good]))
+        self.grid = ControlGrid(texel, self.triangles, self.n, grid_px * texels_per_px)
+        return self.grid
 
     # ------------------------------------------------------------------ frame
     def register(
@@ -149,6 +154,10 @@ class MeshRegistrar:
         beta = bary_img.reshape(-1, 3)[pix].astype(np.float64)
         h, w = mask.shape
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
+        grid = self.control_grid(uv0, settings.grid_px)
+        if grid is not None:
+            return self._register_on_lattice(grid, image0, mask, mov, pix, tri, beta, jac, uv0, active,
+                                             settings)
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         traces = None  # tr((H+R)⁻¹H) and tr(((H+R)⁻¹H)²), estimated on the first pass
         for k in range(settings.passes):
@@ -211,17 +220,18 @@ class MeshRegistrar:
         jt = jac[self.triangles]  # (F, 3, 2, 2): pixels per unknown
         jt_t = np.swapaxes(jt, -1, -2)
         blocks = jt_t[:, :, None] @ s @ jt[:, None, :]  # Jᵀ S J, (F, 3, 3, 2, 2)
-        data = np.bincount(self.slot, weights=blocks.reshape(-1), minlength=len(self.lap_data))
+        system = self.vertex_system
+        data = np.bincount(system.slot, weights=blocks.reshape(-1), minlength=len(system.laplacian))
         rhs_t = (jt_t @ rg[..., None])[..., 0]
         rhs = np.zeros(2 * n)
         np.add.at(rhs, (2 * self.triangles[:, :, None] + np.arange(2)).reshape(-1), rhs_t.reshape(-1))
-        diag = data[self.diag_slot]
+        diag = data[system.diag_slot]
         data_w = diag[0::2] + diag[1::2]
         scale = float(np.mean(data_w[data_w > 0])) if np.any(data_w > 0) else 1.0
-        full = data + self.lap_data * (settings.smoothness * scale)
-        full[self.diag_slot] += 1e-3 * scale
-        h = self.matrix(data)
-        a_mat = self.matrix(full)
+        full = data + system.laplacian * (settings.smoothness * scale)
+        full[system.diag_slot] += 1e-3 * scale
+        h = system.matrix(data)
+        a_mat = system.matrix(full)
         inv_diag = 1.0 / a_mat.diagonal()
         columns = [rhs]
         if estimate_traces:  # the noise statistic's probes ride along in the same solve
@@ -234,6 +244,64 @@ class MeshRegistrar:
             hz = sol[:, 1:]
             traces = (float(np.mean(np.sum(z * hz, axis=0))), float(np.mean(np.sum(hz * hz, axis=0))))
         return delta.reshape(n, 2), data_w, gain, traces
+
+    def _register_on_lattice(
+        self, grid: ControlGrid, image0: np.ndarray, mask: np.ndarray, mov: np.ndarray, pix: np.ndarray,
+        tri: np.ndarray, beta: np.ndarray, jac: np.ndarray, uv0: np.ndarray, active: np.ndarray,
+        settings: MeshRegistration,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`register`'s passes with the slide on the atlas lattice, inverse compositional.
+
+        The residual of a pass is ``I*(x) - I(x + d(x))``: the plate is sampled where the
+        slide so far ``d`` says each pixel of ``I*`` now is, so the linearisation is always
+        about ``I*``'s own, fixed gradients (Baker & Matthews' inverse compositional
+        Lucas-Kanade). ``H + R`` is therefore built and factorised once per frame, and a
+        later pass costs one sample of the plate and one back-substitution.
+        """
+        n = self.n
+        texel = np.einsum("mk,mkc->mc", beta, np.asarray(self.corner_texel, np.float64)[tri])
+        samples, inside = grid.samples(texel)
+        pix, tri, beta = pix[inside], tri[inside], beta[inside]
+        has_data = np.zeros(n, bool)
+        if pix.size == 0:
+            return uv0.copy(), has_data
+        pixel_jac = np.einsum("mk,mkij->mij", beta, jac[self.triangles[tri]])  # pixels per unit of slide
+        ref0 = masked_normalize(image0, mask, settings.normalize_sigma)
+        gx = cv2.Sobel(ref0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
+        gy = cv2.Sobel(ref0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
+        grad = np.stack([pixel_jac[:, 0, 0] * gx + pixel_jac[:, 1, 0] * gy,
+                         pixel_jac[:, 0, 1] * gx + pixel_jac[:, 1, 1] * gy], axis=1)
+        template = ref0.ravel()[pix].astype(np.float64)
+        r = template - mov.ravel()[pix].astype(np.float64)
+        data, rhs = grid.normal_equations(samples, grad, r)
+        system = grid.factorize(data, settings.smoothness)
+        has_data = grid.to_vertices @ system.node_weight > 0
+        test = settings.significance > 0
+        if test:  # the noise statistic's traces, from random probes through the one factorisation
+            z = np.random.default_rng(0).choice([-1.0, 1.0], size=(2 * grid.nodes, _PROBES))
+            hz = system.solve(system.data_matrix @ z)
+            traces = (float(np.mean(np.sum(z * hz, axis=0))), float(np.mean(np.sum(hz * hz, axis=0))))
+        rows, cols = np.divmod(pix, mask.shape[1])
+        centres = np.stack([cols + 0.5, rows + 0.5], axis=1)
+        total = np.zeros((grid.nodes, 2))
+        for k in range(settings.passes):
+            if k > 0:  # the plate where the slide so far has moved each pixel of I*
+                disp = grid.pixel_motion(samples, total, pixel_jac)
+                r = template - sample_image(mov, centres + disp).astype(np.float64)
+                rhs = grid.gradient(samples, grad, r)
+            step = system.solve(rhs[:, None])[:, 0].reshape(-1, 2)
+            gain = float(rhs @ step.ravel())
+            if test:
+                sigma2 = float(np.mean(r**2))
+                noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
+                if gain <= noise_mean + settings.significance * noise_std:
+                    break  # what is left to fit is noise
+            total += step
+        uv = uv0.copy()
+        delta = np.einsum("nij,nj->ni", jac, grid.to_vertices @ total)
+        move = active & np.all(np.isfinite(delta), axis=1)
+        uv[move] += delta[move]
+        return uv, has_data
 
 
 def block_pcg(

@@ -20,6 +20,7 @@ from .flow import get_backend
 from .frame_quality import ForwardBackwardFlow, FrameGuard
 from .layer_writer import Provenance, SkinLayerWriter, check_output_path, default_output_path
 from .plates import PlateSequence
+from .refine import refine_skin
 from .schema import ensure_schema_registered
 from .shot_reader import Request, ShotReader, find_requests
 from .texture import Texture, bake_texture, load_texture
@@ -167,7 +168,12 @@ def _track_request(
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
     _check_on_body(reader, req, body0, rest)
     texture = _texture(req, cameras[first], rest, req.plates.read(first))
-    skin = SkinMesh(rest, req.skin.triangulation.triangles, texture.st_to_texel(req.skin.corner_st))
+    fine = refine_skin(rest, req.skin.triangulation.triangles, texture.st_to_texel(req.skin.corner_st),
+                       cameras[first].project(rest)[0], body0, cfg.refine_edge)
+    if fine.levels:
+        log.debug("%s: tracking %d vertices (%d split levels) for the %d of the reference",
+                 req.prim_path, len(fine.points), fine.levels, fine.original)
+    skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, cameras[first].project(fine.points)[0])
     backend = get_backend(cfg.flow)
     uses_flow = cfg.prediction == "flow" or (cfg.drift_correction and cfg.correction == "flow")
     checked = ForwardBackwardFlow(backend) if uses_flow else None
@@ -203,7 +209,7 @@ def _track_request(
             body = body0 if k == 0 else BodySurface(reader.body_points(req, f), req.body_triangles)
         fin = FrameInput(f, cameras[f], body, plate)
         g = guard.start(fin) if k == 0 else guard.step(fin)
-        res = g.result
+        res = g.result.head(fine.original)
         with times("usd write"):
             local = writer.write_frame(handle, f, res.points, res.visible, g.confidence)
         stats = (res.mean_correction, res.max_correction, float(res.visible.mean()))

@@ -15,10 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
-
-_BUCKETS = (2, 4, 8, 16, 32, 64, 128)
-_MAX_CANDIDATES = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -51,80 +49,56 @@ def rasterize(
         Triangles to draw (others are skipped, e.g. back-facing or not visible).
     """
     width, height = int(size[0]), int(size[1])
-    xy = np.asarray(corner_xy, np.float64)
-    z = np.asarray(corner_depth, np.float64)
+    xy = np.ascontiguousarray(corner_xy, np.float64)
+    z = np.ascontiguousarray(corner_depth, np.float64)
     ok = np.all(np.isfinite(xy), axis=(1, 2)) & np.all(np.isfinite(z), axis=1)
     if enabled is not None:
         ok &= np.asarray(enabled, bool)
-    tri_ids = np.flatnonzero(ok)
-    xy, z = xy[tri_ids], z[tri_ids]
-    x0 = np.ceil(xy[:, :, 0].min(1) - 0.5).astype(np.int64)
-    x1 = np.floor(xy[:, :, 0].max(1) - 0.5).astype(np.int64)
-    y0 = np.ceil(xy[:, :, 1].min(1) - 0.5).astype(np.int64)
-    y1 = np.floor(xy[:, :, 1].max(1) - 0.5).astype(np.int64)
-    x0, y0 = np.maximum(x0, 0), np.maximum(y0, 0)
-    x1, y1 = np.minimum(x1, width - 1), np.minimum(y1, height - 1)
-    e1 = xy[:, 1] - xy[:, 0]
-    e2 = xy[:, 2] - xy[:, 0]
-    area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    keep = (x1 >= x0) & (y1 >= y0) & (np.abs(area) > 1e-12)
-    extent = np.maximum(x1 - x0, y1 - y0) + 1
+    triangle = np.full((height, width), -1, np.int32)
+    bary = np.zeros((height, width, 3), np.float32)
+    _scan(xy, z, ok, triangle, bary, np.full((height, width), np.inf))
+    return Raster(triangle, bary)
 
-    zbuf = np.full(width * height, np.inf)
-    parts: list[tuple[np.ndarray, ...]] = []
-    lower = 0
-    for k in (*_BUCKETS, None):
-        sel = keep & (extent > lower) & (extent <= k if k is not None else True)
-        lower = k if k is not None else lower
-        idx = np.flatnonzero(sel)
-        if idx.size == 0:
+
+@numba.njit(cache=True, nogil=True)
+def _scan(xy, z, ok, triangle, bary, zbuf):  # pragma: no cover - compiled
+    """Every enabled triangle over the pixel centres in its bounding box, nearest kept.
+
+    Compiled: a production skin has ~100k triangles of a few pixels each, where
+    per-triangle work in numpy costs more than the pixels themselves. Ties in depth go
+    to the later triangle.
+    """
+    height, width = zbuf.shape
+    for t in range(xy.shape[0]):
+        if not ok[t]:
             continue
-        if k is None:  # rare huge triangles: one at a time, exact size
-            for i in idx:
-                kk = int(extent[i])
-                parts.extend(_candidates(np.array([i]), kk, xy, z, x0, y0, x1, y1, area, width))
+        ax, ay = xy[t, 0, 0], xy[t, 0, 1]
+        bx, by = xy[t, 1, 0], xy[t, 1, 1]
+        cx, cy = xy[t, 2, 0], xy[t, 2, 1]
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if abs(area) <= 1e-12:
             continue
-        chunk = max(1, _MAX_CANDIDATES // (k * k))
-        for s in range(0, idx.size, chunk):
-            parts.extend(_candidates(idx[s:s + chunk], k, xy, z, x0, y0, x1, y1, area, width))
-
-    triangle = np.full(width * height, -1, np.int32)
-    bary = np.zeros((width * height, 3), np.float32)
-    if parts:
-        pix = np.concatenate([p[0] for p in parts])
-        dep = np.concatenate([p[1] for p in parts])
-        np.minimum.at(zbuf, pix, dep)
-        win = dep <= zbuf[pix]
-        pix = pix[win]
-        triangle[pix] = tri_ids[np.concatenate([p[2] for p in parts])[win]]
-        bary[pix] = np.concatenate([p[3] for p in parts])[win]
-    return Raster(triangle.reshape(height, width), bary.reshape(height, width, 3))
-
-
-def _candidates(idx, k, xy, z, x0, y0, x1, y1, area, width):
-    """Covered pixels of triangles ``idx`` whose bounding boxes fit in ``k x k``."""
-    oy, ox = np.divmod(np.arange(k * k), k)
-    px = x0[idx, None] + ox[None, :]
-    py = y0[idx, None] + oy[None, :]
-    inbox = (px <= x1[idx, None]) & (py <= y1[idx, None])
-    cx, cy = px + 0.5, py + 0.5
-    a, b, c = xy[idx, 0], xy[idx, 1], xy[idx, 2]
-    inv = 1.0 / area[idx, None]
-    w1 = ((cx - a[:, None, 0]) * (c[:, None, 1] - a[:, None, 1])
-          - (cy - a[:, None, 1]) * (c[:, None, 0] - a[:, None, 0])) * inv
-    w2 = ((b[:, None, 0] - a[:, None, 0]) * (cy - a[:, None, 1])
-          - (b[:, None, 1] - a[:, None, 1]) * (cx - a[:, None, 0])) * inv
-    w0 = 1.0 - w1 - w2
-    eps = -1e-9
-    inside = inbox & (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-    rows, cols = np.nonzero(inside)
-    if rows.size == 0:
-        return []
-    w = np.stack([w0[rows, cols], w1[rows, cols], w2[rows, cols]], axis=1)
-    tri = idx[rows]
-    depth = np.einsum("ij,ij->i", w, z[tri])
-    pix = py[rows, cols] * width + px[rows, cols]
-    return [(pix, depth, tri, w.astype(np.float32))]
+        x0 = max(int(np.ceil(min(ax, bx, cx) - 0.5)), 0)
+        x1 = min(int(np.floor(max(ax, bx, cx) - 0.5)), width - 1)
+        y0 = max(int(np.ceil(min(ay, by, cy) - 0.5)), 0)
+        y1 = min(int(np.floor(max(ay, by, cy) - 0.5)), height - 1)
+        inv = 1.0 / area
+        for py in range(y0, y1 + 1):
+            qy = py + 0.5
+            for px in range(x0, x1 + 1):
+                qx = px + 0.5
+                w1 = ((qx - ax) * (cy - ay) - (qy - ay) * (cx - ax)) * inv
+                w2 = ((bx - ax) * (qy - ay) - (by - ay) * (qx - ax)) * inv
+                w0 = 1.0 - w1 - w2
+                if w0 < -1e-9 or w1 < -1e-9 or w2 < -1e-9:
+                    continue
+                depth = w0 * z[t, 0] + w1 * z[t, 1] + w2 * z[t, 2]
+                if depth <= zbuf[py, px]:
+                    zbuf[py, px] = depth
+                    triangle[py, px] = t
+                    bary[py, px, 0] = w0
+                    bary[py, px, 1] = w1
+                    bary[py, px, 2] = w2
 
 
 def interpolate(raster: Raster, corner_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -181,6 +181,8 @@ class ShotReader:
             ("prediction", "prediction", str),
             ("correction", "correction", str),
             ("smoothness", "smoothness", float),
+            ("grid_spacing", "gridSpacing", float),
+            ("refine_edge", "refineEdge", float),
         ):
             v = get(name)
             if v is not None:

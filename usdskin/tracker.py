@@ -46,11 +46,16 @@ class SkinMesh:
         ``(F, 3)`` vertex indices (front faces counter-clockwise).
     corner_texel:
         ``(F, 3, 2)`` atlas position of each triangle corner, in texture pixels.
+    rest_uv:
+        ``(N, 2)`` pixels of the rest points on the first plate, when known: the mesh
+        registration sizes its unknowns from them once, so a resumed run solves exactly
+        as an uninterrupted one.
     """
 
     rest_points: np.ndarray
     triangles: np.ndarray
     corner_texel: np.ndarray
+    rest_uv: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,12 @@ class FrameResult:
     uv: np.ndarray
     visible: np.ndarray
     correction: np.ndarray
+
+    def head(self, n: int) -> FrameResult:
+        """The result for the first ``n`` vertices (the reference's, on a refined skin)."""
+        if n == len(self.points):
+            return self
+        return FrameResult(self.frame, self.points[:n], self.uv[:n], self.visible[:n], self.correction[:n])
 
     @property
     def mean_correction(self) -> float:
@@ -108,7 +119,9 @@ class SkinTracker:
         self._anchor_tri: np.ndarray | None = None
         self._anchor_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
-        self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points))
+        self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
+        if skin.rest_uv is not None and config.correction == "mesh":
+            self._registrar.control_grid(skin.rest_uv, config.grid_spacing)
 
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
@@ -150,7 +163,7 @@ class SkinTracker:
         uv_t = uv_star
         correction = np.zeros(len(uv_t))
         if self.config.drift_correction and visible.any() and self.config.correction == "mesh":
-            settings = MeshRegistration(smoothness=self.config.smoothness)
+            settings = MeshRegistration(smoothness=self.config.smoothness, grid_px=self.config.grid_spacing)
             jac = self._tangent_jacobian(cam, body, anchor_pts)
 
             def warp(u: np.ndarray):
