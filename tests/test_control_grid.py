@@ -117,3 +117,4 @@ def test_lattice_spacing_must_be_positive():
     pts, tris = grid_mesh(5, 0.0, 4.0)
     with pytest.raises(ValueError, match="spacing"):
         ControlGrid(pts[tris], tris, len(pts), spacing=0.0)
+

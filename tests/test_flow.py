@@ -413,3 +413,21 @@ def test_conformance_main(capsys) -> None:
     assert "translation (1.3, -0.7) px: RMSE" in capsys.readouterr().out
     assert main(["no_such_backend"]) == EXIT_USAGE
     assert "unknown flow backend" in capsys.readouterr().err
+
+
+def test_reduced_resolution_flow_brings_a_known_shift_back_in_full_pixels():
+    """Any backend at half size: a 3 px shift is still 3 px, in full-resolution pixels."""
+    from test_drift_correction import shifted, textured
+
+    from usdskin.flow import get_backend
+    from usdskin.flow.reduced import ReducedResolution
+
+    tex = textured(160, 2)
+    plate = shifted(tex, (3.0, -2.0))
+    flow = ReducedResolution(get_backend("dis"), 0.5)
+    field = flow.compute(tex, plate)
+    assert field.shape == (160, 160, 2)
+    inner = field[40:120, 40:120].reshape(-1, 2)
+    np.testing.assert_allclose(np.median(inner, axis=0), [3.0, -2.0], atol=0.15)
+    with pytest.raises(ValueError, match="flow scale"):
+        ReducedResolution(get_backend("dis"), 0.0)

@@ -49,6 +49,7 @@ FALLBACKS = {
     "skinTracking:smoothness": 20.0,
     "skinTracking:gridSpacing": 10.0,
     "skinTracking:refineEdge": 4.0,
+    "skinTracking:flowScale": 1.0,
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
@@ -352,6 +353,6 @@ def test_schema_fallbacks_are_the_tracking_config_defaults():
              "bodyMap": "body_map", "initImage": "init_image",
              "correctionIterations": "correction_iterations", "prediction": "prediction",
              "correction": "correction", "smoothness": "smoothness", "gridSpacing": "grid_spacing",
-             "refineEdge": "refine_edge"}
+             "refineEdge": "refine_edge", "flowScale": "flow_scale"}
     for attr, field in pairs.items():
         assert props[f"skinTracking:{attr}"].fallback == pytest.approx(getattr(cfg, field)), attr

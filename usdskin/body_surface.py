@@ -247,6 +247,36 @@ class BodySurface:
         pts[hit] = o[hit] + dist[hit, None] * d[hit]
         return RayHits(triangle=tri, barycentric=bary, points=pts, distance=dist)
 
+    def raycast_near(self, origins: np.ndarray, directions: np.ndarray, start: np.ndarray) -> RayHits:
+        """The hit of each ray on the surface near triangle ``start (N,)``, else its first hit.
+
+        Tracking moves a point a pixel or two a frame, so its ray nearly always meets its
+        last triangle or one a few edges away: walking there over the mesh (the same exact
+        float64 solve :meth:`raycast` refines with) replaces a BVH traversal. Rays the walk
+        does not land (``start`` ``-1``, a border, a jump across the body) are cast. The
+        walk finds the vertex's own surface, not an occluder in front of it: occlusion is
+        for the caller's visibility test.
+        """
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        start = np.asarray(start, np.int64).reshape(-1)
+        good = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (start >= 0)
+        tri = np.where(good, start, -1)
+        t, bary, dist, worst = self._refine(o, np.where(good[:, None], d, 0.0), tri)
+        landed = good & (t >= 0) & (worst <= _BARY_SLACK)
+        rest = np.flatnonzero(~landed)
+        if len(rest):
+            cast = self.raycast(o[rest], d[rest])
+            t[rest], bary[rest], dist[rest] = cast.triangle, cast.barycentric, cast.distance
+        t[~np.isfinite(dist)] = -1
+        pts = np.full((len(o), 3), np.nan)
+        hit = t >= 0
+        pts[hit] = o[hit] + dist[hit, None] * d[hit]
+        return RayHits(triangle=t, barycentric=np.where(hit[:, None], bary, np.nan), points=pts,
+                       distance=np.where(hit, dist, np.inf))
+
     # ------------------------------------------------------------------ internals
 
     def _face_cross(self) -> np.ndarray:

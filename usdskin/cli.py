@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
     t.add_argument("--refine-edge", type=float, metavar="PX",
                    help="split skin triangles internally to at most PX on the plate (0: off)")
+    t.add_argument("--flow-scale", type=float, metavar="S",
+                   help="run the flows and the registration at this fraction of the plate's resolution")
     t.add_argument("--grid-spacing", type=float, metavar="PX",
                    help="plate pixels between the registration's lattice nodes on dense meshes "
                         "(0: one per vertex)")
@@ -170,6 +172,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         smoothness=args.smoothness,
         grid_spacing=args.grid_spacing,
         refine_edge=args.refine_edge,
+        flow_scale=args.flow_scale,
         drift_correction=False if args.no_drift_correction else None,
     )
     bars: dict[str, Progress] = {}

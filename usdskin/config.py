@@ -59,6 +59,10 @@ class TrackingConfig:
         reference's topology) until their median edge on the first plate is at most this
         many pixels, so the affine atlas warp follows the curved body
         (:mod:`usdskin.refine`); ``0``: track the reference mesh as it is.
+    flow_scale:
+        Resolution, as a fraction of the plate's (``0 < s <= 1``), at which the flows and
+        the mesh registration run: 2K and 4K plates can be registered at half or quarter
+        size; the points come back in full-resolution pixels.
     """
 
     flow: str = "dis"
@@ -73,6 +77,7 @@ class TrackingConfig:
     smoothness: float = 20.0
     grid_spacing: float = 10.0
     refine_edge: float = 4.0
+    flow_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
@@ -92,6 +97,8 @@ class TrackingConfig:
         if not (0.0 <= self.refine_edge < float("inf")) or 0.0 < self.refine_edge < 1.0:
             raise UsageError(
                 f"refine edge must be 0 (off) or a finite number of pixels >= 1, got {self.refine_edge}")
+        if not (0.0 < self.flow_scale <= 1.0):
+            raise UsageError(f"flow scale must be in (0, 1], got {self.flow_scale}")
         if self.correction_iterations < 1:
             raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
         if self.frame_range is not None:

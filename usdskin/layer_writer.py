@@ -241,6 +241,7 @@ class SkinLayerWriter:
         attr("smoothness", t.Float, float(config.smoothness))
         attr("gridSpacing", t.Float, float(config.grid_spacing))
         attr("refineEdge", t.Float, float(config.refine_edge))
+        attr("flowScale", t.Float, float(config.flow_scale))
         attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
         attr("version", t.String, __version__)
 

@@ -17,6 +17,7 @@ from .checkpoint import DEFAULT_EVERY, Checkpoint, FrameRecord, RequestProgress,
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow import get_backend
+from .flow.reduced import ReducedResolution
 from .frame_quality import ForwardBackwardFlow, FrameGuard
 from .layer_writer import Provenance, SkinLayerWriter, check_output_path, default_output_path
 from .plates import PlateSequence
@@ -175,6 +176,8 @@ def _track_request(
                  req.prim_path, len(fine.points), fine.levels, fine.original)
     skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, cameras[first].project(fine.points)[0])
     backend = get_backend(cfg.flow)
+    if cfg.flow_scale < 1.0:
+        backend = ReducedResolution(backend, cfg.flow_scale)
     uses_flow = cfg.prediction == "flow" or (cfg.drift_correction and cfg.correction == "flow")
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)

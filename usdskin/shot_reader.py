@@ -183,6 +183,7 @@ class ShotReader:
             ("smoothness", "smoothness", float),
             ("grid_spacing", "gridSpacing", float),
             ("refine_edge", "refineEdge", float),
+            ("flow_scale", "flowScale", float),
         ):
             v = get(name)
             if v is not None:

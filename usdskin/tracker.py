@@ -12,9 +12,11 @@ Nothing here imports ``pxr``: the pipeline hands in cameras, body surfaces and p
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .body_map import lift
@@ -119,6 +121,7 @@ class SkinTracker:
         self._anchor_tri: np.ndarray | None = None
         self._anchor_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
+        self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
         if skin.rest_uv is not None and config.correction == "mesh":
             self._registrar.control_grid(skin.rest_uv, config.grid_spacing)
@@ -164,15 +167,18 @@ class SkinTracker:
         correction = np.zeros(len(uv_t))
         if self.config.drift_correction and visible.any() and self.config.correction == "mesh":
             settings = MeshRegistration(smoothness=self.config.smoothness, grid_px=self.config.grid_spacing)
-            jac = self._tangent_jacobian(cam, body, anchor_pts)
+            # at a reduced resolution the plate, camera and atlas are scaled alike (flow_scale)
+            rcam, rplate, texture, px_scale = self._at_flow_scale(cam, plate)
+            jac = self._tangent_jacobian(rcam, body, anchor_pts)
 
             def warp(u: np.ndarray):
                 with times("warp"):
-                    return self._synthesize(cam, body, u, visible, anchor_pts)
+                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture)
 
             for _ in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
-                uv_new, _ = self._registrar.register(warp, plate, uv_t, visible, settings, jac)
+                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible, settings, jac)
+                uv_new = uv_new / px_scale
                 # the registration's own time, without the warps it asked for
                 times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
                 correction += np.linalg.norm(uv_new - uv_t, axis=1)
@@ -194,10 +200,11 @@ class SkinTracker:
         if visible.any():
             idx = np.flatnonzero(visible)
             with times("body map"):
-                ray = lift("raycast", cam, body, uv_t[idx])
-                near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.valid
+                # each point's own surface, walked to from its last triangle (a cast where that fails)
+                ray = body.raycast_near(*cam.rays(uv_t[idx]), self._anchor_tri[idx])
+                near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.hit
                 if self.config.body_map == "raycast":
-                    m, mvalid = ray.points, ray.valid
+                    m, mvalid = ray.points, ray.hit
                 else:
                     other = lift(self.config.body_map, cam, body, uv_t[idx])
                     m, mvalid = other.points, other.valid
@@ -224,8 +231,26 @@ class SkinTracker:
         """The vertices' body-surface points on ``body``; ``step`` computes them once per frame."""
         return anchor_pts if anchor_pts is not None else body.points_at(self._anchor_tri, self._anchor_bary)
 
+    def _at_flow_scale(self, cam: PinholeCamera, plate: np.ndarray
+                       ) -> tuple[PinholeCamera, np.ndarray, np.ndarray, np.ndarray]:
+        """Camera, plate and atlas for the corrective step at ``config.flow_scale``.
+
+        Returns ``(camera, plate, texture, (2,) reduced pixels per plate pixel)``; the
+        camera's image size is scaled (the contract's projection scales with it), the
+        plate is area-averaged, and the atlas is blurred so that the warp does not alias.
+        """
+        s = self.config.flow_scale
+        if s >= 1.0:
+            return cam, plate, self.texture, np.ones(2)
+        size = (max(8, round(cam.width * s)), max(8, round(cam.height * s)))
+        small = cv2.resize(plate, size, interpolation=cv2.INTER_AREA)
+        if self._reduced_texture is None:
+            self._reduced_texture = cv2.GaussianBlur(self.texture, (0, 0), 0.5 / s)
+        rcam = dataclasses.replace(cam, width=size[0], height=size[1])
+        return rcam, small, self._reduced_texture, np.array([size[0] / cam.width, size[1] / cam.height])
+
     def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray,
-                    anchor_pts: np.ndarray | None = None):
+                    anchor_pts: np.ndarray | None = None, texture: np.ndarray | None = None):
         _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
         enabled = np.all(visible[tris], axis=1)
@@ -233,8 +258,9 @@ class SkinTracker:
         a, b, c = uv[tris[:, 0]], uv[tris[:, 1]], uv[tris[:, 2]]
         signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
         enabled &= signed < 0  # CCW in a y-up world reads clockwise in y-down pixels
-        synth = synthesize(uv, depth, tris, self.skin.corner_texel, self.texture,
-                           (cam.width, cam.height), enabled=enabled)
+        atlas = self.texture if texture is None else texture
+        synth = synthesize(uv, depth, tris, self.skin.corner_texel, atlas, (cam.width, cam.height),
+                           enabled=enabled)
         return synth
 
     def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface,
