@@ -9,6 +9,8 @@ reports its own peak RSS) and prints, per configuration, the median seconds per 
 every stage, end to end, the flow calls alone, and peak RSS:
 
 - ``default``: the shipped defaults;
+- ``fast``: ``usdskin track --preset fast`` (no internal refinement, a coarser lattice,
+  registration at half resolution);
 - ``paper``: the paper-faithful configuration (DeepFlow for both flows, natural-neighbour
   body map, per-vertex quasi-Newton Eq. 5), on ``--paper-frames`` frames only, since it
   takes minutes per frame; its ratio to the default is printed.
@@ -27,10 +29,10 @@ import time
 
 import numpy as np
 
-CONFIGS = {
-    "default": {},
-    "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural"},
-}
+from usdskin.config import PRESETS
+
+#: The configurations timed side by side: the presets of ``usdskin track --preset``.
+CONFIGS = PRESETS
 TARGET_VERTICES = 50_000
 
 
@@ -40,6 +42,7 @@ def make_benchmark_shot(work: str, frames: int) -> str:
 
     from usdskin.body_surface import BodySurface
     from usdskin.mesh import triangulate
+    from usdskin.refine import subdivide
     from usdskin.synthetic import make_shot
     from usdskin.tracker import body_coordinates
 
@@ -56,8 +59,11 @@ def make_benchmark_shot(work: str, frames: int) -> str:
     st = np.array(UsdGeom.PrimvarsAPI(skin).GetPrimvar("st").Get(), np.float64)
     tris = triangulate(mesh.GetFaceVertexCountsAttr().Get(), mesh.GetFaceVertexIndicesAttr().Get(),
                        len(pts)).triangles
+    corner_st = st[tris]  # the generator's st is per vertex
     while len(pts) < TARGET_VERTICES / 2:  # 1-to-4 steps: stop at the level nearest the target
-        pts, st, tris = _subdivide(pts, st, tris)
+        pts, tris, corner_st = subdivide(pts, tris, corner_st)
+    st = np.zeros((len(pts), 2))
+    st[tris.ravel()] = corner_st.reshape(-1, 2)  # no seams in the generator's atlas: per vertex again
     # put the new vertices back on the body (world space, first frame) and into skin space
     to_world = np.array(UsdGeom.Xformable(skin).ComputeLocalToWorldTransform(1001)).T
     bmesh = UsdGeom.Mesh(body)
@@ -81,20 +87,6 @@ def make_benchmark_shot(work: str, frames: int) -> str:
     return dense
 
 
-def _subdivide(pts, st, tris):
-    """One 1-to-4 midpoint subdivision of a triangle mesh (points and vertex st)."""
-    e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
-    uniq, inverse = np.unique(e, axis=0, return_inverse=True)
-    mid = len(pts) + inverse.reshape(3, -1).T  # (F, 3): midpoints of edges 01, 12, 20
-    pts = np.concatenate([pts, 0.5 * (pts[uniq[:, 0]] + pts[uniq[:, 1]])])
-    st = np.concatenate([st, 0.5 * (st[uniq[:, 0]] + st[uniq[:, 1]])])
-    a, b, c = tris.T
-    m01, m12, m20 = mid.T
-    new = np.concatenate([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1),
-                          np.stack([m20, m12, c], 1), np.stack([m01, m12, m20], 1)])
-    return pts, st, new
-
-
 def run_one(shot: str, name: str, frames: int | None) -> dict:
     """Track ``shot`` with configuration ``name`` in this process; per-stage seconds."""
     from usdskin.pipeline import track_shot
@@ -104,7 +96,7 @@ def run_one(shot: str, name: str, frames: int | None) -> dict:
     overrides = dict(CONFIGS[name])
     if frames is not None:
         overrides["frame_range"] = (1001, 1000 + frames)
-    eq5 = "bfgs" if name == "paper" else "gauss-newton"
+    eq5 = "bfgs" if name == "paper" else "gauss-newton"  # as usdskin track --preset paper
     out = os.path.join(os.path.dirname(shot), f"bench_{name}.skin.usdc")
     frame_ends: list[float] = []
     last = [time.perf_counter()]

@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from ._version import __version__
+from .config import PRESETS
 from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
 
 log = logging.getLogger("usdskin")
@@ -55,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
     )
+    t.add_argument("--preset", choices=sorted(PRESETS), default="default",
+                   help="a named set of settings (default: the shot's own); flags given with it win")
     t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
     t.add_argument("--refine-edge", type=float, metavar="PX",
                    help="split skin triangles internally to at most PX on the plate (0: off)")
@@ -160,7 +163,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from .pipeline import track_shot
     from .progress import Progress
 
-    overrides = dict(
+    overrides = dict(PRESETS[args.preset])
+    overrides.update({k: v for k, v in dict(
         flow=args.flow,
         lambda_=args.lambda_,
         body_map=args.body_map,
@@ -174,7 +178,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         refine_edge=args.refine_edge,
         flow_scale=args.flow_scale,
         drift_correction=False if args.no_drift_correction else None,
-    )
+    ).items() if v is not None})
     bars: dict[str, Progress] = {}
 
     def on_frame(prim: str, done: int, total: int, res) -> None:
@@ -192,6 +196,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         on_frame=on_frame,
         checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
         resume=args.resume,
+        eq5_solver="bfgs" if args.preset == "paper" else "gauss-newton",
     )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)

@@ -17,6 +17,17 @@ INIT_IMAGES = ("plate", "synthesized")
 PREDICTIONS = ("body", "flow")
 CORRECTIONS = ("mesh", "flow")
 
+#: Named sets of settings (``usdskin track --preset``); flags given beside one win over it.
+#: ``fast`` gives up some accuracy for speed (docs/speed.md and docs/accuracy.md measure
+#: both); ``paper`` is the paper's pipeline (its per-vertex quasi-Newton Eq. 5 is the
+#: pipeline's ``eq5_solver="bfgs"``).
+PRESETS: dict[str, dict[str, object]] = {
+    "default": {},
+    "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5},
+    "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
+              "refine_edge": 0.0},
+}
+
 
 @dataclass(frozen=True)
 class TrackingConfig:
