@@ -19,6 +19,7 @@ import tempfile
 
 import numpy as np
 
+from usdskin.config import PRESETS
 from usdskin.evaluation import evaluate_layer
 from usdskin.pipeline import track_shot
 
@@ -28,14 +29,18 @@ WORSE_TOLERANCE_MM = 1e-3
 CONFIGS: dict[str, dict[str, object]] = {
     "default": {},
     "no-drift-correction": {"drift_correction": False},
-    "paper (dis flow + flow correction)": {"prediction": "flow", "correction": "flow"},
-    "paper, deepflow": {"prediction": "flow", "correction": "flow", "flow": "deepflow"},
+    "paper (dis flow + flow correction)": {"prediction": "flow", "correction": "flow", "refine_edge": 0.0},
+    "paper, deepflow": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "refine_edge": 0.0},
     "flow prediction + mesh correction": {"prediction": "flow"},
     "body prediction + flow correction": {"correction": "flow"},
     "smoothness 5": {"smoothness": 5.0},
     "smoothness 50": {"smoothness": 50.0},
     "2 correction iterations": {"correction_iterations": 2},
     "linear body map": {"body_map": "linear"},
+    "no refinement (reference mesh as it is)": {"refine_edge": 0.0},
+    "per-vertex unknowns (no lattice)": {"grid_spacing": 0.0},
+    "flow scale 0.5": {"flow_scale": 0.5},
+    "fast preset": dict(PRESETS["fast"]),
 }
 
 
