@@ -49,6 +49,7 @@ import json
 import logging
 import os
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,6 +66,7 @@ MANIFEST = "manifest.json"
 DEFAULT_EVERY = 25
 _STATE_KEYS = ("uv", "visible", "anchor_tri", "anchor_bary")
 _CHUNK_KEYS = ("frames", "points", "visible", "confidence", "stats", "flags")
+_SMALL_KEYS = ("frames", "confidence", "stats", "flags")
 
 
 def checkpoint_folder(out: str) -> str:
@@ -163,9 +165,9 @@ class Checkpoint:
     def exists(self) -> bool:
         return os.path.isfile(os.path.join(self.folder, MANIFEST))
 
-    def load(self, progress: list[RequestProgress]) -> list[list[FrameRecord]] | None:
+    def load(self, progress: list[RequestProgress]) -> list[Iterator[FrameRecord]] | None:
         """Fill ``progress`` from the checkpoint; returns each request's saved records
-        (to author again), or None when there is no checkpoint.
+        (to author again, read one saved chunk at a time), or None when there is no checkpoint.
 
         Raises :class:`UsageError` when it was written for another run or is damaged.
         """
@@ -176,10 +178,10 @@ class Checkpoint:
         entries = manifest.get("requests")
         if not isinstance(entries, list) or [e.get("prim") for e in entries] != [p.prim for p in progress]:
             self._damaged("its requests do not match the shot's")
-        records: list[list[FrameRecord]] = []
+        records: list[Iterator[FrameRecord]] = []
         for entry, p in zip(entries, progress, strict=True):
-            recs = self._load_request(entry, p)
-            records.append(recs)
+            self._load_request(entry, p)
+            records.append(self._records(entry.get("chunks", []), p))
         self._entries = entries
         self._owned = True
         last = next((p for p in reversed(progress) if p.done), None)
@@ -212,7 +214,22 @@ class Checkpoint:
                 "run without --resume to start over"
             )
 
-    def _load_request(self, entry: dict, p: RequestProgress) -> list[FrameRecord]:
+    def _records(self, chunks: list[dict], p: RequestProgress) -> Iterator[FrameRecord]:
+        """The saved frames with their points, one chunk in memory at a time."""
+        n_points = None
+        for chunk in chunks:
+            arrays = self._npz(chunk, _CHUNK_KEYS)
+            n = len(arrays["frames"])
+            if arrays["points"].shape[0] != n or arrays["visible"].shape[0] != n or (
+                    n_points is not None and arrays["points"].shape[1] != n_points):
+                self._damaged(f"chunk {chunk.get('file')} does not continue the frames before it")
+            n_points = arrays["points"].shape[1]
+            for k, f in enumerate(arrays["frames"]):
+                yield FrameRecord(int(f), arrays["points"][k], arrays["visible"][k],
+                                  float(arrays["confidence"][k]),
+                                  tuple(float(x) for x in arrays["stats"][k]), int(arrays["flags"][k]))
+
+    def _load_request(self, entry: dict, p: RequestProgress) -> None:
         done = int(entry.get("done", 0))
         if not 0 <= done <= len(p.frames):
             self._damaged(f"{p.prim}: {done} frames done of {len(p.frames)}")
@@ -225,24 +242,23 @@ class Checkpoint:
                     f"checkpoint {self.folder}: the plate of frame {p.frames[k]} changed since it was "
                     f"tracked ({p.plate_paths[k]}); run without --resume to start over"
                 )
-        records: list[FrameRecord] = []
-        for chunk in entry.get("chunks", []):
-            arrays = self._npz(chunk, _CHUNK_KEYS)
+        # the per-frame figures now; the points chunk by chunk when authored (memory stays flat)
+        count, chunks = 0, entry.get("chunks", [])
+        for chunk in chunks:
+            arrays = self._npz(chunk, _SMALL_KEYS)
             frames = [int(f) for f in arrays["frames"]]
             n = len(frames)
-            if (frames != p.frames[len(records):len(records) + n] or arrays["points"].shape[0] != n
-                    or arrays["visible"].shape[0] != n or arrays["stats"].shape != (n, 3)
+            if (frames != p.frames[count:count + n] or arrays["stats"].shape != (n, 3)
                     or arrays["confidence"].shape != (n,) or arrays["flags"].shape != (n,)):
                 self._damaged(f"chunk {chunk.get('file')} does not continue the frames before it")
             for k, f in enumerate(frames):
-                records.append(FrameRecord(f, arrays["points"][k], arrays["visible"][k],
-                                           float(arrays["confidence"][k]),
-                                           tuple(float(x) for x in arrays["stats"][k]),
-                                           int(arrays["flags"][k])))
-        if len(records) != done:
-            self._damaged(f"{p.prim}: {len(records)} frames saved, the manifest says {done}")
-        for r in records:
-            p.add(r, pending=False)
+                p.add(FrameRecord(f, np.empty((0, 3), np.float32), np.empty(0, bool),
+                                  float(arrays["confidence"][k]),
+                                  tuple(float(x) for x in arrays["stats"][k]), int(arrays["flags"][k])),
+                      pending=False)
+            count += n
+        if count != done:
+            self._damaged(f"{p.prim}: {count} frames saved, the manifest says {done}")
         if 0 < done < len(p.frames):
             st = entry.get("state")
             if not isinstance(st, dict):
@@ -252,7 +268,6 @@ class Checkpoint:
             p.reference = float(st["reference"])
             if p.prev_plate_frame not in p.frames[:done]:
                 self._damaged(f"{p.prim}: previous plate frame {p.prev_plate_frame} was not tracked")
-        return records
 
     def _npz(self, ref: dict, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         name = str(ref.get("file", ""))

@@ -70,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--resume", action="store_true", help="continue from the checkpoint an interrupted run left"
     )
+    t.add_argument(
+        "--clip-frames", type=int, metavar="N",
+        help="stream the time samples to value clips of N frames in OUT.clips/, so memory does not "
+        "grow with the shot (0: all in the output layer; default: clips of 100 above 250 frames)",
+    )
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
 
@@ -182,6 +187,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         on_frame=on_frame,
         checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
         resume=args.resume,
+        clip_frames=args.clip_frames,
     )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)

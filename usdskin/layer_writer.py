@@ -15,9 +15,10 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom
 
 from ._version import __version__
+from .clips import FrameSample, frame_values, stitch
 from .config import TrackingConfig
 from .errors import OutputError
 from .shot_reader import API, Asset
@@ -62,6 +63,13 @@ def check_output_path(out: str, shot: str) -> None:
         raise OutputError(f"output {out} is a folder")
     if os.path.exists(out) and not os.access(out, os.W_OK):
         raise OutputError(f"output {out} exists and is not writable")
+
+
+def local_points(to_local: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+    """World points ``(N, 3)`` into a prim's own space by its ``(4, 4)`` world-to-local
+    matrix (column vectors), as the float32 that is authored."""
+    m = np.asarray(to_local, np.float64)
+    return (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
 
 
 def relative_asset(path: str, folder: str) -> str:
@@ -249,8 +257,7 @@ class SkinLayerWriter:
     ) -> np.ndarray:
         """Author ``points`` (in the prim's own space), ``extent``, visibility and the
         frame's confidence at ``frame``; returns the authored points, float32 ``(N, 3)``."""
-        m = prim.to_local[frame]
-        local = (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        local = local_points(prim.to_local[frame], points_world)
         self.author_frame(prim, frame, local, visible, confidence)
         return local
 
@@ -259,16 +266,22 @@ class SkinLayerWriter:
         confidence: float | None = None,
     ) -> None:
         """Author already-local float32 points ``(N, 3)`` (a checkpoint's) at ``frame``."""
-        local = np.asarray(local, np.float32)
-        if not np.all(np.isfinite(local)):
-            raise RuntimeError(f"{prim.path}: non-finite points at frame {frame}")  # never written
+        try:
+            values = frame_values(FrameSample(frame, local, visible, confidence))
+        except RuntimeError as exc:
+            raise RuntimeError(f"{prim.path}: {exc}") from None
         t = Usd.TimeCode(frame)
-        if confidence is not None and prim.confidence is not None:
-            prim.confidence.Set(float(np.float32(round(float(confidence), 3))), t)
-        prim.points.Set(Vt.Vec3fArray.FromNumpy(local), t)
-        lo, hi = local.min(axis=0), local.max(axis=0)
-        prim.extent.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), t)
-        prim.visible.Set(Vt.BoolArray.FromNumpy(np.asarray(visible, bool)), t)
+        if prim.confidence is None:
+            values.pop("skinTracking:confidence", None)
+        attrs = {"points": prim.points, "extent": prim.extent, "primvars:skinTracking:visible": prim.visible,
+                 "skinTracking:confidence": prim.confidence}
+        for name, value in values.items():
+            attrs[name].Set(value, t)
+
+    def stitch_clips(self, prim: TrackedPrim, clips: list[tuple[str, int]], manifest: str) -> None:
+        """Point ``prim``'s time-varying attributes at value clips (see :mod:`usdskin.clips`)
+        instead of authoring samples here: ``clips`` are ``(path, first active frame)``."""
+        stitch(self.stage.GetPrimAtPath(prim.path), clips, manifest, self.out_dir)
 
     # ---------------------------------------------------------------- commit
     def commit(self) -> str:

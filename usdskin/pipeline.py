@@ -7,18 +7,26 @@ import dataclasses
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .body_surface import BodySurface
 from .checkpoint import DEFAULT_EVERY, Checkpoint, FrameRecord, RequestProgress, file_stat, sha256_file
+from .clips import ClipStream, FrameSample, auto_clip_frames, clip_folder, manifest_path
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow import get_backend
-from .frame_quality import ForwardBackwardFlow, FrameGuard
-from .layer_writer import Provenance, SkinLayerWriter, check_output_path, default_output_path
+from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
+from .layer_writer import (
+    Provenance,
+    SkinLayerWriter,
+    TrackedPrim,
+    check_output_path,
+    default_output_path,
+    local_points,
+)
 from .plates import PlateSequence
 from .schema import ensure_schema_registered
 from .shot_reader import Request, ShotReader, find_requests
@@ -79,6 +87,7 @@ def track_shot(
     resume: bool = False,
     times: StageTimes | None = None,
     eq5_solver: str = "gauss-newton",
+    clip_frames: int | None = None,
 ) -> TrackSummary:
     """Track every request in ``shot`` and write the skin layer to ``out``.
 
@@ -87,9 +96,13 @@ def track_shot(
     ``checkpoint_every`` frames (0: never) the progress is saved beside the output
     (:mod:`usdskin.checkpoint`); ``resume`` continues from such a checkpoint. ``times``
     collects seconds per stage; ``eq5_solver`` picks the Eq. 5 solver (``gauss-newton``
-    or the paper's ``bfgs``).
+    or the paper's ``bfgs``). ``clip_frames`` > 0 streams the time samples to value clips
+    of that many frames (:mod:`usdskin.clips`), 0 writes them all into the output layer,
+    None picks by the shot's length (:func:`~usdskin.clips.auto_clip_frames`).
     """
     ensure_schema_registered()
+    if clip_frames is not None and (isinstance(clip_frames, bool) or clip_frames < 0):
+        raise UsageError(f"--clip-frames must be an integer >= 0 (0: one layer), got {clip_frames}")
     TrackingConfig().replace(**(overrides or {}))  # a bad flag is a usage error, whatever the shot says
     if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 0:
         raise UsageError(f"--checkpoint-every must be an integer >= 0 (0: none), got {checkpoint_every}")
@@ -103,7 +116,7 @@ def track_shot(
                       checkpoint_every)
     progress = [RequestProgress(r.prim_path, r.frames, [r.plates.path(f) for f in r.frames])
                 for r in requests]
-    restored: list[list[FrameRecord]] | None = None
+    restored: list[Iterator[FrameRecord]] | None = None
     if resume:
         restored = ckpt.load(progress)
         if restored is None:
@@ -114,7 +127,7 @@ def track_shot(
     try:
         summaries = [
             _track_request(reader, writer, req, i, progress, restored[i] if restored else [], ckpt, on_frame,
-                           times if times is not None else StageTimes(), eq5_solver)
+                           times if times is not None else StageTimes(), eq5_solver, clip_frames)
             for i, req in enumerate(requests)
         ]
         writer.commit()
@@ -152,16 +165,36 @@ def _fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer
     }
 
 
-def _track_request(
-    reader: ShotReader, writer: SkinLayerWriter, req: Request, index: int,
-    progress: list[RequestProgress], restored: list[FrameRecord], ckpt: Checkpoint,
-    on_frame: FrameCallback | None, times: StageTimes, eq5_solver: str,
-) -> RequestSummary:
+@dataclass
+class _Run:
+    """One request set up for tracking: everything the frame loop needs."""
+
+    req: Request
+    tracker: SkinTracker
+    guard: FrameGuard
+    cameras: dict
+    body0: BodySurface
+    out_prim: str
+    provenance: Provenance
+
+
+def _output_prim(req: Request) -> str:
+    parent = req.prim_path.rsplit("/", 1)
+    return f"{parent[0]}/{parent[1]}_tracked"
+
+
+def _provenance(req: Request) -> Provenance:
+    return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
+                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params())
+
+
+def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str) -> _Run:
+    """Camera of each of ``frames``, texture, tracker and guard of ``req`` (the request's
+    first frame is always set up: the tracker starts from the rest pose there)."""
     cfg = req.config
-    prog = progress[index]
     size = req.plates.check()
-    cameras = {f: reader.camera(req.camera_path, f, size) for f in req.frames}
     first = req.frames[0]
+    cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)
     rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
@@ -174,14 +207,46 @@ def _track_request(
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
     tracker.eq5_solver = eq5_solver
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
-    parent = req.prim_path.rsplit("/", 1)
-    out_prim = f"{parent[0]}/{parent[1]}_tracked"
+    return _Run(req, tracker, guard, cameras, body0, _output_prim(req), _provenance(req))
+
+
+def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: StageTimes, *,
+                  start: bool) -> Iterator[tuple[int, GuardedFrame]]:
+    """Track ``frames`` in order, reading plates ahead; ``start``: the first of them is the
+    request's first frame (the rest pose), else the tracker continues from its state."""
+    req = run.req
+    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame)
+    stream = plates.iter_read_ahead(times=times)  # decode time on the read-ahead thread
+    for k in range(len(frames)):
+        f, plate = next(stream)
+        with times("body map"):
+            body = run.body0 if f == req.frames[0] else BodySurface(reader.body_points(req, f),
+                                                                       req.body_triangles)
+        fin = FrameInput(f, run.cameras[f], body, plate)
+        yield f, run.guard.start(fin) if start and k == 0 else run.guard.step(fin)
+
+
+def _warn(prim: str, f: int, g: GuardedFrame) -> None:
+    if g.flagged:
+        action = "fell back to following the body" if g.fell_back else "kept the tracked result"
+        log.warning("warning: %s frame %d: confidence %.2f, %s; %s",
+                    prim, f, g.confidence, "; ".join(g.problems), action)
+
+
+def _track_request(
+    reader: ShotReader, writer: SkinLayerWriter, req: Request, index: int,
+    progress: list[RequestProgress], restored: Iterable[FrameRecord], ckpt: Checkpoint,
+    on_frame: FrameCallback | None, times: StageTimes, eq5_solver: str, clip_frames: int | None,
+) -> RequestSummary:
+    prog = progress[index]
+    run = _setup(reader, req, req.frames, times, eq5_solver)
+    tracker, guard, out_prim = run.tracker, run.guard, run.out_prim
     to_local = {f: reader.world_to_skin(req, f) for f in req.frames}
-    provenance = Provenance(cfg, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                            req.texture_asset, req.texture_source, backend.params())
-    handle = writer.define(req.prim_path, out_prim, provenance, to_local)
+    handle = writer.define(req.prim_path, out_prim, run.provenance, to_local)
+    block = auto_clip_frames(len(req.frames)) if clip_frames is None else clip_frames
+    sink: _Sink = (_ClipSink(writer, handle, req.frames, block) if block > 0 else _LayerSink(writer, handle))
     for rec in restored:  # frames tracked before the checkpoint, authored as they were
-        writer.author_frame(handle, rec.frame, rec.points, rec.visible, rec.confidence)
+        sink.add(FrameSample(rec.frame, rec.points, rec.visible, rec.confidence))
     done = prog.done
     if 0 < done < len(req.frames):
         assert prog.state is not None and prog.prev_plate_frame is not None
@@ -193,31 +258,25 @@ def _track_request(
         log.info("%s: resuming after frame %d (%d of %d frames from the checkpoint)",
                  req.prim_path, req.frames[done - 1], done, len(req.frames))
     start = time.perf_counter()
-    remaining = PlateSequence(req.plates.pattern, req.frames[done:], per_frame=req.plates.per_frame)
     total = len(req.frames)
-    # decode time is recorded on the read-ahead thread, the wait for it on this one
-    plates = remaining.iter_read_ahead(times=times) if done < total else iter(())
-    for k in range(done, total):
-        f, plate = next(plates)
-        with times("body map"):
-            body = body0 if k == 0 else BodySurface(reader.body_points(req, f), req.body_triangles)
-        fin = FrameInput(f, cameras[f], body, plate)
-        g = guard.start(fin) if k == 0 else guard.step(fin)
+    frames = _track_frames(reader, run, req.frames[done:], times, start=done == 0) if done < total else ()
+    for k, (f, g) in enumerate(frames, start=done):
         res = g.result
         with times("usd write"):
-            local = writer.write_frame(handle, f, res.points, res.visible, g.confidence)
+            local = local_points(to_local[f], res.points)
+            sink.add(FrameSample(f, local, np.asarray(res.visible, bool), g.confidence))
         stats = (res.mean_correction, res.max_correction, float(res.visible.mean()))
         flag = 2 if g.fell_back else int(g.flagged)
-        prog.add(FrameRecord(f, local, np.asarray(res.visible, bool), g.confidence, stats, flag))
-        if g.flagged:
-            action = "fell back to following the body" if g.fell_back else "kept the tracked result"
-            log.warning("warning: %s frame %d: confidence %.2f, %s; %s",
-                        req.prim_path, f, g.confidence, "; ".join(g.problems), action)
+        # without checkpoints nothing reads the records back: keep only the per-frame figures
+        prog.add(FrameRecord(f, local, np.asarray(res.visible, bool), g.confidence, stats, flag),
+                 pending=ckpt.every > 0)
+        _warn(req.prim_path, f, g)
         if on_frame is not None:
             on_frame(req.prim_path, k + 1, total, res)
         if ckpt.due(k + 1, total):
             prog.state, prog.prev_plate_frame, prog.reference = tracker.export_state(), f, guard.reference
             ckpt.save(progress)
+    sink.close()
     if ckpt.every > 0 and index + 1 < len(progress) and prog.pending:
         prog.state = None  # finished: later requests may take long, keep this one's frames
         ckpt.save(progress)
@@ -236,6 +295,38 @@ def _track_request(
         flagged=prog.flagged,
         fell_back=prog.fell_back,
     )
+
+
+class _Sink:
+    """Where a request's frames go: the output layer itself, or value clips."""
+
+    def add(self, sample: FrameSample) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Called after the last frame."""
+
+
+class _LayerSink(_Sink):
+    def __init__(self, writer: SkinLayerWriter, handle: TrackedPrim) -> None:
+        self.writer, self.handle = writer, handle
+
+    def add(self, sample: FrameSample) -> None:
+        self.writer.author_frame(self.handle, sample.frame, sample.points, sample.visible, sample.confidence)
+
+
+class _ClipSink(_Sink):
+    def __init__(self, writer: SkinLayerWriter, handle: TrackedPrim, frames: list[int], block: int) -> None:
+        self.writer, self.handle = writer, handle
+        self.folder = clip_folder(writer.out_path)
+        self.stream = ClipStream(self.folder, handle.path, frames, block)
+
+    def add(self, sample: FrameSample) -> None:
+        self.stream.add(sample)
+
+    def close(self) -> None:
+        clips = self.stream.close()
+        self.writer.stitch_clips(self.handle, clips, manifest_path(self.folder, self.handle.path))
 
 
 def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> None:
