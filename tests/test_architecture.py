@@ -27,8 +27,9 @@ def test_numerical_core_never_imports_pxr():
 
 def test_only_the_reader_and_writer_author_or_read_usd():
     """One module reads USD, one writes it; the pipeline connects them (and the generator
-    of synthetic shots writes its own shots)."""
-    allowed = {"shot_reader.py", "layer_writer.py", "schema.py", "shot_writer.py"}
+    of synthetic shots writes its own shots). The writer's time samples may go to value
+    clips, written by clips.py: the write path's second half, allowed deliberately."""
+    allowed = {"shot_reader.py", "layer_writer.py", "clips.py", "schema.py", "shot_writer.py"}
     offenders = []
     for folder, _, files in os.walk(os.path.join(ROOT, "usdskin")):
         for f in files:

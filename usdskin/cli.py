@@ -32,6 +32,25 @@ def _frames(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"frames must be A:B (e.g. 1001:1100), got {text!r}") from None
 
 
+def _add_settings(p: argparse.ArgumentParser) -> None:
+    """The tracking settings, the same for `track` and `assemble` (and baked into farm jobs)."""
+    p.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
+    p.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
+    p.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
+    p.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
+    p.add_argument(
+        "--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture"
+    )
+    p.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
+    p.add_argument(
+        "--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body"
+    )
+    p.add_argument(
+        "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
+    )
+    p.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="usdskin", description="Track skin sliding over a body in plates; write it as USD.")
     p.add_argument("--version", action="version", version=f"usdskin {__version__}")
@@ -41,21 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("shot", help="shot layer (.usda/.usdc/.usd) following the shot contract")
     t.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
     t.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
-    t.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
-    t.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
-    t.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
-    t.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
-    t.add_argument(
-        "--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture"
-    )
-    t.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
-    t.add_argument(
-        "--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body"
-    )
-    t.add_argument(
-        "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
-    )
-    t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
+    _add_settings(t)
     t.add_argument(
         "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
     )
@@ -75,8 +80,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="stream the time samples to value clips of N frames in OUT.clips/, so memory does not "
         "grow with the shot (0: all in the output layer; default: clips of 100 above 250 frames)",
     )
+    t.add_argument(
+        "--chunk", type=_frames, metavar="A:B",
+        help="farm task: track only frames A..B of the shot's range into a clip in --clip-dir "
+        "(no output layer; `usdskin assemble` stitches the chunks)",
+    )
+    t.add_argument("--clip-dir", metavar="DIR", help="with --chunk: folder of the chunk clips")
+    t.add_argument(
+        "--lead-in", type=int, metavar="K",
+        help="with --chunk: frames tracked before A from the body and blended (default 4)",
+    )
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
+
+    a = sub.add_parser("assemble", help="stitch the clips of `track --chunk` tasks into the skin layer")
+    a.add_argument("shot", help="the shot layer the chunks were tracked from")
+    a.add_argument("--clip-dir", required=True, metavar="DIR", help="folder of the chunk clips")
+    a.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
+    a.add_argument("--frames", type=_frames, metavar="A:B", help="the tracked range, as given to the chunks")
+    _add_settings(a)
+    a.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
+    a.add_argument("--no-sublayer", action="store_true", help="write a bare overlay layer")
+    a.add_argument("--lead-in", type=int, metavar="K", help="the chunks' --lead-in (default 4)")
+    a.add_argument("-v", "--verbose", action="store_true")
 
     v = sub.add_parser("preview", help="draw a tracked result over its plates, and a contact sheet")
     v.add_argument("result", help="a layer written by `usdskin track`")
@@ -153,12 +179,8 @@ def main_entry() -> None:
 
 
 # ------------------------------------------------------------------- commands
-def _cmd_track(args: argparse.Namespace) -> int:
-    from .checkpoint import DEFAULT_EVERY
-    from .pipeline import track_shot
-    from .progress import Progress
-
-    overrides = dict(
+def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    return dict(
         flow=args.flow,
         lambda_=args.lambda_,
         body_map=args.body_map,
@@ -170,6 +192,26 @@ def _cmd_track(args: argparse.Namespace) -> int:
         smoothness=args.smoothness,
         drift_correction=False if args.no_drift_correction else None,
     )
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from .checkpoint import DEFAULT_EVERY
+    from .pipeline import DEFAULT_LEAD_IN, track_chunk, track_shot
+    from .progress import Progress
+
+    overrides = _overrides(args)
+    if args.chunk is not None or args.clip_dir is not None or args.lead_in is not None:
+        if args.chunk is None or args.clip_dir is None:
+            raise UsageError("usdskin track: --chunk and --clip-dir go together (a farm task)")
+        if args.output or args.resume or args.preview or args.clip_frames is not None:
+            raise UsageError("usdskin track --chunk writes a clip, not an output: no -o, --resume, "
+                             "--preview or --clip-frames")
+        done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
+                           lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in)
+        for c in done:
+            how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
+            print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
+        return EXIT_OK
     bars: dict[str, Progress] = {}
 
     def on_frame(prim: str, done: int, total: int, res) -> None:
@@ -208,6 +250,19 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
         write_preview(summary.output, args.preview)
         print(f"wrote previews to {args.preview}")
+    return EXIT_OK
+
+
+def _cmd_assemble(args: argparse.Namespace) -> int:
+    from .pipeline import DEFAULT_LEAD_IN, assemble_shot
+
+    summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
+                            overrides=_overrides(args),
+                            lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
+                            sublayer=not args.no_sublayer)
+    for r in summary.requests:
+        print(f"{r.output_prim}: {r.frames} frames stitched")
+    print(f"wrote {summary.output}")
     return EXIT_OK
 
 
@@ -256,6 +311,7 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 
 _COMMANDS = {
     "track": _cmd_track,
+    "assemble": _cmd_assemble,
     "preview": _cmd_preview,
     "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,

@@ -174,10 +174,10 @@ def read_samples(path: str, prim_path: str, frames: list[int]) -> list[FrameSamp
     return out
 
 
-def stitch(prim: Usd.Prim, clips: list[tuple[str, int]], manifest: str, out_dir: str) -> None:
+def stitch(prim: Usd.Prim, clips: list[tuple[str, int]], last: int, manifest: str, out_dir: str) -> None:
     """Author ``prim``'s value-clip metadata: ``clips`` are ``(absolute clip path, first
-    active frame)`` in frame order, ``manifest`` the manifest layer's path; asset paths are
-    written relative to ``out_dir``, the output layer's folder.
+    active frame)`` in frame order, ``last`` the last frame, ``manifest`` the manifest
+    layer's path; asset paths are written relative to ``out_dir``, the output layer's folder.
 
     Clip times are the identity (a clip's frame 1001 is the stage's frame 1001), so a clip
     needs no retiming and samples outside a clip's active range are never used.
@@ -188,8 +188,12 @@ def stitch(prim: Usd.Prim, clips: list[tuple[str, int]], manifest: str, out_dir:
     api.SetClipPrimPath(str(prim.GetPath()))
     api.SetClipAssetPaths(Sdf.AssetPathArray([relative_asset(p, out_dir) for p, _ in clips]))
     api.SetClipActive(Vt.Vec2dArray([(float(start), float(k)) for k, (_, start) in enumerate(clips)]))
-    # USD counts every clip-times entry as a time sample: one per clip start, none beyond
-    api.SetClipTimes(Vt.Vec2dArray([(float(s), float(s)) for _, s in clips]))
+    # USD counts every clip-times entry as a time sample, and takes none of the last clip's
+    # samples past the last entry: one entry per clip start, and one at the last frame
+    times = [(float(s), float(s)) for _, s in clips]
+    if last > clips[-1][1]:
+        times.append((float(last), float(last)))
+    api.SetClipTimes(Vt.Vec2dArray(times))
     api.SetClipManifestAssetPath(Sdf.AssetPath(relative_asset(manifest, out_dir)))
 
 
@@ -271,3 +275,40 @@ class ClipStream:
             self._current = None
         write_manifest(manifest_path(self.folder, self.prim_path), self.prim_path)
         return self.clips
+
+
+def blend_chunks(chunks: list[ClipInfo], clip_dir: str, prim_path: str,
+                 fingerprint: str) -> list[tuple[str, int]]:
+    """The clips to stitch for farm ``chunks`` (in order, tiling ``frames``): each chunk's
+    clip, and before each later chunk a blend clip over its lead-in frames.
+
+    Over the ``K`` lead-in frames ``s .. a-1`` before chunk ``k``'s first frame ``a``, the
+    points are ``(1 - w) x_{k-1} + w x_k`` with ``w = j / (K + 1)`` at the ``j``-th of them;
+    visibility is the chunk's with the larger weight, confidence blends like the points.
+    The blend clip also holds the pure samples at ``s - 1`` and ``a``, so sub-frame times
+    interpolate inside it. ``K`` is cut to leave the previous chunk one frame of its own.
+    """
+    clips = [(chunks[0].path, chunks[0].first)]
+    for prev, cur in zip(chunks, chunks[1:], strict=False):
+        k = min(cur.lead_in, prev.last - prev.first)
+        if k <= 0:
+            clips.append((cur.path, cur.first))
+            continue
+        s = cur.first - k
+        span = list(range(s, cur.first))
+        before = read_samples(prev.path, prim_path, [s - 1, *span])
+        after = read_samples(cur.path, prim_path, [*span, cur.first])
+        path = os.path.join(clip_dir, clip_name(prim_path, s, cur.first - 1, "blend"))
+        writer = ClipWriter(path, prim_path, s, cur.first - 1, fingerprint=fingerprint)
+        writer.add(before[0])
+        for j, f in enumerate(span, start=1):
+            p, c = before[j], after[j - 1]
+            w = j / (k + 1)
+            pts = ((1.0 - w) * p.points.astype(np.float64) + w * c.points).astype(np.float32)
+            conf = None if p.confidence is None or c.confidence is None else (
+                (1.0 - w) * p.confidence + w * c.confidence)
+            writer.add(FrameSample(f, pts, p.visible if w < 0.5 else c.visible, conf))
+        writer.add(after[-1])
+        writer.save()
+        clips += [(path, s), (cur.path, cur.first)]
+    return clips

@@ -278,10 +278,11 @@ class SkinLayerWriter:
         for name, value in values.items():
             attrs[name].Set(value, t)
 
-    def stitch_clips(self, prim: TrackedPrim, clips: list[tuple[str, int]], manifest: str) -> None:
+    def stitch_clips(self, prim: TrackedPrim, clips: list[tuple[str, int]], last: int, manifest: str) -> None:
         """Point ``prim``'s time-varying attributes at value clips (see :mod:`usdskin.clips`)
-        instead of authoring samples here: ``clips`` are ``(path, first active frame)``."""
-        stitch(self.stage.GetPrimAtPath(prim.path), clips, manifest, self.out_dir)
+        instead of authoring samples here: ``clips`` are ``(path, first active frame)``,
+        ``last`` the last tracked frame."""
+        stitch(self.stage.GetPrimAtPath(prim.path), clips, last, manifest, self.out_dir)
 
     # ---------------------------------------------------------------- commit
     def commit(self) -> str:

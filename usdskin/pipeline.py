@@ -4,6 +4,8 @@ reconstruction -> layer out. Only this module connects the stages."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import os
 import time
@@ -13,8 +15,28 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .body_surface import BodySurface
-from .checkpoint import DEFAULT_EVERY, Checkpoint, FrameRecord, RequestProgress, file_stat, sha256_file
-from .clips import ClipStream, FrameSample, auto_clip_frames, clip_folder, manifest_path
+from .checkpoint import (
+    DEFAULT_EVERY,
+    Checkpoint,
+    FrameRecord,
+    RequestProgress,
+    file_stat,
+    plain,
+    sha256_file,
+)
+from .clips import (
+    ClipInfo,
+    ClipStream,
+    ClipWriter,
+    FrameSample,
+    auto_clip_frames,
+    blend_chunks,
+    clip_folder,
+    clip_name,
+    manifest_path,
+    read_clip_info,
+    write_manifest,
+)
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow import get_backend
@@ -326,7 +348,8 @@ class _ClipSink(_Sink):
 
     def close(self) -> None:
         clips = self.stream.close()
-        self.writer.stitch_clips(self.handle, clips, manifest_path(self.folder, self.handle.path))
+        self.writer.stitch_clips(self.handle, clips, self.stream.blocks[-1][-1],
+                                 manifest_path(self.folder, self.handle.path))
 
 
 def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> None:
@@ -354,3 +377,170 @@ def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) ->
     return bake_texture(
         req.skin.corner_st, corner_uv, depth[tris], first_plate, (side, side), enabled=signed < 0
     )
+
+
+# ------------------------------------------------------------------ farm chunks
+#: Frames tracked before a farm chunk's first frame, from the body, so that the registration
+#: against the atlas has converged when the chunk's own frames begin; they are blended with
+#: the previous chunk's last frames by :func:`assemble_shot` (see docs/farm.md).
+DEFAULT_LEAD_IN = 4
+
+
+@dataclass
+class ChunkSummary:
+    prim: str
+    clip: str
+    frames: int
+    seconds: float
+    reused: bool
+
+
+def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:
+    """A digest of everything a farm chunk's samples depend on, but not the chunk itself:
+    every chunk and the assemble step of one run compute the same one."""
+    fp = _fingerprint(reader, [req], "", True, eq5_solver)
+    fp.pop("output")
+    fp.pop("sublayer")
+    fp["lead in"] = int(lead_in)
+    fp["plates"] = [file_stat(req.plates.path(f)) for f in req.frames]
+    return hashlib.sha256(json.dumps(plain(fp), sort_keys=True).encode()).hexdigest()
+
+
+def _chunk_frames(req: Request, chunk: tuple[int, int]) -> list[int]:
+    a, b = chunk
+    frames = [f for f in req.frames if a <= f <= b]
+    if a > b or not frames:
+        raise UsageError(f"--chunk {a}:{b} holds none of {req.prim_path}'s frames "
+                         f"{req.frames[0]}:{req.frames[-1]}")
+    return frames
+
+
+def track_chunk(
+    shot: str,
+    clip_dir: str,
+    chunk: tuple[int, int],
+    *,
+    prims: list[str] | None = None,
+    overrides: dict[str, object] | None = None,
+    lead_in: int = DEFAULT_LEAD_IN,
+    times: StageTimes | None = None,
+    eq5_solver: str = "gauss-newton",
+) -> list[ChunkSummary]:
+    """Track frames ``chunk`` (inclusive) of every request into one clip layer each in
+    ``clip_dir``, for :func:`assemble_shot` to stitch; a farm task.
+
+    A chunk that starts after the request's first frame starts from the rest pose carried
+    by the body (the default tracker's state between frames is only each vertex's
+    body-surface point) ``lead_in`` frames early: the registration against the atlas
+    finds the slide again in those frames, which the clip also holds for blending. A clip
+    already in ``clip_dir`` for the same chunk and run fingerprint is reused, so a retried
+    task costs nothing; a killed task leaves no clip (it is written by rename).
+    """
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    if isinstance(lead_in, bool) or not isinstance(lead_in, int) or lead_in < 0:
+        raise UsageError(f"--lead-in must be an integer >= 0, got {lead_in}")
+    reader = ShotReader(shot)
+    if not os.path.isdir(clip_dir):
+        os.makedirs(clip_dir, exist_ok=True)
+    times = times if times is not None else StageTimes()
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    out: list[ChunkSummary] = []
+    for req in requests:
+        own = _chunk_frames(req, chunk)
+        out_prim = _output_prim(req)
+        fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
+        path = os.path.join(os.path.abspath(clip_dir), clip_name(out_prim, own[0], own[-1]))
+        info = read_clip_info(path)
+        if info is not None and (info.fingerprint, info.first, info.last) == (fp, own[0], own[-1]):
+            log.info("%s: frames %d-%d already tracked in %s; reused", req.prim_path, own[0], own[-1], path)
+            out.append(ChunkSummary(req.prim_path, path, len(own), 0.0, True))
+            continue
+        i0 = req.frames.index(own[0])
+        begin = max(0, i0 - lead_in)
+        frames = req.frames[begin:i0 + len(own)]
+        run = _setup(reader, req, frames, times, eq5_solver)
+        clip = ClipWriter(path, out_prim, own[0], own[-1], lead_in=i0 - begin, fingerprint=fp)
+        start = time.perf_counter()
+        if begin > 0:  # the rest pose at the first frame, then straight to the lead-in
+            next(_track_frames(reader, run, req.frames[:1], times, start=True))
+        for f, g in _track_frames(reader, run, frames, times, start=begin == 0):
+            _warn(req.prim_path, f, g)
+            local = local_points(reader.world_to_skin(req, f), g.result.points)
+            clip.add(FrameSample(f, local, np.asarray(g.result.visible, bool), g.confidence))
+        clip.save()
+        out.append(ChunkSummary(req.prim_path, path, len(own), time.perf_counter() - start, False))
+    return out
+
+
+def assemble_shot(
+    shot: str,
+    clip_dir: str,
+    out: str | None = None,
+    *,
+    prims: list[str] | None = None,
+    overrides: dict[str, object] | None = None,
+    lead_in: int = DEFAULT_LEAD_IN,
+    sublayer: bool = True,
+    eq5_solver: str = "gauss-newton",
+) -> TrackSummary:
+    """Stitch the chunk clips of :func:`track_chunk` into the skin layer ``out``.
+
+    The chunks must tile each request's frames exactly and carry this run's fingerprint
+    (same shot, settings and plates), else nothing is written. Where chunk ``k`` tracked
+    lead-in frames, those frames are the linear blend of chunk ``k-1`` (weight falling to
+    0) and chunk ``k`` (rising), written as a blend clip: the points have no step at a
+    chunk boundary larger than ``1 / (lead_in + 1)`` of the two chunks' disagreement.
+    """
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    reader = ShotReader(shot)
+    out = out or default_output_path(shot)
+    check_output_path(out, shot)
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    clip_dir = os.path.abspath(clip_dir)
+    writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
+    summaries = []
+    for req in requests:
+        start = time.perf_counter()
+        out_prim = _output_prim(req)
+        fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
+        chunks = _find_chunks(clip_dir, req, out_prim, fp)
+        handle = writer.define(req.prim_path, out_prim, _provenance(req), {})
+        clips = blend_chunks(chunks, clip_dir, out_prim, fp)
+        writer.stitch_clips(handle, clips, req.frames[-1],
+                            write_manifest(manifest_path(clip_dir, out_prim), out_prim))
+        summaries.append(RequestSummary(req.prim_path, out_prim, len(req.frames), time.perf_counter() - start,
+                                        0.0, 0.0, 0.0))
+    writer.commit()
+    return TrackSummary(out, summaries)
+
+
+def _find_chunks(clip_dir: str, req: Request, out_prim: str, fp: str) -> list[ClipInfo]:
+    """This run's chunk clips of ``out_prim``, in frame order; they must tile its frames
+    (of two clips starting at the same frame, the newer is taken)."""
+    starting: dict[int, ClipInfo] = {}
+    stale = 0
+    names = sorted(os.listdir(clip_dir)) if os.path.isdir(clip_dir) else []
+    for name in names:
+        if not name.endswith(".usdc") or ".frames." not in name:
+            continue
+        info = read_clip_info(os.path.join(clip_dir, name))
+        if info is None or info.prim != out_prim:
+            continue
+        if info.fingerprint != fp:
+            stale += 1
+            continue
+        old = starting.get(info.first)
+        if old is None or os.path.getmtime(info.path) >= os.path.getmtime(old.path):
+            starting[info.first] = info
+    chunks: list[ClipInfo] = []
+    expect = req.frames[0]
+    while expect in starting and starting[expect].last <= req.frames[-1]:
+        chunks.append(starting[expect])
+        if chunks[-1].last == req.frames[-1]:
+            return chunks
+        expect = chunks[-1].last + 1
+    why = f" ({stale} clips there were made by another run: other settings, shot or plates)" if stale else ""
+    raise UsageError(f"{clip_dir}: no clip of {out_prim} from frame {expect} on for this run{why}; "
+                     f"run its `usdskin track --chunk` task first")
