@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -88,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--clip-dir", metavar="DIR", help="with --chunk: folder of the chunk clips")
     t.add_argument(
         "--lead-in", type=int, metavar="K",
-        help="with --chunk: frames tracked before A from the body and blended (default 4)",
+        help="with --chunk: frames tracked before A from the body and blended (default 8)",
     )
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
@@ -101,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_settings(a)
     a.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
     a.add_argument("--no-sublayer", action="store_true", help="write a bare overlay layer")
-    a.add_argument("--lead-in", type=int, metavar="K", help="the chunks' --lead-in (default 4)")
+    a.add_argument("--lead-in", type=int, metavar="K", help="the chunks' --lead-in (default 8)")
     a.add_argument("-v", "--verbose", action="store_true")
 
     v = sub.add_parser("preview", help="draw a tracked result over its plates, and a contact sheet")
@@ -121,6 +122,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--prim", metavar="PATH", help="the tracked prim to score (default: found by point count)")
     e.add_argument("--per-frame", action="store_true", help="a row for every frame, not only Table I's")
     e.add_argument("-v", "--verbose", action="store_true")
+
+    fm = sub.add_parser("farm", help="write an Open Job Description job that tracks shots on a farm")
+    fm.add_argument("shots", nargs="+", metavar="SHOT", help="shot layers following the shot contract")
+    fm.add_argument("-o", "--output", required=True, metavar="JOBDIR",
+                    help="job bundle folder: template.yaml, parameter_values.yaml; clips and outputs go here")
+    fm.add_argument("--chunk", type=int, metavar="N", help="frames per Track task (default 25)")
+    fm.add_argument("--lead-in", type=int, metavar="K", help="frames tracked before each chunk (default 8)")
+    fm.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
+    _add_settings(fm)
+    fm.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
+    fm.add_argument("--no-sublayer", action="store_true", help="outputs as bare overlay layers")
+    fm.add_argument("-v", "--verbose", action="store_true")
 
     pp = sub.add_parser(
         "plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools"
@@ -266,6 +279,48 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+#: How each tracking setting is given on the command line, to bake into farm commands.
+_SETTING_FLAGS = (
+    ("frames", "--frames"), ("flow", "--flow"), ("lambda_", "--lambda"), ("body_map", "--body-map"),
+    ("init_image", "--init-image"), ("correction_iterations", "--correction-iterations"),
+    ("prediction", "--prediction"), ("correction", "--correction"), ("smoothness", "--smoothness"),
+)
+
+
+def _settings_argv(args: argparse.Namespace) -> list[str]:
+    argv: list[str] = []
+    for dest, flag in _SETTING_FLAGS:
+        value = getattr(args, dest)
+        if value is not None:
+            argv += [flag, f"{value[0]}:{value[1]}" if dest == "frames" else str(value)]
+    if args.no_drift_correction:
+        argv.append("--no-drift-correction")
+    for prim in args.prim or []:
+        argv += ["--prim", prim]
+    return argv
+
+
+def _cmd_farm(args: argparse.Namespace) -> int:
+    from .farm import DEFAULT_CHUNK, FarmShot, build_template, work_names, write_bundle
+    from .pipeline import DEFAULT_LEAD_IN, shot_frame_range
+
+    chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
+    lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in
+    if chunk < 1 or lead_in < 0:
+        raise UsageError(f"usdskin farm: --chunk must be >= 1 and --lead-in >= 0, got {chunk}, {lead_in}")
+    shots = []
+    for path, work in zip(args.shots, work_names(args.shots), strict=True):
+        first, last = shot_frame_range(path, prims=args.prim, overrides=_overrides(args))
+        shots.append(FarmShot(os.path.abspath(path), work, first, last))
+    template = build_template(shots, chunk, _settings_argv(args), lead_in,
+                              ["--no-sublayer"] if args.no_sublayer else [])
+    tasks = write_bundle(args.output, template)
+    print(f"wrote {os.path.join(args.output, 'template.yaml')}: {len(shots)} shots, {tasks} tasks "
+          f"(run it here with `openjd run {os.path.join(args.output, 'template.yaml')} --step Assemble "
+          f"--run-dependencies`)")
+    return EXIT_OK
+
+
 def _cmd_preview(args: argparse.Namespace) -> int:
     from .preview import write_preview
 
@@ -312,6 +367,7 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 _COMMANDS = {
     "track": _cmd_track,
     "assemble": _cmd_assemble,
+    "farm": _cmd_farm,
     "preview": _cmd_preview,
     "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,

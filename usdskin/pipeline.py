@@ -382,8 +382,11 @@ def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) ->
 # ------------------------------------------------------------------ farm chunks
 #: Frames tracked before a farm chunk's first frame, from the body, so that the registration
 #: against the atlas has converged when the chunk's own frames begin; they are blended with
-#: the previous chunk's last frames by :func:`assemble_shot` (see docs/farm.md).
-DEFAULT_LEAD_IN = 4
+#: the previous chunk's last frames by :func:`assemble_shot`. Each frame's registration finds
+#: only part of a slide accumulated since the first frame: on the finger example the farm
+#: result's 2D RMSE is 8.1 px off the single-process run's with no lead-in, 2.2 px with 2,
+#: 0.12 px with 4 and 0.002 px with 8 (docs/farm.md).
+DEFAULT_LEAD_IN = 8
 
 
 @dataclass
@@ -393,6 +396,16 @@ class ChunkSummary:
     frames: int
     seconds: float
     reused: bool
+
+
+def shot_frame_range(shot: str, *, prims: list[str] | None = None,
+                     overrides: dict[str, object] | None = None) -> tuple[int, int]:
+    """First and last frame that any request of ``shot`` tracks (what a farm job splits)."""
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    reader = ShotReader(shot)
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    return min(r.frames[0] for r in requests), max(r.frames[-1] for r in requests)
 
 
 def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:
@@ -408,11 +421,7 @@ def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in:
 
 def _chunk_frames(req: Request, chunk: tuple[int, int]) -> list[int]:
     a, b = chunk
-    frames = [f for f in req.frames if a <= f <= b]
-    if a > b or not frames:
-        raise UsageError(f"--chunk {a}:{b} holds none of {req.prim_path}'s frames "
-                         f"{req.frames[0]}:{req.frames[-1]}")
-    return frames
+    return [f for f in req.frames if a <= f <= b]
 
 
 def track_chunk(
@@ -446,8 +455,12 @@ def track_chunk(
     times = times if times is not None else StageTimes()
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     out: list[ChunkSummary] = []
+    if not any(_chunk_frames(r, chunk) for r in requests):
+        raise UsageError(f"--chunk {chunk[0]}:{chunk[1]} holds none of the frames of {shot}")
     for req in requests:
         own = _chunk_frames(req, chunk)
+        if not own:  # a request with a shorter range than the shot's
+            continue
         out_prim = _output_prim(req)
         fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
         path = os.path.join(os.path.abspath(clip_dir), clip_name(out_prim, own[0], own[-1]))

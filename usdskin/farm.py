@@ -1,0 +1,170 @@
+"""``usdskin farm``: an Open Job Description job that tracks shots on a render farm.
+
+The job bundle (``JOBDIR/template.yaml`` and ``JOBDIR/parameter_values.yaml``, the layout
+``deadline bundle submit`` takes) has two steps, and every command in it is a ``usdskin``
+subcommand, so a worker needs nothing but the installed package:
+
+``Track``
+    one task per chunk of frames of each shot (task parameters ``Shot``, ``Work`` and
+    ``Frames`` zipped together): ``usdskin track SHOT --chunk A:B --clip-dir
+    JOBDIR/WORK/clips``. Tasks are independent: run them on as many workers as there are.
+``Assemble``
+    depends on ``Track``; one task per shot: ``usdskin assemble SHOT --clip-dir ... -o
+    JOBDIR/WORK/WORK.skin.usda``.
+
+The tracking settings given to ``usdskin farm`` are written into both commands, so the
+chunks and the assemble step agree (the assemble step checks each clip's fingerprint).
+The template is validated with ``openjd-model`` before anything is written; the bundle is
+written into a temporary folder and renamed into place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import OutputError, UsageError
+
+TEMPLATE = "template.yaml"
+PARAMETER_VALUES = "parameter_values.yaml"
+#: Default frames per Track task: about a minute of work at 1024² with the default tracker.
+DEFAULT_CHUNK = 25
+
+
+@dataclass(frozen=True)
+class FarmShot:
+    """One shot in the job: its layer, its work folder's name and its frame range."""
+
+    path: str
+    work: str
+    first: int
+    last: int
+
+
+def chunks(first: int, last: int, size: int) -> list[tuple[int, int]]:
+    """``first..last`` cut into runs of ``size`` frames (the last one may be shorter)."""
+    return [(a, min(a + size - 1, last)) for a in range(first, last + 1, size)]
+
+
+def work_names(paths: list[str]) -> list[str]:
+    """A distinct folder name per shot: its file stem, numbered when two shots share one."""
+    stems = [re.sub(r"[^A-Za-z0-9_.-]", "_", os.path.splitext(os.path.basename(p))[0]) for p in paths]
+    return [f"{i:02d}_{s}" if stems.count(s) > 1 else s for i, s in enumerate(stems)]
+
+
+def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_in: int,
+                   assemble_only: list[str]) -> dict:
+    """The job template (an Open Job Description ``jobtemplate-2023-09`` document).
+
+    ``settings`` are the ``usdskin`` tracking flags given to both steps; ``assemble_only``
+    flags only to the assemble step (e.g. ``--no-sublayer``).
+    """
+    shot_col, work_col, frames_col = [], [], []
+    for s in shots:
+        for a, b in chunks(s.first, s.last, chunk):
+            shot_col.append(s.path)
+            work_col.append(s.work)
+            frames_col.append(f"{a}:{b}")
+    clip_dir = "{{Param.JobDir}}/{{Task.Param.Work}}/clips"
+    track_args = ["track", "{{Task.Param.Shot}}", "--chunk", "{{Task.Param.Frames}}", "--clip-dir", clip_dir,
+                  "--lead-in", str(lead_in), "--quiet", *settings]
+    assemble_args = ["assemble", "{{Task.Param.Shot}}", "--clip-dir", clip_dir,
+                     "-o", "{{Param.JobDir}}/{{Task.Param.Work}}/{{Task.Param.Work}}.skin.usda",
+                     "--lead-in", str(lead_in), *settings, *assemble_only]
+    names = ", ".join(s.work for s in shots)
+    return {
+        "specificationVersion": "jobtemplate-2023-09",
+        "name": f"usdskin: {names}"[:128],
+        "description": "Skin tracking by usdskin: chunks of frames in parallel, then one assemble per shot.",
+        "parameterDefinitions": [
+            {"name": "JobDir", "type": "PATH", "objectType": "DIRECTORY", "dataFlow": "INOUT",
+             "default": ".", "description": "Folder of the clips and outputs (default: the bundle's)."},
+            {"name": "Usdskin", "type": "STRING", "default": "usdskin",
+             "description": "The usdskin command on the workers."},
+        ],
+        "steps": [
+            {
+                "name": "Track",
+                "description": "Track one chunk of frames of one shot into a value clip.",
+                "parameterSpace": {
+                    "taskParameterDefinitions": [
+                        {"name": "Shot", "type": "PATH", "range": shot_col},
+                        {"name": "Work", "type": "STRING", "range": work_col},
+                        {"name": "Frames", "type": "STRING", "range": frames_col},
+                    ],
+                    "combination": "(Shot, Work, Frames)",
+                },
+                "script": {"actions": {"onRun": {"command": "{{Param.Usdskin}}", "args": track_args}}},
+            },
+            {
+                "name": "Assemble",
+                "description": "Stitch a shot's chunk clips into its skin layer.",
+                "dependencies": [{"dependsOn": "Track"}],
+                "parameterSpace": {
+                    "taskParameterDefinitions": [
+                        {"name": "Shot", "type": "PATH", "range": [s.path for s in shots]},
+                        {"name": "Work", "type": "STRING", "range": [s.work for s in shots]},
+                    ],
+                    "combination": "(Shot, Work)",
+                },
+                "script": {"actions": {"onRun": {"command": "{{Param.Usdskin}}", "args": assemble_args}}},
+            },
+        ],
+    }
+
+
+def validate(template: dict, job_dir: str) -> int:
+    """Check the template with ``openjd-model`` as a farm would; returns the task count.
+
+    Raises :class:`UsageError` naming what the model rejects.
+    """
+    from openjd.model import (
+        DecodeValidationError,
+        StepParameterSpaceIterator,
+        create_job,
+        decode_job_template,
+        preprocess_job_parameters,
+    )
+
+    try:
+        jt = decode_job_template(template=template)
+        values = preprocess_job_parameters(job_template=jt, job_parameter_values={},
+                                           job_template_dir=Path(job_dir), current_working_dir=Path(job_dir))
+        job = create_job(job_template=jt, job_parameter_values=values)
+    except (DecodeValidationError, ValueError) as exc:
+        raise UsageError(f"the job template does not validate: {' '.join(str(exc).split())}") from None
+    return sum(len(StepParameterSpaceIterator(space=s.parameterSpace)) for s in job.steps)
+
+
+def write_bundle(job_dir: str, template: dict) -> int:
+    """Validate ``template`` and write the bundle into ``job_dir`` (created; an existing
+    bundle there is replaced, its clips kept for reuse); returns the number of tasks."""
+    import yaml
+
+    job_dir = os.path.abspath(job_dir)
+    parent = os.path.dirname(job_dir)
+    if not os.path.isdir(parent):
+        raise OutputError(f"job folder's parent does not exist: {parent}")
+    if os.path.exists(job_dir) and not os.path.isdir(job_dir):
+        raise OutputError(f"job folder {job_dir} is a file")
+    tasks = validate(template, job_dir)
+    os.makedirs(job_dir, exist_ok=True)
+    values = {"parameterValues": [{"name": "JobDir", "value": job_dir}]}
+    staging = tempfile.mkdtemp(prefix=".bundle-", dir=job_dir)
+    try:
+        for name, doc in ((TEMPLATE, template), (PARAMETER_VALUES, values)):
+            with open(os.path.join(staging, name), "w", encoding="utf-8") as fh:
+                yaml.safe_dump(doc, fh, sort_keys=False, width=1000)
+        for name in (PARAMETER_VALUES, TEMPLATE):  # the template last: its presence means done
+            os.replace(os.path.join(staging, name), os.path.join(job_dir, name))
+    except OSError as exc:
+        raise OutputError(f"cannot write the job bundle in {job_dir}: {exc.strerror or exc}") from None
+    finally:
+        with contextlib.suppress(OSError):
+            shutil.rmtree(staging)
+    return tasks
