@@ -174,19 +174,19 @@ def read_samples(path: str, prim_path: str, frames: list[int]) -> list[FrameSamp
     return out
 
 
-def stitch(prim: Usd.Prim, clips: list[tuple[str, int]], last: int, manifest: str, out_dir: str) -> None:
-    """Author ``prim``'s value-clip metadata: ``clips`` are ``(absolute clip path, first
-    active frame)`` in frame order, ``last`` the last frame, ``manifest`` the manifest
-    layer's path; asset paths are written relative to ``out_dir``, the output layer's folder.
+def stitch(prim: Usd.Prim, clips: list[tuple[str, int]], last: int, manifest: str) -> None:
+    """Author ``prim``'s value-clip metadata with ``UsdClipsAPI``: ``clips`` are ``(absolute
+    clip path, first active frame)`` in frame order, ``last`` the last frame, ``manifest``
+    the manifest layer's path. The paths stay absolute until :func:`reanchor` (the layer
+    being written is anonymous: a relative path would resolve against the working folder).
 
     Clip times are the identity (a clip's frame 1001 is the stage's frame 1001), so a clip
-    needs no retiming and samples outside a clip's active range are never used.
+    needs no retiming.
     """
-    from .layer_writer import relative_asset
-
     api = Usd.ClipsAPI(prim)
     api.SetClipPrimPath(str(prim.GetPath()))
-    api.SetClipAssetPaths(Sdf.AssetPathArray([relative_asset(p, out_dir) for p, _ in clips]))
+    api.SetClipManifestAssetPath(Sdf.AssetPath(manifest))  # first: USD then opens no clip to learn it
+    api.SetClipAssetPaths(Sdf.AssetPathArray([p for p, _ in clips]))
     api.SetClipActive(Vt.Vec2dArray([(float(start), float(k)) for k, (_, start) in enumerate(clips)]))
     # USD counts every clip-times entry as a time sample, and takes none of the last clip's
     # samples past the last entry: one entry per clip start, and one at the last frame
@@ -194,7 +194,21 @@ def stitch(prim: Usd.Prim, clips: list[tuple[str, int]], last: int, manifest: st
     if last > clips[-1][1]:
         times.append((float(last), float(last)))
     api.SetClipTimes(Vt.Vec2dArray(times))
-    api.SetClipManifestAssetPath(Sdf.AssetPath(relative_asset(manifest, out_dir)))
+
+
+def reanchor(layer: Sdf.Layer, prim_path: str, out_dir: str) -> None:
+    """Rewrite the clip and manifest paths of ``prim_path`` relative to ``out_dir`` (the
+    output's folder), on the layer itself, as the output's sublayer path is."""
+    from .layer_writer import relative_asset
+
+    spec = layer.GetPrimAtPath(prim_path)
+    clips = dict(spec.GetInfo("clips"))
+    for name, info in clips.items():
+        info = dict(info)
+        info["assetPaths"] = Sdf.AssetPathArray([relative_asset(a.path, out_dir) for a in info["assetPaths"]])
+        info["manifestAssetPath"] = Sdf.AssetPath(relative_asset(info["manifestAssetPath"].path, out_dir))
+        clips[name] = info
+    spec.SetInfo("clips", clips)
 
 
 def write_manifest(path: str, prim_path: str) -> str:

@@ -18,7 +18,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom
 
 from ._version import __version__
-from .clips import FrameSample, frame_values, stitch
+from .clips import FrameSample, frame_values, reanchor, stitch
 from .config import TrackingConfig
 from .errors import OutputError
 from .shot_reader import API, Asset
@@ -119,6 +119,7 @@ class SkinLayerWriter:
         self.layer.subLayerPaths.append(self.shot_path)
         self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
+        self._clipped: list[str] = []  # prims whose samples are in value clips
         self._copy_stage_metadata()
 
     def _copy_stage_metadata(self) -> None:
@@ -282,12 +283,15 @@ class SkinLayerWriter:
         """Point ``prim``'s time-varying attributes at value clips (see :mod:`usdskin.clips`)
         instead of authoring samples here: ``clips`` are ``(path, first active frame)``,
         ``last`` the last tracked frame."""
-        stitch(self.stage.GetPrimAtPath(prim.path), clips, last, manifest, self.out_dir)
+        stitch(self.stage.GetPrimAtPath(prim.path), clips, last, manifest)
+        self._clipped.append(prim.path)
 
     # ---------------------------------------------------------------- commit
     def commit(self) -> str:
         """Export to a temporary file beside the output and rename it into place."""
         self.stage = None  # stop composing before the sublayer path turns relative
+        for path in self._clipped:
+            reanchor(self.layer, path, self.out_dir)
         self.layer.subLayerPaths.clear()
         if self.sublayer:
             self.layer.subLayerPaths.append(relative_asset(self.shot_path, self.out_dir))

@@ -1,0 +1,215 @@
+"""Farm scale (issue 6): value clips, chunk tasks, the assemble step and the Open Job
+Description job, run for real with ``openjd run`` on the bundled finger example.
+
+Tolerance: the farm result's per-frame 2D RMSE against truth is within 0.05 px of the
+single-process run's (the issue's target); frames before the first chunk boundary's lead-in
+are identical, and the layer holds the same attributes, topology and time samples.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import run_script
+from pxr import Sdf, Usd
+
+from usdskin.clips import read_clip_info
+from usdskin.evaluation import evaluate
+from usdskin.farm import build_template, chunks, validate, work_names
+from usdskin.pipeline import assemble_shot, track_chunk, track_shot
+from usdskin.timing import StageTimes
+
+ROOT = Path(__file__).resolve().parents[1]
+FINGER = ROOT / "studio_examples" / "finger"
+SHOT = str(FINGER / "shot" / "shot.usda")
+TRUTH = str(FINGER / "truth")
+PRIM = "/World/Finger/Skin_tracked"
+RMSE_TOLERANCE_PX = 0.05
+CHUNK = 6  # 1001-1006, 1007-1012, 1013-1016: two boundaries, a short last chunk
+
+pytestmark = pytest.mark.slow
+
+
+def _openjd() -> str:
+    found = shutil.which("openjd", path=os.path.dirname(sys.executable)) or shutil.which("openjd")
+    assert found, "openjd-cli is part of the test extra"
+    return found
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory: pytest.TempPathFactory) -> str:
+    out = str(tmp_path_factory.mktemp("single") / "shot.skin.usda")
+    track_shot(SHOT, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The finger shot as a farm job, its Track tasks run by two `openjd run` sessions at
+    the same time, then its Assemble step."""
+    jobdir = tmp_path_factory.mktemp("farm") / "job"
+    r = run_script("farm", SHOT, "-o", jobdir, "--chunk", CHUNK)
+    assert r.code == 0, r.err
+    template = str(jobdir / "template.yaml")
+    env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
+    tasks = [{"Shot": SHOT, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    sessions = [
+        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part)],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for part in (tasks[:1] + tasks[2:], tasks[1:2])
+    ]
+    for s in sessions:
+        log, _ = s.communicate(timeout=600)
+        assert s.returncode == 0, log
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
+                       env=env, capture_output=True, text=True, timeout=600, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return jobdir
+
+
+_STAGES: dict[str, Usd.Stage] = {}
+
+
+def _attr(path: str, name: str) -> Usd.Attribute:
+    stage = _STAGES.setdefault(path, Usd.Stage.Open(path))  # kept open: attributes hold no stage
+    return stage.GetPrimAtPath(PRIM).GetAttribute(name)
+
+
+def test_clip_stream_reads_back_exactly_like_the_single_layer(single: str, tmp_path: Path) -> None:
+    out = str(tmp_path / "clips.usda")
+    track_shot(SHOT, out, clip_frames=5)
+    clips = sorted(os.listdir(tmp_path / "clips.clips"))
+    assert clips == [f"World_Finger_Skin_tracked.frames.{a}-{b}.usdc"
+                     for a, b in ((1001, 1005), (1006, 1010), (1011, 1015), (1016, 1016))] + [
+        "World_Finger_Skin_tracked.manifest.usda"]
+    stages = Usd.Stage.Open(single), Usd.Stage.Open(out)
+    a, b = (s.GetPrimAtPath(PRIM) for s in stages)
+    assert sorted(x.GetName() for x in a.GetAttributes()) == sorted(x.GetName() for x in b.GetAttributes())
+    for attr in a.GetAttributes():
+        other = b.GetAttribute(attr.GetName())
+        assert attr.GetTimeSamples() == other.GetTimeSamples(), attr.GetName()
+        # whole frames, sub-frames across a clip boundary, and outside the range
+        for t in [Usd.TimeCode.Default(), 990, *attr.GetTimeSamples(), 1005.5, 1010.25, 1016, 1020]:
+            x, y = attr.Get(t), other.Get(t)
+            assert (x is None and y is None) or np.array_equal(np.asarray(x), np.asarray(y)), (attr, t)
+    # the output layer itself holds no samples: memory does not grow with the shot
+    assert not stages[1].GetRootLayer().ListTimeSamplesForPath(f"{PRIM}.points")
+
+
+def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
+    out = str(job / "shot" / "shot.skin.usda")
+    ref, got = _attr(single, "points"), _attr(out, "points")
+    frames = ref.GetTimeSamples()
+    assert frames == got.GetTimeSamples() == [float(f) for f in range(1001, 1017)]
+    assert _attr(out, "extent").GetTimeSamples() == frames
+    # the first chunk is the single-process run itself until the blend (1002-1006) begins
+    assert np.array_equal(np.asarray(ref.Get(1001)), np.asarray(got.Get(1001)))
+    assert not np.array_equal(np.asarray(ref.Get(1006)), np.asarray(got.Get(1006)))
+    a, b = evaluate(single, TRUTH).rows, evaluate(out, TRUTH).rows
+    worst = max(abs(x.px.rmse - y.px.rmse) for x, y in zip(a, b, strict=True))
+    assert worst <= RMSE_TOLERANCE_PX, f"farm 2D RMSE differs by up to {worst:.3f} px"
+    # continuity: no step at a chunk boundary beyond the single-process run's own steps
+    steps = [np.linalg.norm(np.asarray(s.Get(f + 1)) - np.asarray(s.Get(f)), axis=1).max()
+             for s in (ref, got) for f in (1006.0, 1012.0)]
+    assert max(steps[2:]) <= 1.05 * max(steps[:2])
+    # the static part is the single-process output's
+    sa, sb = _attr(single, "points").GetPrim(), _attr(out, "points").GetPrim()
+    for attr in sa.GetAttributes():
+        if not attr.GetTimeSamples():
+            x, y = attr.Get(), sb.GetAttribute(attr.GetName()).Get()
+            if isinstance(x, Sdf.AssetPath):  # relative to each output's own folder
+                x, y = x.resolvedPath, y.resolvedPath
+            assert x == y, attr.GetName()
+    assert sb.HasAPI("SkinTrackingAPI") or "SkinTrackingAPI" in sb.GetAppliedSchemas()
+    assert sb.GetRelationship("skinTracking:source").GetTargets() == [PRIM.replace("_tracked", "")]
+
+
+def test_a_retried_task_reuses_its_clip(job: Path) -> None:
+    clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1007-1012.usdc"
+    before = clip.stat().st_mtime_ns
+    r = run_script("track", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
+    assert r.code == 0, r.err
+    assert "reused" in r.out and clip.stat().st_mtime_ns == before
+
+
+class _KillAt(StageTimes):
+    """Stage timing that interrupts the run at its n-th USD-free stage, as SIGTERM would
+    (the console script turns SIGTERM into KeyboardInterrupt)."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.at, self.seen = at, 0
+
+    def __call__(self, stage: str):
+        if stage == "body map":
+            self.seen += 1
+            if self.seen == self.at:
+                raise KeyboardInterrupt
+        return super().__call__(stage)
+
+
+def test_killed_chunk_reruns_to_the_same_clip(tmp_path: Path) -> None:
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    track_chunk(SHOT, str(whole), (1007, 1012))
+    with pytest.raises(KeyboardInterrupt):
+        track_chunk(SHOT, str(killed), (1007, 1012), times=_KillAt(9))
+    assert os.listdir(killed) == []  # nothing half-written: the clip appears by rename
+    track_chunk(SHOT, str(killed), (1007, 1012))
+    name = "World_Finger_Skin_tracked.frames.1007-1012.usdc"
+    a, b = read_clip_info(str(whole / name)), read_clip_info(str(killed / name))
+    assert a is not None and b is not None and a.fingerprint == b.fingerprint
+    for f in range(1001, 1013):
+        pa, pb = _clip_points(whole / name, f), _clip_points(killed / name, f)
+        assert (pa is None and pb is None) or np.array_equal(pa, pb), f
+
+
+def _clip_points(path: Path, frame: int) -> np.ndarray | None:
+    v = Sdf.Layer.FindOrOpen(str(path)).QueryTimeSample(f"{PRIM}.points", frame)
+    return None if v is None else np.asarray(v)
+
+
+def test_assemble_refuses_a_missing_chunk_and_writes_nothing(tmp_path: Path) -> None:
+    track_chunk(SHOT, str(tmp_path / "c"), (1001, 1008))
+    out = tmp_path / "out.usda"
+    r = run_script("assemble", SHOT, "--clip-dir", tmp_path / "c", "-o", out)
+    assert r.code == 2 and not out.exists()
+    assert len(r.err.strip().splitlines()) == 1 and "frame 1009" in r.err and PRIM in r.err
+    # clips of other settings are not taken for this run's
+    track_chunk(SHOT, str(tmp_path / "c"), (1009, 1016), overrides={"lambda_": 0.5})
+    r = run_script("assemble", SHOT, "--clip-dir", tmp_path / "c", "-o", out)
+    assert r.code == 2 and "another run" in r.err and not out.exists()
+    with pytest.raises(Exception, match="frame 1009"):
+        assemble_shot(SHOT, str(tmp_path / "c"), str(out))
+
+
+def test_template_has_a_task_per_chunk_and_shot() -> None:
+    from usdskin.farm import FarmShot
+
+    names = work_names(["/a/shot.usda", "/b/shot.usda", "/c/other.usda"])
+    assert names == ["00_shot", "01_shot", "other"]
+    shots = [FarmShot("/a/shot.usda", names[0], 1001, 1016), FarmShot("/c/other.usda", names[2], 1, 30)]
+    t = build_template(shots, 10, ["--lambda", "0.2"], 8, [])
+    assert validate(t, "/tmp") == 2 + 3 + 2  # Track 2 + 3 chunks, Assemble one per shot
+    track, assemble = t["steps"]
+    assert track["parameterSpace"]["taskParameterDefinitions"][2]["range"] == [
+        "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
+    assert assemble["dependencies"] == [{"dependsOn": "Track"}]
+    for step in t["steps"]:
+        args = step["script"]["actions"]["onRun"]["args"]
+        assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
+        assert args[0] in ("track", "assemble") and args[-2:] == ["--lambda", "0.2"]
+
+
+def test_farm_command_errors_are_one_line(tmp_path: Path) -> None:
+    r = run_script("farm", tmp_path / "missing.usda", "-o", tmp_path / "job")
+    assert r.code != 0 and len(r.err.strip().splitlines()) == 1 and "missing.usda" in r.err
+    assert not (tmp_path / "job").exists()
+    r = run_script("farm", SHOT, "-o", tmp_path / "nowhere" / "job")
+    assert r.code == 5 and "does not exist" in r.err
