@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
         "(no output layer; `usdskin assemble` stitches the chunks)",
     )
     t.add_argument("--clip-dir", metavar="DIR", help="with --chunk: folder of the chunk clips")
+    t.add_argument("--vectors", metavar="DIR",
+                   help="motion-vector cache (`usdskin vectors`) read by --prediction flow")
     t.add_argument(
         "--lead-in", type=int, metavar="K",
         help="with --chunk: frames tracked before A from the body and blended (default 8)",
@@ -122,6 +124,15 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--prim", metavar="PATH", help="the tracked prim to score (default: found by point count)")
     e.add_argument("--per-frame", action="store_true", help="a row for every frame, not only Table I's")
     e.add_argument("-v", "--verbose", action="store_true")
+
+    mv = sub.add_parser("vectors", help="compute the plate-to-plate flow as EXR motion vectors (a cache)")
+    mv.add_argument("shot", help="shot layer following the shot contract")
+    mv.add_argument("-o", "--output", required=True, metavar="DIR", help="cache folder (DIR/<flow>.####.exr)")
+    mv.add_argument("--chunk", type=_frames, metavar="A:B", help="only these frames (a farm task)")
+    mv.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
+    _add_settings(mv)
+    mv.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
+    mv.add_argument("-v", "--verbose", action="store_true")
 
     fm = sub.add_parser("farm", help="write an Open Job Description job that tracks shots on a farm")
     fm.add_argument("shots", nargs="+", metavar="SHOT", help="shot layers following the shot contract")
@@ -220,7 +231,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
             raise UsageError("usdskin track --chunk writes a clip, not an output: no -o, --resume, "
                              "--preview or --clip-frames")
         done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
-                           lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in)
+                           lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
+                           vectors=args.vectors)
         for c in done:
             how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
             print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
@@ -243,6 +255,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
         resume=args.resume,
         clip_frames=args.clip_frames,
+        vectors=args.vectors,
     )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)
@@ -263,6 +276,15 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
         write_preview(summary.output, args.preview)
         print(f"wrote previews to {args.preview}")
+    return EXIT_OK
+
+
+def _cmd_vectors(args: argparse.Namespace) -> int:
+    from .pipeline import shot_vectors
+
+    done, reused = shot_vectors(args.shot, args.output, args.chunk, prims=args.prim,
+                                overrides=_overrides(args))
+    print(f"{done} motion-vector frames computed, {reused} reused, in {args.output}")
     return EXIT_OK
 
 
@@ -313,7 +335,8 @@ def _cmd_farm(args: argparse.Namespace) -> int:
         first, last = shot_frame_range(path, prims=args.prim, overrides=_overrides(args))
         shots.append(FarmShot(os.path.abspath(path), work, first, last))
     template = build_template(shots, chunk, _settings_argv(args), lead_in,
-                              ["--no-sublayer"] if args.no_sublayer else [])
+                              ["--no-sublayer"] if args.no_sublayer else [],
+                              vectors=args.prediction == "flow")
     tasks = write_bundle(args.output, template)
     print(f"wrote {os.path.join(args.output, 'template.yaml')}: {len(shots)} shots, {tasks} tasks "
           f"(run it here with `openjd run {os.path.join(args.output, 'template.yaml')} --step Assemble "
@@ -368,6 +391,7 @@ _COMMANDS = {
     "track": _cmd_track,
     "assemble": _cmd_assemble,
     "farm": _cmd_farm,
+    "vectors": _cmd_vectors,
     "preview": _cmd_preview,
     "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,

@@ -4,6 +4,9 @@ The job bundle (``JOBDIR/template.yaml`` and ``JOBDIR/parameter_values.yaml``, t
 ``deadline bundle submit`` takes) has two steps, and every command in it is a ``usdskin``
 subcommand, so a worker needs nothing but the installed package:
 
+``Vectors`` (only with ``--prediction flow``)
+    one task per chunk: ``usdskin vectors SHOT --chunk A:B -o JOBDIR/WORK/vectors``, the
+    predictive flow as EXR motion vectors that the Track tasks read.
 ``Track``
     one task per chunk of frames of each shot (task parameters ``Shot``, ``Work`` and
     ``Frames`` zipped together): ``usdskin track SHOT --chunk A:B --clip-dir
@@ -58,11 +61,13 @@ def work_names(paths: list[str]) -> list[str]:
 
 
 def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_in: int,
-                   assemble_only: list[str]) -> dict:
+                   assemble_only: list[str], vectors: bool = False) -> dict:
     """The job template (an Open Job Description ``jobtemplate-2023-09`` document).
 
     ``settings`` are the ``usdskin`` tracking flags given to both steps; ``assemble_only``
-    flags only to the assemble step (e.g. ``--no-sublayer``).
+    flags only to the assemble step (e.g. ``--no-sublayer``). ``vectors`` (for the flow
+    predictor) adds a ``Vectors`` step before ``Track`` that fills each shot's
+    motion-vector cache chunk by chunk.
     """
     shot_col, work_col, frames_col = [], [], []
     for s in shots:
@@ -76,8 +81,19 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
     assemble_args = ["assemble", "{{Task.Param.Shot}}", "--clip-dir", clip_dir,
                      "-o", "{{Param.JobDir}}/{{Task.Param.Work}}/{{Task.Param.Work}}.skin.usda",
                      "--lead-in", str(lead_in), *settings, *assemble_only]
+    vectors_dir = "{{Param.JobDir}}/{{Task.Param.Work}}/vectors"
+    if vectors:
+        track_args[6:6] = ["--vectors", vectors_dir]
+    chunk_space = {
+        "taskParameterDefinitions": [
+            {"name": "Shot", "type": "PATH", "range": shot_col},
+            {"name": "Work", "type": "STRING", "range": work_col},
+            {"name": "Frames", "type": "STRING", "range": frames_col},
+        ],
+        "combination": "(Shot, Work, Frames)",
+    }
     names = ", ".join(s.work for s in shots)
-    return {
+    template = {
         "specificationVersion": "jobtemplate-2023-09",
         "name": f"usdskin: {names}"[:128],
         "description": "Skin tracking by usdskin: chunks of frames in parallel, then one assemble per shot.",
@@ -91,14 +107,7 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
             {
                 "name": "Track",
                 "description": "Track one chunk of frames of one shot into a value clip.",
-                "parameterSpace": {
-                    "taskParameterDefinitions": [
-                        {"name": "Shot", "type": "PATH", "range": shot_col},
-                        {"name": "Work", "type": "STRING", "range": work_col},
-                        {"name": "Frames", "type": "STRING", "range": frames_col},
-                    ],
-                    "combination": "(Shot, Work, Frames)",
-                },
+                "parameterSpace": chunk_space,
                 "script": {"actions": {"onRun": {"command": "{{Param.Usdskin}}", "args": track_args}}},
             },
             {
@@ -116,6 +125,17 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
             },
         ],
     }
+    if vectors:
+        vectors_args = ["vectors", "{{Task.Param.Shot}}", "-o", vectors_dir,
+                        "--chunk", "{{Task.Param.Frames}}", *settings]
+        template["steps"].insert(0, {
+            "name": "Vectors",
+            "description": "Plate-to-plate flow of one chunk as EXR motion vectors (w_p, cached).",
+            "parameterSpace": chunk_space,
+            "script": {"actions": {"onRun": {"command": "{{Param.Usdskin}}", "args": vectors_args}}},
+        })
+        template["steps"][1]["dependencies"] = [{"dependsOn": "Vectors"}]
+    return template
 
 
 def validate(template: dict, job_dir: str) -> int:

@@ -115,3 +115,51 @@ def write_image(path: str, pixels: np.ndarray) -> None:
 def _last_error(inp: oiio.ImageInput | None = None) -> str:
     msg = (inp.geterror() if inp is not None else "") or oiio.geterror()
     return " ".join(str(msg).split()) or "unknown error"
+
+
+def write_channels(path: str, channels: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
+    """Write named float32 ``(H, W)`` channels (e.g. ``forward.u``) and string metadata to
+    an EXR, through a temporary file renamed into place (a killed writer leaves nothing)."""
+    names = list(channels)
+    arr = np.ascontiguousarray(np.stack([np.asarray(channels[n], np.float32) for n in names], axis=-1))
+    h, w, c = arr.shape
+    spec = oiio.ImageSpec(w, h, c, oiio.FLOAT)
+    spec.channelnames = tuple(names)
+    spec.attribute("compression", "zip")
+    for key, value in metadata.items():
+        spec.attribute(key, str(value))
+    folder, base = os.path.split(path)
+    tmp = os.path.join(folder, f".{base}.tmp-{os.getpid()}.exr")
+    out = oiio.ImageOutput.create(tmp)
+    if out is None:
+        raise MediaError(f"cannot write image {path}: {_last_error()}")
+    try:
+        if not out.open(tmp, spec) or not out.write_image(arr):
+            raise MediaError(f"cannot write image {path}: {out.geterror()}")
+        out.close()
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def read_channels(path: str, names: tuple[str, ...]) -> tuple[dict[str, np.ndarray], dict[str, str]] | None:
+    """The named float32 channels and the string metadata of an image, or None when the
+    file is missing, unreadable or lacks a channel (a cache entry to compute again)."""
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        oiio.geterror()  # clear it: a missing cache entry is not an error
+        return None
+    try:
+        spec = inp.spec()
+        chans = list(spec.channelnames)
+        if any(n not in chans for n in names):
+            return None
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        if pixels is None:
+            return None
+        meta = {a.name: str(a.value) for a in spec.extra_attribs if isinstance(a.value, str)}
+        pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+        return {n: pixels[..., chans.index(n)] for n in names}, meta
+    finally:
+        inp.close()

@@ -40,6 +40,7 @@ from .clips import (
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow import get_backend
+from .flow.cache import CachedFlow, compute_vectors
 from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
 from .layer_writer import (
     Provenance,
@@ -110,6 +111,7 @@ def track_shot(
     times: StageTimes | None = None,
     eq5_solver: str = "gauss-newton",
     clip_frames: int | None = None,
+    vectors: str | None = None,
 ) -> TrackSummary:
     """Track every request in ``shot`` and write the skin layer to ``out``.
 
@@ -120,7 +122,8 @@ def track_shot(
     collects seconds per stage; ``eq5_solver`` picks the Eq. 5 solver (``gauss-newton``
     or the paper's ``bfgs``). ``clip_frames`` > 0 streams the time samples to value clips
     of that many frames (:mod:`usdskin.clips`), 0 writes them all into the output layer,
-    None picks by the shot's length (:func:`~usdskin.clips.auto_clip_frames`).
+    None picks by the shot's length (:func:`~usdskin.clips.auto_clip_frames`). ``vectors``
+    is a motion-vector cache folder (``usdskin vectors``) that the flow predictor reads.
     """
     ensure_schema_registered()
     if clip_frames is not None and (isinstance(clip_frames, bool) or clip_frames < 0):
@@ -149,7 +152,7 @@ def track_shot(
     try:
         summaries = [
             _track_request(reader, writer, req, i, progress, restored[i] if restored else [], ckpt, on_frame,
-                           times if times is not None else StageTimes(), eq5_solver, clip_frames)
+                           times if times is not None else StageTimes(), eq5_solver, clip_frames, vectors)
             for i, req in enumerate(requests)
         ]
         writer.commit()
@@ -198,6 +201,7 @@ class _Run:
     body0: BodySurface
     out_prim: str
     provenance: Provenance
+    vectors: CachedFlow | None = None
 
 
 def _output_prim(req: Request) -> str:
@@ -210,9 +214,11 @@ def _provenance(req: Request) -> Provenance:
                       req.texture_asset, req.texture_source, get_backend(req.config.flow).params())
 
 
-def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str) -> _Run:
+def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str,
+           vectors: str | None = None) -> _Run:
     """Camera of each of ``frames``, texture, tracker and guard of ``req`` (the request's
-    first frame is always set up: the tracker starts from the rest pose there)."""
+    first frame is always set up: the tracker starts from the rest pose there).
+    ``vectors``: a motion-vector cache folder for the flow predictor (:mod:`usdskin.flow.cache`)."""
     cfg = req.config
     size = req.plates.check()
     first = req.frames[0]
@@ -224,12 +230,18 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     texture = _texture(req, cameras[first], rest, req.plates.read(first))
     skin = SkinMesh(rest, req.skin.triangulation.triangles, texture.st_to_texel(req.skin.corner_st))
     backend = get_backend(cfg.flow)
+    cache = None
+    if vectors is not None and cfg.prediction == "flow" and backend.dense:
+        cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)))
+    elif vectors is not None:
+        log.info("%s: the motion-vector cache serves only the flow predictor of a dense backend; "
+                 "not used (prediction %s, flow %s)", req.prim_path, cfg.prediction, cfg.flow)
     uses_flow = cfg.prediction == "flow" or (cfg.drift_correction and cfg.correction == "flow")
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
     tracker.eq5_solver = eq5_solver
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
-    return _Run(req, tracker, guard, cameras, body0, _output_prim(req), _provenance(req))
+    return _Run(req, tracker, guard, cameras, body0, _output_prim(req), _provenance(req), cache)
 
 
 def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: StageTimes, *,
@@ -241,6 +253,8 @@ def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: Stage
     stream = plates.iter_read_ahead(times=times)  # decode time on the read-ahead thread
     for k in range(len(frames)):
         f, plate = next(stream)
+        if run.vectors is not None:
+            run.vectors.bind(f, plate)
         with times("body map"):
             body = run.body0 if f == req.frames[0] else BodySurface(reader.body_points(req, f),
                                                                        req.body_triangles)
@@ -259,9 +273,10 @@ def _track_request(
     reader: ShotReader, writer: SkinLayerWriter, req: Request, index: int,
     progress: list[RequestProgress], restored: Iterable[FrameRecord], ckpt: Checkpoint,
     on_frame: FrameCallback | None, times: StageTimes, eq5_solver: str, clip_frames: int | None,
+    vectors: str | None,
 ) -> RequestSummary:
     prog = progress[index]
-    run = _setup(reader, req, req.frames, times, eq5_solver)
+    run = _setup(reader, req, req.frames, times, eq5_solver, vectors)
     tracker, guard, out_prim = run.tracker, run.guard, run.out_prim
     to_local = {f: reader.world_to_skin(req, f) for f in req.frames}
     handle = writer.define(req.prim_path, out_prim, run.provenance, to_local)
@@ -272,8 +287,11 @@ def _track_request(
     done = prog.done
     if 0 < done < len(req.frames):
         assert prog.state is not None and prog.prev_plate_frame is not None
+        prev_plate = req.plates.read(prog.prev_plate_frame)
+        if run.vectors is not None:
+            run.vectors.bind(prog.prev_plate_frame, prev_plate)
         try:
-            tracker.import_state(prog.state, req.plates.read(prog.prev_plate_frame))
+            tracker.import_state(prog.state, prev_plate)
         except ValueError as exc:
             raise UsageError(f"checkpoint {ckpt.folder} does not fit {req.prim_path}: {exc}") from None
         guard.reference = prog.reference
@@ -408,6 +426,32 @@ def shot_frame_range(shot: str, *, prims: list[str] | None = None,
     return min(r.frames[0] for r in requests), max(r.frames[-1] for r in requests)
 
 
+def shot_vectors(
+    shot: str, folder: str, chunk: tuple[int, int] | None = None, *,
+    prims: list[str] | None = None, overrides: dict[str, object] | None = None,
+) -> tuple[int, int]:
+    """Fill the motion-vector cache ``folder`` for frames ``chunk`` (default: all) of every
+    request's flow backend; returns ``(computed, reused)`` entries. A farm task."""
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    reader = ShotReader(shot)
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    done = reused = 0
+    seen: set[tuple[str, str]] = set()
+    for req in requests:
+        backend = get_backend(req.config.flow)
+        key = (req.plates.path(req.frames[0]), req.config.flow)
+        if key in seen or not backend.dense:
+            continue
+        seen.add(key)
+        req.plates.check()
+        wanted = req.frames if chunk is None else _chunk_frames(req, chunk)
+        d, r = compute_vectors(backend, req.frames, req.plates.read,
+                               lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted)
+        done, reused = done + d, reused + r
+    return done, reused
+
+
 def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:
     """A digest of everything a farm chunk's samples depend on, but not the chunk itself:
     every chunk and the assemble step of one run compute the same one."""
@@ -434,6 +478,7 @@ def track_chunk(
     lead_in: int = DEFAULT_LEAD_IN,
     times: StageTimes | None = None,
     eq5_solver: str = "gauss-newton",
+    vectors: str | None = None,
 ) -> list[ChunkSummary]:
     """Track frames ``chunk`` (inclusive) of every request into one clip layer each in
     ``clip_dir``, for :func:`assemble_shot` to stitch; a farm task.
@@ -472,7 +517,7 @@ def track_chunk(
         i0 = req.frames.index(own[0])
         begin = max(0, i0 - lead_in)
         frames = req.frames[begin:i0 + len(own)]
-        run = _setup(reader, req, frames, times, eq5_solver)
+        run = _setup(reader, req, frames, times, eq5_solver, vectors)
         clip = ClipWriter(path, out_prim, own[0], own[-1], lead_in=i0 - begin, fingerprint=fp)
         start = time.perf_counter()
         if begin > 0:  # the rest pose at the first frame, then straight to the lead-in
