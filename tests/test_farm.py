@@ -213,3 +213,62 @@ def test_farm_command_errors_are_one_line(tmp_path: Path) -> None:
     assert not (tmp_path / "job").exists()
     r = run_script("farm", SHOT, "-o", tmp_path / "nowhere" / "job")
     assert r.code == 5 and "does not exist" in r.err
+
+
+def test_motion_vectors_are_the_flow_and_are_read_back(tmp_path: Path) -> None:
+    from usdskin.flow import get_backend
+    from usdskin.flow.cache import CachedFlow, vectors_path
+    from usdskin.image_io import read_channels, write_channels
+    from usdskin.pipeline import shot_vectors
+    from usdskin.plates import PlateSequence
+
+    cache = str(tmp_path / "vectors")
+    assert shot_vectors(SHOT, cache, (1003, 1005)) == (3, 0)
+    assert shot_vectors(SHOT, cache, (1003, 1006)) == (1, 3)  # a retried task reuses its frames
+    plates = PlateSequence(str(FINGER / "shot" / "plates" / "finger.####.exr"), list(range(1001, 1017)))
+    a, b = plates.read(1004), plates.read(1005)
+    dis = get_backend("dis")
+    ch, meta = read_channels(vectors_path(cache, "dis", 1004), ("forward.u", "forward.v", "backward.u"))
+    live = dis.compute(a, b)
+    assert np.array_equal(ch["forward.u"], live[..., 0]) and np.array_equal(ch["forward.v"], -live[..., 1])
+    assert json.loads(meta["usdskin:flow"])["name"] == "dis"
+
+    def stat(f: int) -> list[int]:
+        st = os.stat(plates.path(f))
+        return [st.st_size, st.st_mtime_ns]
+
+    cached = CachedFlow(dis, cache, list(range(1001, 1017)), stat)
+    cached.bind(1004, a)
+    cached.bind(1005, b)
+    assert np.array_equal(cached.compute(a, b), live) and cached.hits == 1
+    assert np.array_equal(cached.compute(b, a), dis.compute(b, a)) and cached.hits == 2
+    assert np.array_equal(cached.compute(a, a.copy()), dis.compute(a, a)) and cached.misses == 1
+    # an entry from other plates or another backend is not trusted
+    write_channels(vectors_path(cache, "dis", 1004), {**ch, "forward.u": ch["forward.u"] + 5.0,
+                                                      "backward.v": ch["forward.v"]},
+                   {**meta, "usdskin:plates": "[]"})
+    assert np.array_equal(cached.compute(a, b), live) and cached.misses == 2
+
+
+def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -> None:
+    from usdskin.flow.cache import vectors_path
+    from usdskin.image_io import read_channels, write_channels
+    from usdskin.pipeline import shot_vectors
+
+    cache = str(tmp_path / "vectors")
+    shot_vectors(SHOT, cache, overrides={"prediction": "flow"})
+    live, cached = str(tmp_path / "live.usda"), str(tmp_path / "cached.usda")
+    track_shot(SHOT, live, overrides={"prediction": "flow"})
+    track_shot(SHOT, cached, overrides={"prediction": "flow"}, vectors=cache)
+    points = {p: _attr(p, "points") for p in (live, cached)}
+    for f in range(1001, 1017):
+        assert np.array_equal(np.asarray(points[live].Get(f)), np.asarray(points[cached].Get(f)))
+    # the cache is what the tracker used: vectors moved by 3 px move the track
+    for f in range(1001, 1016):
+        path = vectors_path(cache, "dis", f)
+        names = ("forward.u", "forward.v") + (("backward.u", "backward.v") if f > 1001 else ())
+        ch, meta = read_channels(path, names)
+        write_channels(path, {**ch, "forward.u": ch["forward.u"] + 3.0}, meta)
+    moved = str(tmp_path / "moved.usda")
+    track_shot(SHOT, moved, overrides={"prediction": "flow"}, vectors=cache)
+    assert not np.array_equal(np.asarray(points[live].Get(1010)), np.asarray(_attr(moved, "points").Get(1010)))
