@@ -271,4 +271,5 @@ def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -
         write_channels(path, {**ch, "forward.u": ch["forward.u"] + 3.0}, meta)
     moved = str(tmp_path / "moved.usda")
     track_shot(SHOT, moved, overrides={"prediction": "flow"}, vectors=cache)
-    assert not np.array_equal(np.asarray(points[live].Get(1010)), np.asarray(_attr(moved, "points").Get(1010)))
+    shifted = np.asarray(_attr(moved, "points").Get(1010))
+    assert not np.array_equal(np.asarray(points[live].Get(1010)), shifted)
