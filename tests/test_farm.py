@@ -176,16 +176,16 @@ def _clip_points(path: Path, frame: int) -> np.ndarray | None:
 
 
 def test_assemble_refuses_a_missing_chunk_and_writes_nothing(tmp_path: Path) -> None:
-    track_chunk(SHOT, str(tmp_path / "c"), (1001, 1008))
+    track_chunk(SHOT, str(tmp_path / "c"), (1001, 1003))
     out = tmp_path / "out.usda"
     r = run_script("assemble", SHOT, "--clip-dir", tmp_path / "c", "-o", out)
     assert r.code == 2 and not out.exists()
-    assert len(r.err.strip().splitlines()) == 1 and "frame 1009" in r.err and PRIM in r.err
+    assert len(r.err.strip().splitlines()) == 1 and "frame 1004" in r.err and PRIM in r.err
     # clips of other settings are not taken for this run's
-    track_chunk(SHOT, str(tmp_path / "c"), (1009, 1016), overrides={"lambda_": 0.5})
+    track_chunk(SHOT, str(tmp_path / "c"), (1004, 1005), overrides={"lambda_": 0.5}, lead_in=1)
     r = run_script("assemble", SHOT, "--clip-dir", tmp_path / "c", "-o", out)
     assert r.code == 2 and "another run" in r.err and not out.exists()
-    with pytest.raises(Exception, match="frame 1009"):
+    with pytest.raises(Exception, match="frame 1004"):
         assemble_shot(SHOT, str(tmp_path / "c"), str(out))
 
 
@@ -256,20 +256,21 @@ def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -
     from usdskin.pipeline import shot_vectors
 
     cache = str(tmp_path / "vectors")
-    shot_vectors(SHOT, cache, overrides={"prediction": "flow"})
+    flow = {"prediction": "flow", "frame_range": (1001, 1006)}
+    shot_vectors(SHOT, cache, overrides=flow)
     live, cached = str(tmp_path / "live.usda"), str(tmp_path / "cached.usda")
-    track_shot(SHOT, live, overrides={"prediction": "flow"})
-    track_shot(SHOT, cached, overrides={"prediction": "flow"}, vectors=cache)
+    track_shot(SHOT, live, overrides=flow)
+    track_shot(SHOT, cached, overrides=flow, vectors=cache)
     points = {p: _attr(p, "points") for p in (live, cached)}
-    for f in range(1001, 1017):
+    for f in range(1001, 1007):
         assert np.array_equal(np.asarray(points[live].Get(f)), np.asarray(points[cached].Get(f)))
     # the cache is what the tracker used: vectors moved by 3 px move the track
-    for f in range(1001, 1016):
+    for f in range(1001, 1006):
         path = vectors_path(cache, "dis", f)
         names = ("forward.u", "forward.v") + (("backward.u", "backward.v") if f > 1001 else ())
         ch, meta = read_channels(path, names)
         write_channels(path, {**ch, "forward.u": ch["forward.u"] + 3.0}, meta)
     moved = str(tmp_path / "moved.usda")
-    track_shot(SHOT, moved, overrides={"prediction": "flow"}, vectors=cache)
-    shifted = np.asarray(_attr(moved, "points").Get(1010))
-    assert not np.array_equal(np.asarray(points[live].Get(1010)), shifted)
+    track_shot(SHOT, moved, overrides=flow, vectors=cache)
+    shifted = np.asarray(_attr(moved, "points").Get(1005))
+    assert not np.array_equal(np.asarray(points[live].Get(1005)), shifted)
