@@ -34,16 +34,22 @@ def _tool(name: str) -> str:
     return found
 
 
-def _run(argv: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:
-    """Run a process to the end; returns (wall seconds, peak RSS in MiB). Fails loudly."""
+def _wait(proc: subprocess.Popen, argv: list[str]) -> tuple[float, float]:
+    """Wait for ``proc``; returns (CPU seconds of it and its children, peak RSS in MiB)."""
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        sys.exit(f"farm.py: {' '.join(argv)} failed:\n{err}")
+    return usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0
+
+
+def _run(argv: list[str], env: dict[str, str] | None = None) -> tuple[float, float, float]:
+    """Run a process to the end; returns (wall seconds, CPU seconds, peak RSS in MiB)."""
     start = time.perf_counter()
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - start
-    err = proc.stderr.read().decode() if proc.stderr else ""
-    if os.waitstatus_to_exitcode(status) != 0:
-        sys.exit(f"farm.py: {' '.join(argv)} failed:\n{err}")
-    return wall, usage.ru_maxrss / 1024.0
+    cpu, rss = _wait(proc, argv)
+    return time.perf_counter() - start, cpu, rss
 
 
 def _rmse(result: str, truth: str, json_path: str) -> list[tuple[int, float]]:
@@ -61,11 +67,13 @@ def cmd_job(args: argparse.Namespace) -> None:
     extra = args.track_args.split() if args.track_args else []
 
     single = os.path.join(work, "single.usda")
-    wall_single, rss_single = _run([usdskin, "track", shot, "-o", single, "-q", *extra])
-    print(f"single process: {wall_single:.1f} s wall, peak RSS {rss_single:.0f} MiB", flush=True)
+    wall_single, cpu_single, rss_single = _run([usdskin, "track", shot, "-o", single, "-q", *extra])
+    print(f"single process: {wall_single:.1f} s wall, {cpu_single:.1f} s CPU, peak RSS {rss_single:.0f} MiB",
+          flush=True)
 
     job = os.path.join(work, "job")
     start = time.perf_counter()
+    worker_cpu = [0.0] * args.workers
     _run([usdskin, "farm", shot, "-o", job, "--chunk", str(args.chunk), "--lead-in", str(args.lead_in),
           *extra])
     with open(os.path.join(job, "template.yaml"), encoding="utf-8") as fh:
@@ -82,11 +90,15 @@ def cmd_job(args: argparse.Namespace) -> None:
         procs = [subprocess.Popen([*session, json.dumps(share)], env=env, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE)
                  for share in shares if share]
-        for p in procs:
-            if p.wait() != 0:
-                sys.exit(f"farm.py: openjd session failed:\n{p.stderr.read().decode() if p.stderr else ''}")
-    _run([openjd, "run", template, "--step", "Assemble", "--no-run-dependencies"], env=env)
+        for i, p in enumerate(procs):
+            worker_cpu[i] += _wait(p, session)[0]
+    assemble = [openjd, "run", template, "--step", "Assemble", "--no-run-dependencies"]
+    _, cpu_assemble, _ = _run(assemble, env=env)
     wall_farm = time.perf_counter() - start
+    print(f"farm CPU seconds per worker session: {', '.join(f'{c:.1f}' for c in worker_cpu)}; assemble "
+          f"{cpu_assemble:.1f}; on {args.workers} idle cores the job would take about "
+          f"{max(worker_cpu) + cpu_assemble:.1f} s = {(max(worker_cpu) + cpu_assemble) / cpu_single:.2f}x "
+          f"the single process's {cpu_single:.1f} CPU s", flush=True)
     farm = os.path.join(job, "shot", "shot.skin.usda")
     print(f"farm job, {args.workers} workers, chunk {args.chunk}, lead-in {args.lead_in}: "
           f"{wall_farm:.1f} s wall ({wall_farm / wall_single:.2f}x single)", flush=True)
@@ -118,7 +130,7 @@ def cmd_memory(args: argparse.Namespace) -> None:
         out = os.path.join(work, f"{label}.usda")
         argv = [usdskin, "track", shot, "-o", out, "-q", "--frames", f"{first}:{first + frames - 1}",
                 "--clip-frames", str(clip), "--checkpoint-every", str(args.checkpoint_every)]
-        wall, rss = _run(argv)
+        wall, _, rss = _run(argv)
         rows.append((frames, rss, wall))
         print(f"{frames:5d} frames, --clip-frames {clip}: peak RSS {rss:.0f} MiB, {wall:.0f} s wall",
               flush=True)
