@@ -170,6 +170,18 @@ def test_killed_chunk_reruns_to_the_same_clip(tmp_path: Path) -> None:
         assert (pa is None and pb is None) or np.array_equal(pa, pb), f
 
 
+def test_a_failed_clip_run_leaves_the_earlier_output_and_clips(tmp_path: Path) -> None:
+    out = tmp_path / "clips.usda"
+    track_shot(SHOT, str(out), clip_frames=5, overrides={"frame_range": (1001, 1012)})
+    before = {p.name: p.read_bytes() for p in (tmp_path / "clips.clips").iterdir()}
+    layer = out.read_bytes()
+    with pytest.raises(KeyboardInterrupt):  # past the first block, which is then staged
+        track_shot(SHOT, str(out), clip_frames=5, times=_KillAt(20),
+                   overrides={"frame_range": (1001, 1012), "lambda_": 0.5})
+    assert {p.name: p.read_bytes() for p in (tmp_path / "clips.clips").iterdir()} == before
+    assert out.read_bytes() == layer
+
+
 def _clip_points(path: Path, frame: int) -> np.ndarray | None:
     v = Sdf.Layer.FindOrOpen(str(path)).QueryTimeSample(f"{PRIM}.points", frame)
     return None if v is None else np.asarray(v)

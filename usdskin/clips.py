@@ -251,14 +251,22 @@ class ClipStream:
     interpolates a sub-frame time from the active clip's own samples, so without it a time
     between two blocks would hold the earlier frame instead of interpolating like the
     single-layer output.
+
+    Blocks are saved into a staging folder (``folder/.staging-<pid>``); :attr:`staged`
+    lists ``(staged, final)`` paths for the writer to move just before it renames the
+    output layer into place, so a failed run leaves an earlier run's clips (and the output
+    layer that points at them) as they were.
     """
 
     def __init__(self, folder: str, prim_path: str, frames: list[int], block: int,
-                 fingerprint: str = "") -> None:
+                 fingerprint: str = "", staged: list[tuple[str, str]] | None = None) -> None:
         if block < 1:
             raise UsageError(f"--clip-frames must be >= 1 (0: one layer), got {block}")
         os.makedirs(folder, exist_ok=True)
         self.folder, self.prim_path, self.fingerprint = folder, prim_path, fingerprint
+        self.staging = os.path.join(folder, f".staging-{os.getpid()}")
+        os.makedirs(self.staging, exist_ok=True)
+        self.staged: list[tuple[str, str]] = staged if staged is not None else []
         self.blocks = [frames[i:i + block] for i in range(0, len(frames), block)]
         self._block_of = {f: i for i, b in enumerate(self.blocks) for f in b}
         self._current: ClipWriter | None = None
@@ -267,8 +275,11 @@ class ClipStream:
 
     def _open(self, index: int) -> None:
         b = self.blocks[index]
-        path = os.path.join(self.folder, clip_name(self.prim_path, b[0], b[-1]))
-        self._current = ClipWriter(path, self.prim_path, b[0], b[-1], fingerprint=self.fingerprint)
+        name = clip_name(self.prim_path, b[0], b[-1])
+        path = os.path.join(self.folder, name)
+        self.staged.append((os.path.join(self.staging, name), path))
+        self._current = ClipWriter(self.staged[-1][0], self.prim_path, b[0], b[-1],
+                                   fingerprint=self.fingerprint)
         self._index = index
         self.clips.append((path, b[0]))
 
@@ -287,8 +298,28 @@ class ClipStream:
         if self._current is not None:
             self._current.save()
             self._current = None
-        write_manifest(manifest_path(self.folder, self.prim_path), self.prim_path)
+        manifest = manifest_path(self.folder, self.prim_path)
+        write_manifest(manifest, self.prim_path)  # the same declarations whatever the run
         return self.clips
+
+
+def move_staged(staged: list[tuple[str, str]]) -> None:
+    """Rename staged clips to their final paths and remove the emptied staging folders."""
+    for src, dst in staged:
+        os.replace(src, dst)
+    for folder in {os.path.dirname(src) for src, _ in staged}:
+        with contextlib.suppress(OSError):
+            os.rmdir(folder)
+
+
+def discard_staged(staged: list[tuple[str, str]]) -> None:
+    """A failed run: remove its staged clips."""
+    for src, _ in staged:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(src)
+    for folder in {os.path.dirname(src) for src, _ in staged}:
+        with contextlib.suppress(OSError):
+            os.rmdir(folder)
 
 
 def blend_chunks(chunks: list[ClipInfo], clip_dir: str, prim_path: str,

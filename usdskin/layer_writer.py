@@ -18,7 +18,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom
 
 from ._version import __version__
-from .clips import FrameSample, frame_values, reanchor, stitch
+from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
 from .config import TrackingConfig
 from .errors import OutputError
 from .shot_reader import API, Asset
@@ -120,6 +120,7 @@ class SkinLayerWriter:
         self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         self._clipped: list[str] = []  # prims whose samples are in value clips
+        self.staged: list[tuple[str, str]] = []  # (staged, final) clip paths, moved at commit
         self._copy_stage_metadata()
 
     def _copy_stage_metadata(self) -> None:
@@ -282,7 +283,8 @@ class SkinLayerWriter:
     def stitch_clips(self, prim: TrackedPrim, clips: list[tuple[str, int]], last: int, manifest: str) -> None:
         """Point ``prim``'s time-varying attributes at value clips (see :mod:`usdskin.clips`)
         instead of authoring samples here: ``clips`` are ``(path, first active frame)``,
-        ``last`` the last tracked frame."""
+        ``last`` the last tracked frame. Clips staged in :attr:`staged` (by a
+        :class:`~usdskin.clips.ClipStream`) move to their final paths at :meth:`commit`."""
         stitch(self.stage.GetPrimAtPath(prim.path), clips, last, manifest)
         self._clipped.append(prim.path)
 
@@ -300,13 +302,21 @@ class SkinLayerWriter:
         try:
             if not self.layer.Export(tmp):
                 raise OutputError(f"cannot write output {self.out_path}")
+            move_staged(self.staged)
+            self.staged = []
             os.replace(tmp, self.out_path)
         except OSError as exc:
             raise OutputError(f"cannot write output {self.out_path}: {exc.strerror or exc}") from None
         finally:
+            discard_staged(self.staged)
             with contextlib.suppress(FileNotFoundError):
                 os.remove(tmp)
         return self.out_path
+
+    def discard(self) -> None:
+        """A failed run: remove the clips staged for this output (nothing else was written)."""
+        discard_staged(self.staged)
+        self.staged = []
 
 
 def _plain(v: object) -> object:

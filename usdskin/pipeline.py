@@ -157,10 +157,12 @@ def track_shot(
         ]
         writer.commit()
     except UsdSkinError as exc:
+        writer.discard()
         if ckpt.saved_at is not None:
             exc.args = (f"{exc}; {ckpt.hint()}",)
         raise
     except BaseException:
+        writer.discard()
         if ckpt.saved_at is not None:
             log.info("%s", ckpt.hint())
         raise
@@ -359,7 +361,7 @@ class _ClipSink(_Sink):
     def __init__(self, writer: SkinLayerWriter, handle: TrackedPrim, frames: list[int], block: int) -> None:
         self.writer, self.handle = writer, handle
         self.folder = clip_folder(writer.out_path)
-        self.stream = ClipStream(self.folder, handle.path, frames, block)
+        self.stream = ClipStream(self.folder, handle.path, frames, block, staged=writer.staged)
 
     def add(self, sample: FrameSample) -> None:
         self.stream.add(sample)
