@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     fm.add_argument("shots", nargs="+", metavar="SHOT", help="shot layers following the shot contract")
     fm.add_argument("-o", "--output", required=True, metavar="JOBDIR",
                     help="job bundle folder: template.yaml, parameter_values.yaml; clips and outputs go here")
-    fm.add_argument("--chunk", type=int, metavar="N", help="frames per Track task (default 25)")
+    fm.add_argument("--chunk", type=int, metavar="N", help="frames per Track task (default 50)")
     fm.add_argument("--lead-in", type=int, metavar="K", help="frames tracked before each chunk (default 8)")
     fm.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
     _add_settings(fm)

@@ -35,8 +35,10 @@ from .errors import OutputError, UsageError
 
 TEMPLATE = "template.yaml"
 PARAMETER_VALUES = "parameter_values.yaml"
-#: Default frames per Track task: about a minute of work at 1024² with the default tracker.
-DEFAULT_CHUNK = 25
+#: Default frames per Track task. Every chunk but the first also tracks ``lead-in + 1``
+#: frames and starts a process (about 10 s CPU on the benchmark shot): with the default
+#: lead-in of 8, 50-frame chunks spend about 1.2x the single-process CPU (docs/farm.md).
+DEFAULT_CHUNK = 50
 
 
 @dataclass(frozen=True)
