@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -33,6 +34,34 @@ def _frames(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"frames must be A:B (e.g. 1001:1100), got {text!r}") from None
 
 
+def _add_settings(p: argparse.ArgumentParser) -> None:
+    """The tracking settings, the same for `track` and `assemble` (and baked into farm jobs)."""
+    p.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
+    p.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
+    p.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
+    p.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
+    p.add_argument(
+        "--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture"
+    )
+    p.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
+    p.add_argument(
+        "--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body"
+    )
+    p.add_argument(
+        "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
+    )
+    p.add_argument("--preset", choices=sorted(PRESETS), default="default",
+                   help="a named set of settings (default: the shot's own); flags given with it win")
+    p.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
+    p.add_argument("--refine-edge", type=float, metavar="PX",
+                   help="split skin triangles internally to at most PX on the plate (0: off)")
+    p.add_argument("--flow-scale", type=float, metavar="S",
+                   help="run the flows and the registration at this fraction of the plate's resolution")
+    p.add_argument("--grid-spacing", type=float, metavar="PX",
+                   help="plate pixels between the registration's lattice nodes on dense meshes "
+                        "(0: one per vertex)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="usdskin", description="Track skin sliding over a body in plates; write it as USD.")
     p.add_argument("--version", action="version", version=f"usdskin {__version__}")
@@ -42,30 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("shot", help="shot layer (.usda/.usdc/.usd) following the shot contract")
     t.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
     t.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
-    t.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
-    t.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
-    t.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
-    t.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
-    t.add_argument(
-        "--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture"
-    )
-    t.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
-    t.add_argument(
-        "--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body"
-    )
-    t.add_argument(
-        "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
-    )
-    t.add_argument("--preset", choices=sorted(PRESETS), default="default",
-                   help="a named set of settings (default: the shot's own); flags given with it win")
-    t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
-    t.add_argument("--refine-edge", type=float, metavar="PX",
-                   help="split skin triangles internally to at most PX on the plate (0: off)")
-    t.add_argument("--flow-scale", type=float, metavar="S",
-                   help="run the flows and the registration at this fraction of the plate's resolution")
-    t.add_argument("--grid-spacing", type=float, metavar="PX",
-                   help="plate pixels between the registration's lattice nodes on dense meshes "
-                        "(0: one per vertex)")
+    _add_settings(t)
     t.add_argument(
         "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
     )
@@ -80,8 +86,36 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--resume", action="store_true", help="continue from the checkpoint an interrupted run left"
     )
+    t.add_argument(
+        "--clip-frames", type=int, metavar="N",
+        help="stream the time samples to value clips of N frames in OUT.clips/, so memory does not "
+        "grow with the shot (0: all in the output layer; default: clips of 100 above 250 frames)",
+    )
+    t.add_argument(
+        "--chunk", type=_frames, metavar="A:B",
+        help="farm task: track only frames A..B of the shot's range into a clip in --clip-dir "
+        "(no output layer; `usdskin assemble` stitches the chunks)",
+    )
+    t.add_argument("--clip-dir", metavar="DIR", help="with --chunk: folder of the chunk clips")
+    t.add_argument("--vectors", metavar="DIR",
+                   help="motion-vector cache (`usdskin vectors`) read by --prediction flow")
+    t.add_argument(
+        "--lead-in", type=int, metavar="K",
+        help="with --chunk: frames tracked before A from the body and blended (default 8)",
+    )
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
+
+    a = sub.add_parser("assemble", help="stitch the clips of `track --chunk` tasks into the skin layer")
+    a.add_argument("shot", help="the shot layer the chunks were tracked from")
+    a.add_argument("--clip-dir", required=True, metavar="DIR", help="folder of the chunk clips")
+    a.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
+    a.add_argument("--frames", type=_frames, metavar="A:B", help="the tracked range, as given to the chunks")
+    _add_settings(a)
+    a.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
+    a.add_argument("--no-sublayer", action="store_true", help="write a bare overlay layer")
+    a.add_argument("--lead-in", type=int, metavar="K", help="the chunks' --lead-in (default 8)")
+    a.add_argument("-v", "--verbose", action="store_true")
 
     v = sub.add_parser("preview", help="draw a tracked result over its plates, and a contact sheet")
     v.add_argument("result", help="a layer written by `usdskin track`")
@@ -100,6 +134,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--prim", metavar="PATH", help="the tracked prim to score (default: found by point count)")
     e.add_argument("--per-frame", action="store_true", help="a row for every frame, not only Table I's")
     e.add_argument("-v", "--verbose", action="store_true")
+
+    mv = sub.add_parser("vectors", help="compute the plate-to-plate flow as EXR motion vectors (a cache)")
+    mv.add_argument("shot", help="shot layer following the shot contract")
+    mv.add_argument("-o", "--output", required=True, metavar="DIR", help="cache folder (DIR/<flow>.####.exr)")
+    mv.add_argument("--chunk", type=_frames, metavar="A:B", help="only these frames (a farm task)")
+    mv.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
+    _add_settings(mv)
+    mv.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
+    mv.add_argument("-v", "--verbose", action="store_true")
+
+    fm = sub.add_parser("farm", help="write an Open Job Description job that tracks shots on a farm")
+    fm.add_argument("shots", nargs="+", metavar="SHOT", help="shot layers following the shot contract")
+    fm.add_argument("-o", "--output", required=True, metavar="JOBDIR",
+                    help="job bundle folder: template.yaml, parameter_values.yaml; clips and outputs go here")
+    fm.add_argument("--chunk", type=int, metavar="N", help="frames per Track task (default 50)")
+    fm.add_argument("--lead-in", type=int, metavar="K", help="frames tracked before each chunk (default 8)")
+    fm.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
+    _add_settings(fm)
+    fm.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
+    fm.add_argument("--no-sublayer", action="store_true", help="outputs as bare overlay layers")
+    fm.add_argument("-v", "--verbose", action="store_true")
 
     pp = sub.add_parser(
         "plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools"
@@ -158,13 +213,8 @@ def main_entry() -> None:
 
 
 # ------------------------------------------------------------------- commands
-def _cmd_track(args: argparse.Namespace) -> int:
-    from .checkpoint import DEFAULT_EVERY
-    from .pipeline import track_shot
-    from .progress import Progress
-
-    overrides = dict(PRESETS[args.preset])
-    overrides.update({k: v for k, v in dict(
+def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    given = dict(
         flow=args.flow,
         lambda_=args.lambda_,
         body_map=args.body_map,
@@ -178,7 +228,31 @@ def _cmd_track(args: argparse.Namespace) -> int:
         refine_edge=args.refine_edge,
         flow_scale=args.flow_scale,
         drift_correction=False if args.no_drift_correction else None,
-    ).items() if v is not None})
+    )
+    overrides = dict(PRESETS[args.preset])
+    overrides.update({k: v for k, v in given.items() if v is not None})
+    return overrides
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from .checkpoint import DEFAULT_EVERY
+    from .pipeline import DEFAULT_LEAD_IN, track_chunk, track_shot
+    from .progress import Progress
+
+    overrides = _overrides(args)
+    if args.chunk is not None or args.clip_dir is not None or args.lead_in is not None:
+        if args.chunk is None or args.clip_dir is None:
+            raise UsageError("usdskin track: --chunk and --clip-dir go together (a farm task)")
+        if args.output or args.resume or args.preview or args.clip_frames is not None:
+            raise UsageError("usdskin track --chunk writes a clip, not an output: no -o, --resume, "
+                             "--preview or --clip-frames")
+        done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
+                           lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
+                           vectors=args.vectors)
+        for c in done:
+            how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
+            print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
+        return EXIT_OK
     bars: dict[str, Progress] = {}
 
     def on_frame(prim: str, done: int, total: int, res) -> None:
@@ -197,6 +271,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
         resume=args.resume,
         eq5_solver="bfgs" if args.preset == "paper" else "gauss-newton",
+        clip_frames=args.clip_frames,
+        vectors=args.vectors,
     )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)
@@ -217,6 +293,71 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
         write_preview(summary.output, args.preview)
         print(f"wrote previews to {args.preview}")
+    return EXIT_OK
+
+
+def _cmd_vectors(args: argparse.Namespace) -> int:
+    from .pipeline import shot_vectors
+
+    done, reused = shot_vectors(args.shot, args.output, args.chunk, prims=args.prim,
+                                overrides=_overrides(args))
+    print(f"{done} motion-vector frames computed, {reused} reused, in {args.output}")
+    return EXIT_OK
+
+
+def _cmd_assemble(args: argparse.Namespace) -> int:
+    from .pipeline import DEFAULT_LEAD_IN, assemble_shot
+
+    summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
+                            overrides=_overrides(args),
+                            lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
+                            sublayer=not args.no_sublayer)
+    for r in summary.requests:
+        print(f"{r.output_prim}: {r.frames} frames stitched")
+    print(f"wrote {summary.output}")
+    return EXIT_OK
+
+
+#: How each tracking setting is given on the command line, to bake into farm commands.
+_SETTING_FLAGS = (
+    ("frames", "--frames"), ("flow", "--flow"), ("lambda_", "--lambda"), ("body_map", "--body-map"),
+    ("init_image", "--init-image"), ("correction_iterations", "--correction-iterations"),
+    ("prediction", "--prediction"), ("correction", "--correction"), ("smoothness", "--smoothness"),
+)
+
+
+def _settings_argv(args: argparse.Namespace) -> list[str]:
+    argv: list[str] = []
+    for dest, flag in _SETTING_FLAGS:
+        value = getattr(args, dest)
+        if value is not None:
+            argv += [flag, f"{value[0]}:{value[1]}" if dest == "frames" else str(value)]
+    if args.no_drift_correction:
+        argv.append("--no-drift-correction")
+    for prim in args.prim or []:
+        argv += ["--prim", prim]
+    return argv
+
+
+def _cmd_farm(args: argparse.Namespace) -> int:
+    from .farm import DEFAULT_CHUNK, FarmShot, build_template, work_names, write_bundle
+    from .pipeline import DEFAULT_LEAD_IN, shot_frame_range
+
+    chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
+    lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in
+    if chunk < 1 or lead_in < 0:
+        raise UsageError(f"usdskin farm: --chunk must be >= 1 and --lead-in >= 0, got {chunk}, {lead_in}")
+    shots = []
+    for path, work in zip(args.shots, work_names(args.shots), strict=True):
+        first, last = shot_frame_range(path, prims=args.prim, overrides=_overrides(args))
+        shots.append(FarmShot(os.path.abspath(path), work, first, last))
+    template = build_template(shots, chunk, _settings_argv(args), lead_in,
+                              ["--no-sublayer"] if args.no_sublayer else [],
+                              vectors=args.prediction == "flow")
+    tasks = write_bundle(args.output, template)
+    print(f"wrote {os.path.join(args.output, 'template.yaml')}: {len(shots)} shots, {tasks} tasks "
+          f"(run it here with `openjd run {os.path.join(args.output, 'template.yaml')} --step Assemble "
+          f"--run-dependencies`)")
     return EXIT_OK
 
 
@@ -265,6 +406,9 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 
 _COMMANDS = {
     "track": _cmd_track,
+    "assemble": _cmd_assemble,
+    "farm": _cmd_farm,
+    "vectors": _cmd_vectors,
     "preview": _cmd_preview,
     "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,

@@ -15,9 +15,10 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom
 
 from ._version import __version__
+from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
 from .config import TrackingConfig
 from .errors import OutputError
 from .shot_reader import API, Asset
@@ -62,6 +63,13 @@ def check_output_path(out: str, shot: str) -> None:
         raise OutputError(f"output {out} is a folder")
     if os.path.exists(out) and not os.access(out, os.W_OK):
         raise OutputError(f"output {out} exists and is not writable")
+
+
+def local_points(to_local: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+    """World points ``(N, 3)`` into a prim's own space by its ``(4, 4)`` world-to-local
+    matrix (column vectors), as the float32 that is authored."""
+    m = np.asarray(to_local, np.float64)
+    return (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
 
 
 def relative_asset(path: str, folder: str) -> str:
@@ -111,6 +119,8 @@ class SkinLayerWriter:
         self.layer.subLayerPaths.append(self.shot_path)
         self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
+        self._clipped: list[str] = []  # prims whose samples are in value clips
+        self.staged: list[tuple[str, str]] = []  # (staged, final) clip paths, moved at commit
         self._copy_stage_metadata()
 
     def _copy_stage_metadata(self) -> None:
@@ -252,8 +262,7 @@ class SkinLayerWriter:
     ) -> np.ndarray:
         """Author ``points`` (in the prim's own space), ``extent``, visibility and the
         frame's confidence at ``frame``; returns the authored points, float32 ``(N, 3)``."""
-        m = prim.to_local[frame]
-        local = (np.asarray(points_world, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        local = local_points(prim.to_local[frame], points_world)
         self.author_frame(prim, frame, local, visible, confidence)
         return local
 
@@ -262,21 +271,32 @@ class SkinLayerWriter:
         confidence: float | None = None,
     ) -> None:
         """Author already-local float32 points ``(N, 3)`` (a checkpoint's) at ``frame``."""
-        local = np.asarray(local, np.float32)
-        if not np.all(np.isfinite(local)):
-            raise RuntimeError(f"{prim.path}: non-finite points at frame {frame}")  # never written
+        try:
+            values = frame_values(FrameSample(frame, local, visible, confidence))
+        except RuntimeError as exc:
+            raise RuntimeError(f"{prim.path}: {exc}") from None
         t = Usd.TimeCode(frame)
-        if confidence is not None and prim.confidence is not None:
-            prim.confidence.Set(float(np.float32(round(float(confidence), 3))), t)
-        prim.points.Set(Vt.Vec3fArray.FromNumpy(local), t)
-        lo, hi = local.min(axis=0), local.max(axis=0)
-        prim.extent.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), t)
-        prim.visible.Set(Vt.BoolArray.FromNumpy(np.asarray(visible, bool)), t)
+        if prim.confidence is None:
+            values.pop("skinTracking:confidence", None)
+        attrs = {"points": prim.points, "extent": prim.extent, "primvars:skinTracking:visible": prim.visible,
+                 "skinTracking:confidence": prim.confidence}
+        for name, value in values.items():
+            attrs[name].Set(value, t)
+
+    def stitch_clips(self, prim: TrackedPrim, clips: list[tuple[str, int]], last: int, manifest: str) -> None:
+        """Point ``prim``'s time-varying attributes at value clips (see :mod:`usdskin.clips`)
+        instead of authoring samples here: ``clips`` are ``(path, first active frame)``,
+        ``last`` the last tracked frame. Clips staged in :attr:`staged` (by a
+        :class:`~usdskin.clips.ClipStream`) move to their final paths at :meth:`commit`."""
+        stitch(self.stage.GetPrimAtPath(prim.path), clips, last, manifest)
+        self._clipped.append(prim.path)
 
     # ---------------------------------------------------------------- commit
     def commit(self) -> str:
         """Export to a temporary file beside the output and rename it into place."""
         self.stage = None  # stop composing before the sublayer path turns relative
+        for path in self._clipped:
+            reanchor(self.layer, path, self.out_dir)
         self.layer.subLayerPaths.clear()
         if self.sublayer:
             self.layer.subLayerPaths.append(relative_asset(self.shot_path, self.out_dir))
@@ -285,13 +305,21 @@ class SkinLayerWriter:
         try:
             if not self.layer.Export(tmp):
                 raise OutputError(f"cannot write output {self.out_path}")
+            move_staged(self.staged)
+            self.staged = []
             os.replace(tmp, self.out_path)
         except OSError as exc:
             raise OutputError(f"cannot write output {self.out_path}: {exc.strerror or exc}") from None
         finally:
+            discard_staged(self.staged)
             with contextlib.suppress(FileNotFoundError):
                 os.remove(tmp)
         return self.out_path
+
+    def discard(self) -> None:
+        """A failed run: remove the clips staged for this output (nothing else was written)."""
+        discard_staged(self.staged)
+        self.staged = []
 
 
 def _plain(v: object) -> object:

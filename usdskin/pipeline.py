@@ -4,22 +4,53 @@ reconstruction -> layer out. Only this module connects the stages."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .body_surface import BodySurface
-from .checkpoint import DEFAULT_EVERY, Checkpoint, FrameRecord, RequestProgress, file_stat, sha256_file
+from .checkpoint import (
+    DEFAULT_EVERY,
+    Checkpoint,
+    FrameRecord,
+    RequestProgress,
+    file_stat,
+    plain,
+    sha256_file,
+)
+from .clips import (
+    ClipInfo,
+    ClipStream,
+    ClipWriter,
+    FrameSample,
+    auto_clip_frames,
+    blend_chunks,
+    clip_folder,
+    clip_name,
+    manifest_path,
+    read_clip_info,
+    write_manifest,
+)
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow import get_backend
+from .flow.cache import CachedFlow, compute_vectors
 from .flow.reduced import ReducedResolution
-from .frame_quality import ForwardBackwardFlow, FrameGuard
-from .layer_writer import Provenance, SkinLayerWriter, check_output_path, default_output_path
+from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
+from .layer_writer import (
+    Provenance,
+    SkinLayerWriter,
+    TrackedPrim,
+    check_output_path,
+    default_output_path,
+    local_points,
+)
 from .plates import PlateSequence
 from .refine import refine_skin
 from .schema import ensure_schema_registered
@@ -81,6 +112,8 @@ def track_shot(
     resume: bool = False,
     times: StageTimes | None = None,
     eq5_solver: str = "gauss-newton",
+    clip_frames: int | None = None,
+    vectors: str | None = None,
 ) -> TrackSummary:
     """Track every request in ``shot`` and write the skin layer to ``out``.
 
@@ -89,9 +122,14 @@ def track_shot(
     ``checkpoint_every`` frames (0: never) the progress is saved beside the output
     (:mod:`usdskin.checkpoint`); ``resume`` continues from such a checkpoint. ``times``
     collects seconds per stage; ``eq5_solver`` picks the Eq. 5 solver (``gauss-newton``
-    or the paper's ``bfgs``).
+    or the paper's ``bfgs``). ``clip_frames`` > 0 streams the time samples to value clips
+    of that many frames (:mod:`usdskin.clips`), 0 writes them all into the output layer,
+    None picks by the shot's length (:func:`~usdskin.clips.auto_clip_frames`). ``vectors``
+    is a motion-vector cache folder (``usdskin vectors``) that the flow predictor reads.
     """
     ensure_schema_registered()
+    if clip_frames is not None and (isinstance(clip_frames, bool) or clip_frames < 0):
+        raise UsageError(f"--clip-frames must be an integer >= 0 (0: one layer), got {clip_frames}")
     TrackingConfig().replace(**(overrides or {}))  # a bad flag is a usage error, whatever the shot says
     if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 0:
         raise UsageError(f"--checkpoint-every must be an integer >= 0 (0: none), got {checkpoint_every}")
@@ -105,7 +143,7 @@ def track_shot(
                       checkpoint_every)
     progress = [RequestProgress(r.prim_path, r.frames, [r.plates.path(f) for f in r.frames])
                 for r in requests]
-    restored: list[list[FrameRecord]] | None = None
+    restored: list[Iterator[FrameRecord]] | None = None
     if resume:
         restored = ckpt.load(progress)
         if restored is None:
@@ -116,15 +154,17 @@ def track_shot(
     try:
         summaries = [
             _track_request(reader, writer, req, i, progress, restored[i] if restored else [], ckpt, on_frame,
-                           times if times is not None else StageTimes(), eq5_solver)
+                           times if times is not None else StageTimes(), eq5_solver, clip_frames, vectors)
             for i, req in enumerate(requests)
         ]
         writer.commit()
     except UsdSkinError as exc:
+        writer.discard()
         if ckpt.saved_at is not None:
             exc.args = (f"{exc}; {ckpt.hint()}",)
         raise
     except BaseException:
+        writer.discard()
         if ckpt.saved_at is not None:
             log.info("%s", ckpt.hint())
         raise
@@ -154,16 +194,41 @@ def _fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer
     }
 
 
-def _track_request(
-    reader: ShotReader, writer: SkinLayerWriter, req: Request, index: int,
-    progress: list[RequestProgress], restored: list[FrameRecord], ckpt: Checkpoint,
-    on_frame: FrameCallback | None, times: StageTimes, eq5_solver: str,
-) -> RequestSummary:
+@dataclass
+class _Run:
+    """One request set up for tracking: everything the frame loop needs."""
+
+    req: Request
+    tracker: SkinTracker
+    guard: FrameGuard
+    cameras: dict
+    body0: BodySurface
+    out_prim: str
+    provenance: Provenance
+    #: the reference's vertex count: the first rows of the (refined) tracked skin
+    original: int
+    vectors: CachedFlow | None = None
+
+
+def _output_prim(req: Request) -> str:
+    parent = req.prim_path.rsplit("/", 1)
+    return f"{parent[0]}/{parent[1]}_tracked"
+
+
+def _provenance(req: Request) -> Provenance:
+    return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
+                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params())
+
+
+def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str,
+           vectors: str | None = None) -> _Run:
+    """Camera of each of ``frames``, texture, tracker and guard of ``req`` (the request's
+    first frame is always set up: the tracker starts from the rest pose there).
+    ``vectors``: a motion-vector cache folder for the flow predictor (:mod:`usdskin.flow.cache`)."""
     cfg = req.config
-    prog = progress[index]
     size = req.plates.check()
-    cameras = {f: reader.camera(req.camera_path, f, size) for f in req.frames}
     first = req.frames[0]
+    cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)
     rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
@@ -178,55 +243,96 @@ def _track_request(
     backend = get_backend(cfg.flow)
     if cfg.flow_scale < 1.0:
         backend = ReducedResolution(backend, cfg.flow_scale)
+    cache = None
+    if vectors is not None and cfg.prediction == "flow" and backend.dense:
+        cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)))
+    elif vectors is not None:
+        log.info("%s: the motion-vector cache serves only the flow predictor of a dense backend; "
+                 "not used (prediction %s, flow %s)", req.prim_path, cfg.prediction, cfg.flow)
     uses_flow = cfg.prediction == "flow" or (cfg.drift_correction and cfg.correction == "flow")
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
     tracker.eq5_solver = eq5_solver
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
-    parent = req.prim_path.rsplit("/", 1)
-    out_prim = f"{parent[0]}/{parent[1]}_tracked"
+    return _Run(req, tracker, guard, cameras, body0, _output_prim(req), _provenance(req), fine.original,
+                cache)
+
+
+def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: StageTimes, *,
+                  start: bool) -> Iterator[tuple[int, GuardedFrame]]:
+    """Track ``frames`` in order, reading plates ahead; ``start``: the first of them is the
+    request's first frame (the rest pose), else the tracker continues from its state."""
+    req = run.req
+    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame)
+    stream = plates.iter_read_ahead(times=times)  # decode time on the read-ahead thread
+    for k in range(len(frames)):
+        f, plate = next(stream)
+        if run.vectors is not None:
+            run.vectors.bind(f, plate)
+        with times("body map"):
+            body = run.body0 if f == req.frames[0] else BodySurface(reader.body_points(req, f),
+                                                                       req.body_triangles)
+        fin = FrameInput(f, run.cameras[f], body, plate)
+        g = run.guard.start(fin) if start and k == 0 else run.guard.step(fin)
+        # the tracker works on the refined skin; the reference's vertices come first
+        yield f, dataclasses.replace(g, result=g.result.head(run.original))
+
+
+def _warn(prim: str, f: int, g: GuardedFrame) -> None:
+    if g.flagged:
+        action = "fell back to following the body" if g.fell_back else "kept the tracked result"
+        log.warning("warning: %s frame %d: confidence %.2f, %s; %s",
+                    prim, f, g.confidence, "; ".join(g.problems), action)
+
+
+def _track_request(
+    reader: ShotReader, writer: SkinLayerWriter, req: Request, index: int,
+    progress: list[RequestProgress], restored: Iterable[FrameRecord], ckpt: Checkpoint,
+    on_frame: FrameCallback | None, times: StageTimes, eq5_solver: str, clip_frames: int | None,
+    vectors: str | None,
+) -> RequestSummary:
+    prog = progress[index]
+    run = _setup(reader, req, req.frames, times, eq5_solver, vectors)
+    tracker, guard, out_prim = run.tracker, run.guard, run.out_prim
     to_local = {f: reader.world_to_skin(req, f) for f in req.frames}
-    provenance = Provenance(cfg, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                            req.texture_asset, req.texture_source, backend.params())
-    handle = writer.define(req.prim_path, out_prim, provenance, to_local)
+    handle = writer.define(req.prim_path, out_prim, run.provenance, to_local)
+    block = auto_clip_frames(len(req.frames)) if clip_frames is None else clip_frames
+    sink: _Sink = (_ClipSink(writer, handle, req.frames, block) if block > 0 else _LayerSink(writer, handle))
     for rec in restored:  # frames tracked before the checkpoint, authored as they were
-        writer.author_frame(handle, rec.frame, rec.points, rec.visible, rec.confidence)
+        sink.add(FrameSample(rec.frame, rec.points, rec.visible, rec.confidence))
     done = prog.done
     if 0 < done < len(req.frames):
         assert prog.state is not None and prog.prev_plate_frame is not None
+        prev_plate = req.plates.read(prog.prev_plate_frame)
+        if run.vectors is not None:
+            run.vectors.bind(prog.prev_plate_frame, prev_plate)
         try:
-            tracker.import_state(prog.state, req.plates.read(prog.prev_plate_frame))
+            tracker.import_state(prog.state, prev_plate)
         except ValueError as exc:
             raise UsageError(f"checkpoint {ckpt.folder} does not fit {req.prim_path}: {exc}") from None
         guard.reference = prog.reference
         log.info("%s: resuming after frame %d (%d of %d frames from the checkpoint)",
                  req.prim_path, req.frames[done - 1], done, len(req.frames))
     start = time.perf_counter()
-    remaining = PlateSequence(req.plates.pattern, req.frames[done:], per_frame=req.plates.per_frame)
     total = len(req.frames)
-    # decode time is recorded on the read-ahead thread, the wait for it on this one
-    plates = remaining.iter_read_ahead(times=times) if done < total else iter(())
-    for k in range(done, total):
-        f, plate = next(plates)
-        with times("body map"):
-            body = body0 if k == 0 else BodySurface(reader.body_points(req, f), req.body_triangles)
-        fin = FrameInput(f, cameras[f], body, plate)
-        g = guard.start(fin) if k == 0 else guard.step(fin)
-        res = g.result.head(fine.original)
+    frames = _track_frames(reader, run, req.frames[done:], times, start=done == 0) if done < total else ()
+    for k, (f, g) in enumerate(frames, start=done):
+        res = g.result
         with times("usd write"):
-            local = writer.write_frame(handle, f, res.points, res.visible, g.confidence)
+            local = local_points(to_local[f], res.points)
+            sink.add(FrameSample(f, local, np.asarray(res.visible, bool), g.confidence))
         stats = (res.mean_correction, res.max_correction, float(res.visible.mean()))
         flag = 2 if g.fell_back else int(g.flagged)
-        prog.add(FrameRecord(f, local, np.asarray(res.visible, bool), g.confidence, stats, flag))
-        if g.flagged:
-            action = "fell back to following the body" if g.fell_back else "kept the tracked result"
-            log.warning("warning: %s frame %d: confidence %.2f, %s; %s",
-                        req.prim_path, f, g.confidence, "; ".join(g.problems), action)
+        # without checkpoints nothing reads the records back: keep only the per-frame figures
+        prog.add(FrameRecord(f, local, np.asarray(res.visible, bool), g.confidence, stats, flag),
+                 pending=ckpt.every > 0)
+        _warn(req.prim_path, f, g)
         if on_frame is not None:
             on_frame(req.prim_path, k + 1, total, res)
         if ckpt.due(k + 1, total):
             prog.state, prog.prev_plate_frame, prog.reference = tracker.export_state(), f, guard.reference
             ckpt.save(progress)
+    sink.close()
     if ckpt.every > 0 and index + 1 < len(progress) and prog.pending:
         prog.state = None  # finished: later requests may take long, keep this one's frames
         ckpt.save(progress)
@@ -245,6 +351,39 @@ def _track_request(
         flagged=prog.flagged,
         fell_back=prog.fell_back,
     )
+
+
+class _Sink:
+    """Where a request's frames go: the output layer itself, or value clips."""
+
+    def add(self, sample: FrameSample) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Called after the last frame."""
+
+
+class _LayerSink(_Sink):
+    def __init__(self, writer: SkinLayerWriter, handle: TrackedPrim) -> None:
+        self.writer, self.handle = writer, handle
+
+    def add(self, sample: FrameSample) -> None:
+        self.writer.author_frame(self.handle, sample.frame, sample.points, sample.visible, sample.confidence)
+
+
+class _ClipSink(_Sink):
+    def __init__(self, writer: SkinLayerWriter, handle: TrackedPrim, frames: list[int], block: int) -> None:
+        self.writer, self.handle = writer, handle
+        self.folder = clip_folder(writer.out_path)
+        self.stream = ClipStream(self.folder, handle.path, frames, block, staged=writer.staged)
+
+    def add(self, sample: FrameSample) -> None:
+        self.stream.add(sample)
+
+    def close(self) -> None:
+        clips = self.stream.close()
+        self.writer.stitch_clips(self.handle, clips, self.stream.blocks[-1][-1],
+                                 manifest_path(self.folder, self.handle.path))
 
 
 def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> None:
@@ -272,3 +411,210 @@ def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) ->
     return bake_texture(
         req.skin.corner_st, corner_uv, depth[tris], first_plate, (side, side), enabled=signed < 0
     )
+
+
+# ------------------------------------------------------------------ farm chunks
+#: Frames tracked before a farm chunk's first frame, from the body, so that the registration
+#: against the atlas has converged when the chunk's own frames begin; they are blended with
+#: the previous chunk's last frames by :func:`assemble_shot`. Each frame's registration finds
+#: only part of a slide accumulated since the first frame: on the finger example the farm
+#: result's 2D RMSE is 8.1 px off the single-process run's with no lead-in, 2.2 px with 2,
+#: 0.12 px with 4 and 0.002 px with 8 (docs/farm.md).
+DEFAULT_LEAD_IN = 8
+
+
+@dataclass
+class ChunkSummary:
+    prim: str
+    clip: str
+    frames: int
+    seconds: float
+    reused: bool
+
+
+def shot_frame_range(shot: str, *, prims: list[str] | None = None,
+                     overrides: dict[str, object] | None = None) -> tuple[int, int]:
+    """First and last frame that any request of ``shot`` tracks (what a farm job splits)."""
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    reader = ShotReader(shot)
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    return min(r.frames[0] for r in requests), max(r.frames[-1] for r in requests)
+
+
+def shot_vectors(
+    shot: str, folder: str, chunk: tuple[int, int] | None = None, *,
+    prims: list[str] | None = None, overrides: dict[str, object] | None = None,
+) -> tuple[int, int]:
+    """Fill the motion-vector cache ``folder`` for frames ``chunk`` (default: all) of every
+    request's flow backend; returns ``(computed, reused)`` entries. A farm task."""
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    reader = ShotReader(shot)
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    done = reused = 0
+    seen: set[tuple[str, str]] = set()
+    for req in requests:
+        backend = get_backend(req.config.flow)
+        key = (req.plates.path(req.frames[0]), req.config.flow)
+        if key in seen or not backend.dense:
+            continue
+        seen.add(key)
+        req.plates.check()
+        wanted = req.frames if chunk is None else _chunk_frames(req, chunk)
+        d, r = compute_vectors(backend, req.frames, req.plates.read,
+                               lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted)
+        done, reused = done + d, reused + r
+    return done, reused
+
+
+def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:
+    """A digest of everything a farm chunk's samples depend on, but not the chunk itself:
+    every chunk and the assemble step of one run compute the same one."""
+    fp = _fingerprint(reader, [req], "", True, eq5_solver)
+    fp.pop("output")
+    fp.pop("sublayer")
+    fp["lead in"] = int(lead_in)
+    fp["plates"] = [file_stat(req.plates.path(f)) for f in req.frames]
+    return hashlib.sha256(json.dumps(plain(fp), sort_keys=True).encode()).hexdigest()
+
+
+def _chunk_frames(req: Request, chunk: tuple[int, int]) -> list[int]:
+    a, b = chunk
+    return [f for f in req.frames if a <= f <= b]
+
+
+def track_chunk(
+    shot: str,
+    clip_dir: str,
+    chunk: tuple[int, int],
+    *,
+    prims: list[str] | None = None,
+    overrides: dict[str, object] | None = None,
+    lead_in: int = DEFAULT_LEAD_IN,
+    times: StageTimes | None = None,
+    eq5_solver: str = "gauss-newton",
+    vectors: str | None = None,
+) -> list[ChunkSummary]:
+    """Track frames ``chunk`` (inclusive) of every request into one clip layer each in
+    ``clip_dir``, for :func:`assemble_shot` to stitch; a farm task.
+
+    A chunk that starts after the request's first frame starts from the rest pose carried
+    by the body (the default tracker's state between frames is only each vertex's
+    body-surface point) ``lead_in`` frames early: the registration against the atlas
+    finds the slide again in those frames, which the clip also holds for blending. A clip
+    already in ``clip_dir`` for the same chunk and run fingerprint is reused, so a retried
+    task costs nothing; a killed task leaves no clip (it is written by rename).
+    """
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    if isinstance(lead_in, bool) or not isinstance(lead_in, int) or lead_in < 0:
+        raise UsageError(f"--lead-in must be an integer >= 0, got {lead_in}")
+    reader = ShotReader(shot)
+    if not os.path.isdir(clip_dir):
+        os.makedirs(clip_dir, exist_ok=True)
+    times = times if times is not None else StageTimes()
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    out: list[ChunkSummary] = []
+    if not any(_chunk_frames(r, chunk) for r in requests):
+        raise UsageError(f"--chunk {chunk[0]}:{chunk[1]} holds none of the frames of {shot}")
+    for req in requests:
+        own = _chunk_frames(req, chunk)
+        if not own:  # a request with a shorter range than the shot's
+            continue
+        out_prim = _output_prim(req)
+        fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
+        path = os.path.join(os.path.abspath(clip_dir), clip_name(out_prim, own[0], own[-1]))
+        info = read_clip_info(path)
+        if info is not None and (info.fingerprint, info.first, info.last) == (fp, own[0], own[-1]):
+            log.info("%s: frames %d-%d already tracked in %s; reused", req.prim_path, own[0], own[-1], path)
+            out.append(ChunkSummary(req.prim_path, path, len(own), 0.0, True))
+            continue
+        i0 = req.frames.index(own[0])
+        begin = max(0, i0 - lead_in)
+        frames = req.frames[begin:i0 + len(own)]
+        run = _setup(reader, req, frames, times, eq5_solver, vectors)
+        clip = ClipWriter(path, out_prim, own[0], own[-1], lead_in=i0 - begin, fingerprint=fp)
+        start = time.perf_counter()
+        if begin > 0:  # the rest pose at the first frame, then straight to the lead-in
+            next(_track_frames(reader, run, req.frames[:1], times, start=True))
+        for f, g in _track_frames(reader, run, frames, times, start=begin == 0):
+            _warn(req.prim_path, f, g)
+            local = local_points(reader.world_to_skin(req, f), g.result.points)
+            clip.add(FrameSample(f, local, np.asarray(g.result.visible, bool), g.confidence))
+        clip.save()
+        out.append(ChunkSummary(req.prim_path, path, len(own), time.perf_counter() - start, False))
+    return out
+
+
+def assemble_shot(
+    shot: str,
+    clip_dir: str,
+    out: str | None = None,
+    *,
+    prims: list[str] | None = None,
+    overrides: dict[str, object] | None = None,
+    lead_in: int = DEFAULT_LEAD_IN,
+    sublayer: bool = True,
+    eq5_solver: str = "gauss-newton",
+) -> TrackSummary:
+    """Stitch the chunk clips of :func:`track_chunk` into the skin layer ``out``.
+
+    The chunks must tile each request's frames exactly and carry this run's fingerprint
+    (same shot, settings and plates), else nothing is written. Where chunk ``k`` tracked
+    lead-in frames, those frames are the linear blend of chunk ``k-1`` (weight falling to
+    0) and chunk ``k`` (rising), written as a blend clip: the points have no step at a
+    chunk boundary larger than ``1 / (lead_in + 1)`` of the two chunks' disagreement.
+    """
+    ensure_schema_registered()
+    TrackingConfig().replace(**(overrides or {}))
+    reader = ShotReader(shot)
+    out = out or default_output_path(shot)
+    check_output_path(out, shot)
+    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    clip_dir = os.path.abspath(clip_dir)
+    writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
+    summaries = []
+    for req in requests:
+        start = time.perf_counter()
+        out_prim = _output_prim(req)
+        fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
+        chunks = _find_chunks(clip_dir, req, out_prim, fp)
+        handle = writer.define(req.prim_path, out_prim, _provenance(req), {})
+        clips = blend_chunks(chunks, clip_dir, out_prim, fp)
+        writer.stitch_clips(handle, clips, req.frames[-1],
+                            write_manifest(manifest_path(clip_dir, out_prim), out_prim))
+        summaries.append(RequestSummary(req.prim_path, out_prim, len(req.frames), time.perf_counter() - start,
+                                        0.0, 0.0, 0.0))
+    writer.commit()
+    return TrackSummary(out, summaries)
+
+
+def _find_chunks(clip_dir: str, req: Request, out_prim: str, fp: str) -> list[ClipInfo]:
+    """This run's chunk clips of ``out_prim``, in frame order; they must tile its frames
+    (of two clips starting at the same frame, the newer is taken)."""
+    starting: dict[int, ClipInfo] = {}
+    stale = 0
+    names = sorted(os.listdir(clip_dir)) if os.path.isdir(clip_dir) else []
+    for name in names:
+        if not name.endswith(".usdc") or ".frames." not in name:
+            continue
+        info = read_clip_info(os.path.join(clip_dir, name))
+        if info is None or info.prim != out_prim:
+            continue
+        if info.fingerprint != fp:
+            stale += 1
+            continue
+        old = starting.get(info.first)
+        if old is None or os.path.getmtime(info.path) >= os.path.getmtime(old.path):
+            starting[info.first] = info
+    chunks: list[ClipInfo] = []
+    expect = req.frames[0]
+    while expect in starting and starting[expect].last <= req.frames[-1]:
+        chunks.append(starting[expect])
+        if chunks[-1].last == req.frames[-1]:
+            return chunks
+        expect = chunks[-1].last + 1
+    why = f" ({stale} clips there were made by another run: other settings, shot or plates)" if stale else ""
+    raise UsageError(f"{clip_dir}: no clip of {out_prim} from frame {expect} on for this run{why}; "
+                     f"run its `usdskin track --chunk` task first")
