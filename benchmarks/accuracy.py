@@ -35,7 +35,7 @@ CONFIGS: dict[str, dict[str, object]] = {
     "body prediction + flow correction": {"correction": "flow"},
     "smoothness 5": {"smoothness": 5.0},
     "smoothness 50": {"smoothness": 50.0},
-    "2 correction iterations": {"correction_iterations": 2},
+    "1 correction iteration": {"correction_iterations": 1},
     "linear body map": {"body_map": "linear"},
     "no refinement (reference mesh as it is)": {"refine_edge": 0.0},
     "per-vertex unknowns (no lattice)": {"grid_spacing": 0.0},

@@ -43,7 +43,7 @@ FALLBACKS = {
     "skinTracking:driftCorrection": True,
     "skinTracking:bodyMap": "raycast",
     "skinTracking:initImage": "plate",
-    "skinTracking:correctionIterations": 1,
+    "skinTracking:correctionIterations": 2,
     "skinTracking:prediction": "body",
     "skinTracking:correction": "mesh",
     "skinTracking:smoothness": 20.0,

@@ -82,7 +82,7 @@ class TrackingConfig:
     body_map: str = "raycast"
     frame_range: tuple[int, int] | None = None
     init_image: str = "plate"
-    correction_iterations: int = 1
+    correction_iterations: int = 2
     prediction: str = "body"
     correction: str = "mesh"
     smoothness: float = 20.0
