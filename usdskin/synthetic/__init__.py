@@ -157,6 +157,11 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
                texture=f"../shot/textures/{tex_name}")
     record = frames_record(scene, truth, rel, _DESCRIPTIONS[p.scene], render, prim_paths(scene))
     write_truth(truth_dir, truth, record)
+    if p.scene == "eye-region":
+        from .eyelid_margins import write_margin_truth
+
+        write_margin_truth(truth_dir, scene.margin_vertices, truth.uv_px, truth.skin_world,
+                           truth.visibility, scene.time_codes, scene.skin_material)
     return ShotFiles(root=root, shot=shot_path, truth=truth_dir, plates=tuple(plates),
                      texture=os.path.join(tex_dir, tex_name), seconds_per_frame=seconds,
                      mm_per_px=record.get("mm_per_px"))

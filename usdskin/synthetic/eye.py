@@ -19,6 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from . import eyelid_margins
 from .params import SceneParams
 from .scene_base import SceneBase, grid_skin, skin_grid_size
 from .slide import SkinSlide
@@ -122,6 +123,14 @@ def _window(lo_hi: tuple[float, float], stretch: float, drift: float = 0.0) -> S
                      periodic=False)
 
 
+def reverse_faces(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Face vertex ``indices`` with every face's order reversed (``counts`` per face)."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(indices.size) - np.repeat(starts, counts)
+    ends = np.repeat(starts + counts - 1, counts)
+    return indices[ends - pos].astype(indices.dtype)
+
+
 class EyeScene(SceneBase):
     """The eye-region scene of :class:`SceneParams` (``scene="eye-region"``)."""
 
@@ -152,8 +161,10 @@ class EyeScene(SceneBase):
         self.parent_rotate_y_deg = float(pre["parent_rotate_y_deg"])
         ext = (pre["skin_x"][1] - pre["skin_x"][0], pre["skin_y"][1] - pre["skin_y"][0])
         na, ns, _ = skin_grid_size(ext[0] * ext[1], ext, pre["cell"], params.skin_vertices)
-        self.skin_material, self.skin_face_counts, self.skin_face_indices = grid_skin(
-            rng, na, ns, pre["skin_x"], pre["skin_y"])
+        self.skin_material, counts, indices = grid_skin(rng, na, ns, pre["skin_x"], pre["skin_y"])
+        # grid_skin winds (alpha, sigma) = (x, y) cells clockwise seen from +z, the viewer's
+        # side: reversed, the skin's front faces are counter-clockwise like the body's
+        self.skin_face_counts, self.skin_face_indices = counts, reverse_faces(counts, indices)
         xh, yh = pre["half_extent"]
         self.texture_width = params.texture_width or int(8 * round(2 * xh * pre["texels_per_cm"] / 8))
         self.texture_height = int(8 * round(self.texture_width * yh / xh / 8))
@@ -216,6 +227,18 @@ class EyeScene(SceneBase):
         """Atlas ``st (N, 2)`` of material ``(x, y)``: the chart rectangle onto ``[0, 1]^2``."""
         return np.stack([(np.asarray(alpha) + self.shape.x_half) / (2 * self.shape.x_half),
                          (np.asarray(sigma) + self.shape.y_half) / (2 * self.shape.y_half)], axis=1)
+
+    @property
+    def margin_vertices(self) -> np.ndarray:
+        """Skin vertex of each eyelid-margin control point, ``(20,)`` (:mod:`.eyelid_margins`)."""
+        return eyelid_margins.control_vertices(self.skin_material)
+
+    def overlay_albedo(self, k: int, alpha: np.ndarray, sigma: np.ndarray,
+                       albedo: np.ndarray) -> np.ndarray:
+        """The atlas's albedo, with frame ``k``'s margin line and lashes when asked for."""
+        if not self.params.eyelashes:
+            return albedo
+        return eyelid_margins.with_lashes(albedo, alpha, sigma, self.params.seed, k)
 
     def _material_axes(self, refine: int) -> tuple[np.ndarray, np.ndarray]:
         sh = self.shape

@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles")
+                "motion_cycles", "eyelashes")
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,9 @@ class SceneParams:
     procedural pores; needs ``scikit-image``). skin_vertices: approximate number of
     reference skin vertices (default the scene's mesh cell). motion_cycles: ``None`` for
     one ramp from the first pose to the last, else this many flex-and-return cycles (a
-    half cycle ends flexed; for ``eye-region``, this many blinks).
+    half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
+    ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
+    random every frame around the eyelid margins (:mod:`.eyelid_margins`).
     """
 
     scene: str = "finger"
@@ -85,6 +87,7 @@ class SceneParams:
     texture_source: str = "procedural"
     skin_vertices: int | None = None
     motion_cycles: float | None = None
+    eyelashes: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -122,6 +125,8 @@ class SceneParams:
              f"skin vertices must be in 16..2000000, got {self.skin_vertices}"),
             (self.motion_cycles is None or 0.5 <= self.motion_cycles <= 1000,
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
+            (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
+             "eyelashes need scene eye-region and renderer raycast"),
         ]
         for ok, message in checks:
             if not ok:

@@ -29,6 +29,14 @@ PRESETS: dict[str, tuple[dict, str]] = {
         "a fixed skull-like surround with the globe in its socket; the eyelid skin slides "
         "over the globe in one blink (upper lid ~2 mm down, lower lid up); 1024 x 640 plates",
     ),
+    "eye-long": (
+        dict(scene="eye-region", width=512, height=320, frames=500, motion_cycles=8,
+             renderer="raycast", supersample=2, texture_source="photo", skin_vertices=4000,
+             eyelashes=True, name="eye-long"),
+        "the eye region over 500 frames and 8 blinks at 512 x 320, ray cast (2 x 2 rays), "
+        "a 4000-vertex skin, with a margin line and eyelashes re-drawn every frame over the "
+        "eyelid margins (the landmarks issue's scene)",
+    ),
     "long": (
         dict(scene="finger-flexing", width=1024, height=1024, frames=240, motion_cycles=4.5,
              name="long", **_OUTSIDE),

@@ -144,17 +144,18 @@ class PlateRenderer:
             colour = np.empty((len(uv), 3))
             colour[~hit] = background(uv[~hit, 0], uv[~hit, 1], w, h)
             if hit.any():
-                colour[hit] = self._shade(o[hit], d[hit], tri[hit], verts, normals, weight)
+                colour[hit] = self._shade(o[hit], d[hit], tri[hit], verts, normals, weight, k)
             image[r0:r1] = colour.reshape(r1 - r0, w, kk * kk, 3).mean(axis=2)
         return image
 
     def _shade(self, o: np.ndarray, d: np.ndarray, f: np.ndarray, verts: np.ndarray,
-               normals: np.ndarray, weight: float) -> np.ndarray:
+               normals: np.ndarray, weight: float, k: int) -> np.ndarray:
         corners = self.faces[f]
         bary = _solve_hits(o, d, verts[corners])
         params = np.einsum("nk,nkd->nd", bary, self.corner_params[f])
         alpha, sigma = self.scene.hit_material(params, weight)
         albedo = sample_atlas(self.albedo, self.scene.material_to_st(alpha, sigma))
+        albedo = self.scene.overlay_albedo(k, alpha, sigma, albedo)
         n = np.einsum("nk,nkd->nd", bary, normals[corners])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         n *= np.where(np.einsum("nd,nd->n", n, d) > 0, -1.0, 1.0)[:, None]

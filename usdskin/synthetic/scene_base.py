@@ -110,6 +110,15 @@ class SceneBase:
     def material_to_st(self, alpha: np.ndarray, sigma: np.ndarray) -> np.ndarray:  # pragma: no cover
         raise NotImplementedError
 
+    def overlay_albedo(self, k: int, alpha: np.ndarray, sigma: np.ndarray,
+                       albedo: np.ndarray) -> np.ndarray:
+        """Linear ``albedo (N, 3)`` at material ``(alpha, sigma)`` as frame ``k`` shows it.
+
+        The atlas's albedo unchanged; a scene with something drawn over the skin that the
+        atlas does not hold (the eye's lashes) overrides it. Used by the ray caster.
+        """
+        return albedo
+
     def hit_material(self, params: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
         """Material ``(alpha, sigma)`` of chart points ``params (N, 2)`` at slide ``weight``."""
         return self.slide.inverse(params[:, 0], params[:, 1], weight)

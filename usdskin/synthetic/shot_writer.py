@@ -101,6 +101,16 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -
         prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
 
 
+def _landmark_binding(prim: Usd.Prim, scene: SceneBase) -> None:
+    """The eye's margin control points -> reference skin vertices (``eye-region`` only)."""
+    vertices = getattr(scene, "margin_vertices", None)
+    if vertices is None:
+        return
+    attr = prim.CreateAttribute("skinTracking:landmarks:vertexIndices", Sdf.ValueTypeNames.IntArray,
+                                False, Sdf.VariabilityUniform)
+    attr.Set(Vt.IntArray.FromNumpy(np.asarray(vertices, np.int32)))
+
+
 def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
     cam = UsdGeom.Camera.Define(stage, path)
     c0 = scene.camera(0)
@@ -177,6 +187,7 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
         pv.SetIndices(Vt.IntArray.FromNumpy(scene.skin_face_indices))
     UsdShade.MaterialBindingAPI.Apply(skin.GetPrim()).Bind(skin_mat)
     _request(skin.GetPrim(), paths, plates, texture)
+    _landmark_binding(skin.GetPrim(), scene)
     _camera(stage, scene, paths["camera"])
     if not stage.GetRootLayer().Export(path):
         raise OutputError(f"cannot write shot layer {path}")
