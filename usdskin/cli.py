@@ -56,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
     )
     t.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
+    t.add_argument("--landmarks-model", metavar="MODEL",
+                   help="eyelid-margin model (`usdskin landmarks train`): bound vertices follow its margins")
+    t.add_argument("--landmarks-radius", type=float, metavar="PX",
+                   help="falloff radius around the bound vertices, px of the first plate (> 0; default 8)")
     t.add_argument(
         "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
     )
@@ -91,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--per-frame", action="store_true", help="a row for every frame, not only Table I's")
     e.add_argument("-v", "--verbose", action="store_true")
 
+    _landmarks_parser(sub)
+
     pp = sub.add_parser(
         "plugin-path", help="print the PXR_PLUGINPATH_NAME setting for usdview and other USD tools"
     )
@@ -99,6 +105,45 @@ def build_parser() -> argparse.ArgumentParser:
     fl = sub.add_parser("flows", help="list the optical-flow backends")
     fl.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
+    lm = sub.add_parser("landmarks", help="eyelid margins: train, predict, annotate from truth, score")
+    ls = lm.add_subparsers(dest="landmarks_command", metavar="ACTION", parser_class=_Parser, required=True)
+    tr = ls.add_parser("train", help="cross-validate and train the margin regressor (PCA + network)")
+    tr.add_argument("annotations", help="annotation JSON (docs/landmarks.md)")
+    tr.add_argument("--plates", required=True, metavar="PATTERN", help="plate path with a frame token (####)")
+    tr.add_argument("-o", "--output", required=True, metavar="MODEL", help="model file to write (.npz)")
+    tr.add_argument("--pca-dims", type=int, default=110, metavar="K", help="PCA dimensions (default 110)")
+    tr.add_argument("--hidden", type=int, default=5, metavar="N", help="hidden neurons (default 5)")
+    tr.add_argument("--folds", type=int, default=5, metavar="K", help="cross-validation folds (default 5)")
+    tr.add_argument("--feature-width", type=int, default=48, metavar="PX",
+                    help="crop width after reduction, px (default 48)")
+    tr.add_argument("--iterations", type=int, default=2000, metavar="N",
+                    help="RPROP iterations (default 2000)")
+    tr.add_argument("--restarts", type=int, default=3, metavar="N",
+                    help="networks per fit, best kept (default 3)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--unlabelled", metavar="A-B", help="also fit the PCA on the crops of these frames")
+    tr.add_argument("--unlabelled-every", type=int, default=1, metavar="N", help="every N-th of them")
+    pr = ls.add_parser("predict", help="predict the margins of a frame range, as annotation JSON")
+    pr.add_argument("model", help="a model file written by `usdskin landmarks train`")
+    pr.add_argument("--plates", required=True, metavar="PATTERN", help="plate path with a frame token (####)")
+    pr.add_argument("--frames", required=True, metavar="A-B", help="first and last frame, inclusive")
+    pr.add_argument("-o", "--output", required=True, metavar="OUT.json")
+    an = ls.add_parser("annotate", help="an annotation set from a synthetic eye scene's truth folder")
+    an.add_argument("truth", help="truth folder with margins.json (python -m usdskin.synthetic, eye-region)")
+    an.add_argument("-o", "--output", required=True, metavar="ANNOTATIONS.json")
+    an.add_argument("--count", type=int, default=100, metavar="N", help="frames to annotate (default 100)")
+    an.add_argument("--frames", metavar="A-B", help="annotate within these frames only")
+    ev = ls.add_parser("eval", help="2D RMSE of a tracked result near the true eyelid margins")
+    ev.add_argument("result", help="a layer written by `usdskin track`")
+    ev.add_argument("truth", help="the shot's truth folder, with margins.json")
+    ev.add_argument("--within", type=float, default=3.0, metavar="PX",
+                    help="score the vertices this close to a true margin (default 3 px)")
+    ev.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    for p in (tr, pr, an, ev):
+        p.add_argument("-v", "--verbose", action="store_true")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -163,6 +208,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         prediction=args.prediction,
         correction=args.correction,
         smoothness=args.smoothness,
+        landmarks_model=args.landmarks_model,
+        landmarks_radius=args.landmarks_radius,
         drift_correction=False if args.no_drift_correction else None,
     )
     bars: dict[str, Progress] = {}
@@ -248,7 +295,38 @@ def _cmd_flows(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_landmarks(args: argparse.Namespace) -> int:
+    from .landmarks import commands
+
+    if args.landmarks_command == "train":
+        from .landmarks.model import TrainSettings
+
+        settings = TrainSettings(pca_dims=args.pca_dims, hidden=args.hidden, feature_width=args.feature_width,
+                                 iterations=args.iterations, restarts=args.restarts, folds=args.folds,
+                                 seed=args.seed)
+        unlabelled = commands.parse_range(args.unlabelled) if args.unlabelled else None
+        commands.train(args.annotations, args.plates, args.output, settings, unlabelled,
+                       args.unlabelled_every)
+    elif args.landmarks_command == "predict":
+        commands.predict(args.model, args.plates, commands.parse_range(args.frames), args.output)
+    elif args.landmarks_command == "annotate":
+        frames = commands.parse_range(args.frames) if args.frames else None
+        commands.annotate(args.truth, args.output, args.count, frames)
+    else:
+        from .landmarks.margin_eval import evaluate_margins, format_margins
+
+        report = evaluate_margins(args.result, args.truth, args.within)
+        print(format_margins(report))
+        if args.json:
+            from .evaluation import write_json
+
+            write_json(args.json, report)
+            print(f"wrote {args.json}")
+    return EXIT_OK
+
+
 _COMMANDS = {
+    "landmarks": _cmd_landmarks,
     "track": _cmd_track,
     "preview": _cmd_preview,
     "eval": _cmd_eval,

@@ -50,6 +50,13 @@ class TrackingConfig:
         (:mod:`usdskin.mesh_registration`).
     smoothness:
         Mesh registration's α, relative to the data weight per vertex (``>= 0``).
+    landmarks_model:
+        Absolute path of an eyelid-margin model (``usdskin landmarks train``), or ``None``
+        (off). With one, the vertices the shot binds to the margin control points follow
+        the margins the model predicts on each plate (:mod:`usdskin.landmarks.constraint`).
+    landmarks_radius:
+        Radius (px of the first plate, along the skin mesh's edges) within which the
+        vertices around the bound ones blend towards the margins; ``> 0``.
     """
 
     flow: str = "dis"
@@ -62,6 +69,8 @@ class TrackingConfig:
     prediction: str = "body"
     correction: str = "mesh"
     smoothness: float = 20.0
+    landmarks_model: str | None = None
+    landmarks_radius: float = 8.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
@@ -76,6 +85,9 @@ class TrackingConfig:
             raise UsageError(f"correction {self.correction!r} is not one of {', '.join(CORRECTIONS)}")
         if not (0.0 <= self.smoothness < float("inf")):
             raise UsageError(f"smoothness must be a finite number >= 0, got {self.smoothness}")
+        if not (0.0 < self.landmarks_radius < float("inf")):
+            raise UsageError(f"landmarks radius must be a finite number of px > 0, "
+                             f"got {self.landmarks_radius}")
         if self.correction_iterations < 1:
             raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
         if self.frame_range is not None:

@@ -82,6 +82,8 @@ class Provenance:
     texture: Asset | None
     texture_source: str
     flow_params: dict[str, object]
+    #: the vertices bound to eyelid-margin control points, when a landmarks model was used
+    landmark_vertices: np.ndarray | None = None
 
 
 @dataclass
@@ -240,6 +242,12 @@ class SkinLayerWriter:
         attr("correction", t.Token, config.correction)
         attr("smoothness", t.Float, float(config.smoothness))
         attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
+        if prov.landmark_vertices is not None and config.landmarks_model is not None:
+            attr("landmarks:vertexIndices", t.IntArray,
+                 Vt.IntArray.FromNumpy(np.asarray(prov.landmark_vertices, np.int32)))
+            model = relative_asset(config.landmarks_model, self.out_dir)
+            attr("landmarks:model", t.Asset, Sdf.AssetPath(model))
+            attr("landmarks:radius", t.Float, float(config.landmarks_radius))
         attr("version", t.String, __version__)
 
     # ---------------------------------------------------------------- frames

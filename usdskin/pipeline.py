@@ -173,12 +173,14 @@ def _track_request(
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
     tracker.eq5_solver = eq5_solver
+    tracker.constraint = _landmark_constraint(reader, req, cameras[first], rest, size)
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
     parent = req.prim_path.rsplit("/", 1)
     out_prim = f"{parent[0]}/{parent[1]}_tracked"
     to_local = {f: reader.world_to_skin(req, f) for f in req.frames}
     provenance = Provenance(cfg, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                            req.texture_asset, req.texture_source, backend.params())
+                            req.texture_asset, req.texture_source, backend.params(),
+                            req.landmark_vertices if tracker.constraint is not None else None)
     handle = writer.define(req.prim_path, out_prim, provenance, to_local)
     for rec in restored:  # frames tracked before the checkpoint, authored as they were
         writer.author_frame(handle, rec.frame, rec.points, rec.visible, rec.confidence)
@@ -236,6 +238,27 @@ def _track_request(
         flagged=prog.flagged,
         fell_back=prog.fell_back,
     )
+
+
+def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndarray, size: tuple[int, int]):
+    """The eyelid-margin constraint of ``req`` (:mod:`usdskin.landmarks`), or ``None`` without a model."""
+    cfg = req.config
+    if cfg.landmarks_model is None:
+        return None
+    from .landmarks.constraint import MarginConstraint
+    from .landmarks.model import LandmarkModel
+
+    model = LandmarkModel.load(cfg.landmarks_model)
+    if tuple(model.image_size) != tuple(size):
+        raise UsageError(f"{cfg.landmarks_model}: trained on {model.image_size[0]} x {model.image_size[1]} "
+                         f"plates, the plates of {req.prim_path} are {size[0]} x {size[1]}")
+    uv0, _ = camera.project(rest)
+    try:
+        return MarginConstraint(model, req.landmark_vertices, uv0, req.skin.triangulation.triangles,
+                                cfg.landmarks_radius)
+    except ValueError as exc:
+        raise ShotError(f"{reader.path}: {req.prim_path}: skinTracking:landmarks:vertexIndices: "
+                        f"{exc}") from None
 
 
 def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> None:

@@ -123,6 +123,8 @@ class Request:
     plates_asset: Asset | None
     texture_asset: Asset | None
     texture_source: str  # "attribute" | "material" | "baked"
+    #: skin vertex of each eyelid-margin control point ``(B,)``, or None (not bound)
+    landmark_vertices: np.ndarray | None = None
 
 
 class ShotReader:
@@ -150,6 +152,10 @@ class ShotReader:
         body_tris, body_n = self._body_topology(body, frames)
         plates, plates_asset = self._plates(prim, camera, frames, where)
         texture, source = self._texture(prim, where)
+        landmarks = self._landmark_vertices(prim, len(skin.points_local), where)
+        if config.landmarks_model is not None and landmarks is None:
+            raise ShotError(f"{where}: a landmarks model is given but skinTracking:landmarks:vertexIndices "
+                            "binds no skin vertex to its control points")
         return Request(
             prim_path=str(prim.GetPath()),
             config=config,
@@ -163,7 +169,22 @@ class ShotReader:
             plates_asset=plates_asset,
             texture_asset=texture,
             texture_source=source,
+            landmark_vertices=landmarks,
         )
+
+    def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
+        attr = prim.GetAttribute("skinTracking:landmarks:vertexIndices")
+        value = attr.Get() if attr else None
+        if value is None or len(value) == 0:
+            return None
+        idx = np.asarray(value, np.int64)
+        bad = idx[(idx < 0) | (idx >= n_points)]
+        if bad.size:
+            raise ShotError(f"{where}: skinTracking:landmarks:vertexIndices holds {int(bad[0])}, outside "
+                            f"0..{n_points - 1}")
+        if len(np.unique(idx)) != idx.size:
+            raise ShotError(f"{where}: skinTracking:landmarks:vertexIndices binds a vertex twice")
+        return idx
 
     def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
         def get(name: str) -> object:
@@ -181,6 +202,7 @@ class ShotReader:
             ("prediction", "prediction", str),
             ("correction", "correction", str),
             ("smoothness", "smoothness", float),
+            ("landmarks_radius", "landmarks:radius", float),
         ):
             v = get(name)
             if v is not None:
@@ -188,7 +210,14 @@ class ShotReader:
         fr = get("frameRange")
         if fr is not None:
             values["frame_range"] = (int(fr[0]), int(fr[1]))
+        model = prim.GetAttribute("skinTracking:landmarks:model")
+        if model and model.HasAuthoredValue():
+            asset = anchored_asset(model, Usd.TimeCode.Default())
+            if asset is not None:
+                values["landmarks_model"] = asset.absolute
         values.update({k: v for k, v in overrides.items() if v is not None})
+        if values.get("landmarks_model"):
+            values["landmarks_model"] = os.path.abspath(str(values["landmarks_model"]))
         try:
             return TrackingConfig(**values)  # type: ignore[arg-type]
         except Exception as exc:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -34,6 +35,13 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
+
+
+class PointConstraint(Protocol):
+    """Moves tracked plate points ``uv (N, 2)`` px given the frame's ``plate (H, W)`` and
+    ``visible (N,)``; returns the moved ``(N, 2)``."""
+
+    def apply(self, plate: np.ndarray, uv: np.ndarray, visible: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -109,6 +117,9 @@ class SkinTracker:
         self._anchor_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points))
+        #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
+        #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
+        self.constraint: PointConstraint | None = None
 
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
@@ -173,6 +184,9 @@ class SkinTracker:
                 applied &= visible
                 uv_t = uv_t + np.where(applied[:, None], wc, 0.0)
                 correction += np.where(applied, np.linalg.norm(wc, axis=1), 0.0)
+
+        if self.constraint is not None:  # bound vertices follow their landmarks (issue 7)
+            uv_t = self.constraint.apply(plate, uv_t, visible)
 
         # line 9: lift through the body map and solve Eq. 5
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
