@@ -201,7 +201,8 @@ class LandmarkModel:
                     eye = Eye(e["name"], tuple(e["crop"]), tuple((m, int(n)) for m, n in e["margins"]),
                               tuple(vi) if vi else None)
                     mean, axes = z[f"eye{i}_mean"], z[f"eye{i}_axes"]
-                    if axes.shape[1] != mean.shape[0] or int(np.asarray(ann.getLayerSizes()).ravel()[0]) != axes.shape[0]:
+                    n_in = int(np.asarray(ann.getLayerSizes()).ravel()[0])
+                    if axes.shape[1] != mean.shape[0] or n_in != axes.shape[0]:
                         raise ValueError("PCA and network sizes disagree")
                     regs.append(EyeRegressor(eye, int(e["feature_width"]), mean, axes, ann))
         except (OSError, ValueError, KeyError, TypeError, EOFError, cv2.error) as exc:
