@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from pxr import Usd, Vt
 
+from usdskin.body_surface import BodySurface
 from usdskin.errors import MediaError, ShotError, UsageError
 from usdskin.image_io import read_grey
 from usdskin.landmarks import annotations as ann_mod
@@ -25,8 +26,10 @@ from usdskin.landmarks.features import crop_features
 from usdskin.landmarks.model import LandmarkModel, TrainSettings
 from usdskin.pipeline import track_shot
 from usdskin.plates import frame_path
+from usdskin.shot_reader import ShotReader
 from usdskin.synthetic import make_shot
 from usdskin.synthetic.eyelid_margins import LASH_HALF_BAND, margin_y
+from usdskin.tracker import FrameInput, body_coordinates
 
 EYE = dict(preset="eye-long", width=224, height=140, frames=36, motion_cycles=2, supersample=1,
            skin_vertices=1500, texture_source="procedural", seed=3)
@@ -224,32 +227,35 @@ def test_falloff_is_one_at_bound_vertices_and_zero_beyond_the_radius():
     assert w[1] > w[2] > w[3] > w[4] > 0  # smooth, decreasing with distance along the edges
 
 
-def test_constraint_puts_bound_vertices_on_the_predicted_margins(model, plates, eye):
+def test_constraint_puts_bound_vertices_on_the_margins_and_slides_their_neighbours(model, plates, eye):
     m = LandmarkModel.load(model[0])
     meta, _ = truth_margins(eye)
-    rest_uv = np.load(os.path.join(eye.truth, "uv_px.npy"))[0]
-    stage = Usd.Stage.Open(eye.shot)
-    mesh = stage.GetPrimAtPath(SKIN)
-    counts = np.asarray(mesh.GetAttribute("faceVertexCounts").Get())
-    idx = np.asarray(mesh.GetAttribute("faceVertexIndices").Get())
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    tris = np.array([[idx[s], idx[s + k], idx[s + k + 1]] for s, c in zip(starts, counts, strict=True)
-                     for k in range(1, c - 1)])
-    con = MarginConstraint(m, np.asarray(meta["vertex_indices"]), rest_uv, tris, radius=6.0)
-    plate = read_grey(frame_path(plates, 1010))
+    uv_true = np.load(os.path.join(eye.truth, "uv_px.npy"))
+    rest_uv = uv_true[0]
+    reader = ShotReader(eye.shot)
+    req = reader.read_request(reader.stage.GetPrimAtPath(SKIN))
+    body = BodySurface(reader.body_points(req, 1001), req.body_triangles)
+    rest = np.load(os.path.join(eye.truth, "skin_world.npy"))[0]
+    tri, bary, _ = body_coordinates(body, rest)
+    con = MarginConstraint(m, np.asarray(meta["vertex_indices"]), rest_uv, req.skin.triangulation.triangles,
+                           12.0, tri, bary)
+    k = int(np.argmax(np.load(os.path.join(eye.truth, "margins_uv_px.npy"))[:, :10, 1].mean(axis=1)))
+    frame = 1001 + k  # the lid at its lowest
+    fin = FrameInput(frame, reader.camera(req.camera_path, frame, (224, 140)), body,
+                     read_grey(frame_path(plates, frame)))
     visible = np.ones(len(rest_uv), bool)
-    moved = con.apply(plate, rest_uv, visible)
+    moved = con.apply(fin, rest_uv, visible)  # from where the body alone carries the skin
     bound = con.bound
     np.testing.assert_allclose(moved[bound], con.last_prediction, atol=1e-12)
     far = np.setdiff1d(np.arange(len(rest_uv)), con.falloff.rows)
     np.testing.assert_array_equal(moved[far], rest_uv[far])
     near = np.setdiff1d(con.falloff.rows, bound)
-    shift = np.linalg.norm(moved[near] - rest_uv[near], axis=1)
-    pull = np.linalg.norm(con.last_prediction - rest_uv[bound], axis=1).max()
-    assert 0 < shift.max() <= pull + 1e-9
+    before = np.linalg.norm(rest_uv[near] - uv_true[k, near], axis=1)
+    after = np.linalg.norm(moved[near] - uv_true[k, near], axis=1)
+    assert before.mean() > 1.0 and after.mean() < 0.5 * before.mean()  # the margins' slide, carried over
     hidden = visible.copy()
     hidden[bound] = False
-    np.testing.assert_array_equal(con.apply(plate, rest_uv, hidden), rest_uv)  # no pull from hidden ones
+    np.testing.assert_array_equal(con.apply(fin, rest_uv, hidden), rest_uv)  # no pull from hidden ones
 
 
 def test_track_with_the_model_moves_bound_vertices_to_the_margin_and_records_it(eye, model, tmp_path):
@@ -276,7 +282,7 @@ def test_track_with_the_model_moves_bound_vertices_to_the_margin_and_records_it(
     stage_lm, stage_plain = Usd.Stage.Open(out_lm), Usd.Stage.Open(out_plain)
     prim = stage_lm.GetPrimAtPath(SKIN + "_tracked")
     assert list(prim.GetAttribute("skinTracking:landmarks:vertexIndices").Get()) == list(bound)
-    assert prim.GetAttribute("skinTracking:landmarks:radius").Get() == pytest.approx(8.0)
+    assert prim.GetAttribute("skinTracking:landmarks:radius").Get() == pytest.approx(12.0)
     model_path = prim.GetAttribute("skinTracking:landmarks:model").Get()
     assert os.path.samefile(os.path.join(str(tmp_path), model_path.path), model[0])
     plain_prim = stage_plain.GetPrimAtPath(SKIN + "_tracked")

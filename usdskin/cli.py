@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--landmarks-model", metavar="MODEL",
                    help="eyelid-margin model (`usdskin landmarks train`): bound vertices follow its margins")
     t.add_argument("--landmarks-radius", type=float, metavar="PX",
-                   help="falloff radius around the bound vertices, px of the first plate (> 0; default 8)")
+                   help="falloff radius around the bound vertices, px of the first plate (> 0; default 12)")
     t.add_argument(
         "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
     )

@@ -70,7 +70,7 @@ class TrackingConfig:
     correction: str = "mesh"
     smoothness: float = 20.0
     landmarks_model: str | None = None
-    landmarks_radius: float = 8.0
+    landmarks_radius: float = 12.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):

@@ -173,7 +173,7 @@ def _track_request(
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
     tracker.eq5_solver = eq5_solver
-    tracker.constraint = _landmark_constraint(reader, req, cameras[first], rest, size)
+    tracker.constraint = _landmark_constraint(reader, req, cameras[first], rest, size, body0)
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
     parent = req.prim_path.rsplit("/", 1)
     out_prim = f"{parent[0]}/{parent[1]}_tracked"
@@ -240,7 +240,8 @@ def _track_request(
     )
 
 
-def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndarray, size: tuple[int, int]):
+def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndarray, size: tuple[int, int],
+                         body0: BodySurface):
     """The eyelid-margin constraint of ``req`` (:mod:`usdskin.landmarks`), or ``None`` without a model."""
     cfg = req.config
     if cfg.landmarks_model is None:
@@ -253,9 +254,10 @@ def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndar
         raise UsageError(f"{cfg.landmarks_model}: trained on {model.image_size[0]} x {model.image_size[1]} "
                          f"plates, the plates of {req.prim_path} are {size[0]} x {size[1]}")
     uv0, _ = camera.project(rest)
+    tri, bary, _ = body_coordinates(body0, rest)
     try:
         return MarginConstraint(model, req.landmark_vertices, uv0, req.skin.triangulation.triangles,
-                                cfg.landmarks_radius)
+                                cfg.landmarks_radius, tri, bary)
     except ValueError as exc:
         raise ShotError(f"{reader.path}: {req.prim_path}: skinTracking:landmarks:vertexIndices: "
                         f"{exc}") from None

@@ -38,10 +38,10 @@ OCCLUSION_TOLERANCE = 0.01
 
 
 class PointConstraint(Protocol):
-    """Moves tracked plate points ``uv (N, 2)`` px given the frame's ``plate (H, W)`` and
-    ``visible (N,)``; returns the moved ``(N, 2)``."""
+    """Moves tracked plate points ``uv (N, 2)`` px given the frame (its plate, camera and
+    body) and ``visible (N,)``; returns the moved ``(N, 2)``."""
 
-    def apply(self, plate: np.ndarray, uv: np.ndarray, visible: np.ndarray) -> np.ndarray: ...
+    def apply(self, fin: FrameInput, uv: np.ndarray, visible: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -186,7 +186,7 @@ class SkinTracker:
                 correction += np.where(applied, np.linalg.norm(wc, axis=1), 0.0)
 
         if self.constraint is not None:  # bound vertices follow their landmarks (issue 7)
-            uv_t = self.constraint.apply(plate, uv_t, visible)
+            uv_t = self.constraint.apply(fin, uv_t, visible)
 
         # line 9: lift through the body map and solve Eq. 5
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)

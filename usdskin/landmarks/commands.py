@@ -75,9 +75,13 @@ def train(annotations: str, plates: str, output: str, settings: TrainSettings,
     for i, eye in enumerate(ann.eyes):
         pts = ann.points[eye.name]
         rmse = cross_validate(eye, x[i], pts, settings, extra[i])
+        n_unl = 0 if extra[i] is None else len(extra[i])
+        fold_dims = min(settings.pca_dims, len(pts) - int(np.ceil(len(pts) / settings.folds)) + n_unl - 1,
+                        x[i].shape[1])
         echo(f"{eye.name}: {settings.folds}-fold cross-validated RMSE per marker (px), "
-             f"{len(ann.frames)} annotated frames, PCA {min(settings.pca_dims, x[i].shape[1])} dims "
-             f"(at most the training crops less one), {settings.hidden} hidden neurons")
+             f"{len(ann.frames)} annotated frames ({n_unl} more for the PCA), PCA {fold_dims} dims "
+             f"of {settings.pca_dims} asked (at most the PCA's crops less one), "
+             f"{settings.hidden} hidden neurons")
         names = [f"{m}{j}" for m, n in eye.margins for j in range(n)]
         for name, v in zip(names, rmse, strict=True):
             echo(f"  {name:>10} {v:6.3f}")
@@ -85,6 +89,7 @@ def train(annotations: str, plates: str, output: str, settings: TrainSettings,
         summary[eye.name] = dict(rmse_px=[round(float(v), 4) for v in rmse],
                                  mean_px=round(float(rmse.mean()), 4))
         regs.append(EyeRegressor.fit(eye, x[i], pts, settings, extra[i]))
+        echo(f"  model trained on all {len(pts)} frames: PCA {regs[-1].axes.shape[0]} dims")
     info = dict(annotations=os.path.abspath(annotations), frames=len(ann.frames), pca_dims=settings.pca_dims,
                 hidden=settings.hidden, feature_width=settings.feature_width, folds=settings.folds,
                 seed=settings.seed, unlabelled=list(unlabelled) if unlabelled else None,

@@ -3,18 +3,23 @@
 Called once per frame from :meth:`usdskin.tracker.SkinTracker.step`, after the
 corrective step and before the points are lifted through the body, on the tracked
 plate positions ``u_t`` (px, ``(x, y)`` from the top-left). The model predicts the
-margin control points on the frame's plate; each bound vertex ``b_j`` is moved onto its
-control point (``Δ_j = p_j - u_t[b_j]``) and every vertex within ``radius`` px of a bound
-vertex moves by a blend of the nearby ``Δ_j``:
+margin control points ``p_j`` on the frame's plate. Near the margins the plate cannot
+be trusted (lashes hide the skin), so there the positions are rebuilt from the margins'
+*slide* rather than corrected: with ``g_i`` the plate position where the body alone
+carries vertex ``i`` from the first frame (its rest body-surface point, projected), the
+bound vertices' slides are ``σ_j = p_j - g_{b_j}`` and
 
-    u_i += s(D_i) * sum_j w_ij Δ_j / sum_j w_ij,   w_ij = 1 / (d_ij^2 + ε),
-    s(D) = (1 - (D / r)^2)^2 for D < r, else 0,   D_i = min_j d_ij,
+    u_i <- (1 - s_i) u_i + s_i (g_i + sum_j w_ij σ_j / sum_j w_ij),
+    w_ij = 1 / (d_ij^2 + ε),   s_i = (1 - (D_i / r)^2)^2 for D_i < r, else 0,   D_i = min_j d_ij,
 
-where ``d_ij`` is the graph (geodesic) distance along the skin mesh's edges, measured in
-pixels of the first tracked frame (the rest pose as the camera saw it), so the blend
-does not jump across a gap in the skin and a vertex at a bound vertex gets exactly its
-``Δ_j``. The moved points are then lifted through the body map like every other
-vertex, so the slide that results stays on the body. Numpy and SciPy only.
+where ``d_ij`` is the graph (geodesic) distance along the skin mesh's edges, in pixels
+of the first tracked frame (the rest pose as the camera saw it). A bound vertex lands
+exactly on its control point (``s = 1``, ``w`` all its own); the slide field is
+interpolated smoothly between the control points and fades into the tracked positions
+at ``r``. Interpolating the slide rather than adding the bound vertices' corrections to
+the neighbours' tracked positions was measured better (docs/landmarks.md): near the
+margins the tracked positions are wrong in ways the margins do not predict. The moved
+points are then lifted through the body map like every other vertex. Numpy and SciPy only.
 """
 
 from __future__ import annotations
@@ -62,15 +67,18 @@ def graph_falloff(rest_uv: np.ndarray, triangles: np.ndarray, bound: np.ndarray,
 
 
 class MarginConstraint:
-    """Moves the tracked points of the vertices bound to margin control points, and their
-    neighbours, onto the margins the model predicts on each plate.
+    """Rebuilds the tracked points of the vertices bound to margin control points, and of
+    their neighbours, from the margins the model predicts on each plate.
 
     ``vertex_indices (B,)`` give the skin vertex of each control point, in the model's
-    order (every eye's points, eyes in the model's order).
+    order (every eye's points, eyes in the model's order); ``rest_uv (N, 2)`` the skin's
+    first-frame plate positions (px); ``rest_tri (N,)`` and ``rest_bary (N, 3)`` each
+    vertex's first-frame body-surface coordinates (:func:`usdskin.tracker.body_coordinates`).
     """
 
     def __init__(self, model: LandmarkModel, vertex_indices: np.ndarray, rest_uv: np.ndarray,
-                 triangles: np.ndarray, radius: float) -> None:
+                 triangles: np.ndarray, radius: float, rest_tri: np.ndarray,
+                 rest_bary: np.ndarray) -> None:
         n_points = sum(e.n_points for e in model.eyes)
         self.bound = np.asarray(vertex_indices, np.int64)
         if self.bound.shape != (n_points,):
@@ -78,6 +86,10 @@ class MarginConstraint:
         self.model, self.radius = model, float(radius)
         self.falloff = graph_falloff(np.asarray(rest_uv, np.float64), np.asarray(triangles), self.bound,
                                      self.radius)
+        rows = self.falloff.rows
+        self._tri, self._bary = np.asarray(rest_tri)[rows], np.asarray(rest_bary)[rows]
+        #: position of each bound vertex among ``falloff.rows``
+        self._bound_row = np.searchsorted(rows, self.bound)
         self.last_prediction: np.ndarray | None = None
 
     def predict(self, plate: np.ndarray, where: str = "plate") -> np.ndarray:
@@ -85,22 +97,27 @@ class MarginConstraint:
         pred = self.model.predict(plate, where)
         return np.concatenate([pred[e.name] for e in self.model.eyes])
 
-    def apply(self, plate: np.ndarray, uv: np.ndarray, visible: np.ndarray) -> np.ndarray:
-        """``uv (N, 2)`` with the bound vertices on the predicted margins and their
-        neighbours blended; only ``visible (N,)`` vertices move (a hidden bound vertex
-        gives no pull)."""
-        target = self.predict(plate)
+    def apply(self, fin, uv: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        """``uv (N, 2)`` with the margins' neighbourhood rebuilt (see the module docstring).
+
+        ``fin`` is the frame's :class:`usdskin.tracker.FrameInput` (plate, camera, body).
+        Only ``visible (N,)`` vertices move, and a hidden bound vertex gives no pull.
+        """
+        target = self.predict(fin.plate, f"plate of frame {fin.frame}")
         self.last_prediction = target
-        ok = visible[self.bound] & np.all(np.isfinite(target), axis=1)
-        delta = np.where(ok[:, None], target - uv[self.bound], 0.0)
-        w = self.falloff.weights * ok[None, :]
-        total = self.falloff.weights.sum(axis=1)
-        # renormalise over the bound vertices that pull, keeping s(D) of the full set
-        scale = np.divide(total, w.sum(axis=1), out=np.zeros_like(total), where=w.sum(axis=1) > 0)
-        move = (w * scale[:, None]) @ delta
-        out = uv.copy()
         rows = self.falloff.rows
-        vis = visible[rows]
-        out[rows[vis]] += move[vis]
+        g, _ = fin.camera.project(fin.body.points_at(self._tri, self._bary))  # (M, 2)
+        ok = visible[self.bound] & np.all(np.isfinite(target), axis=1)
+        out = uv.copy()
+        if not ok.any():
+            return out
+        slide = np.where(ok[:, None], target - g[self._bound_row], 0.0)
+        w = self.falloff.weights * ok[None, :]
+        wsum = w.sum(axis=1)
+        pulled = wsum > 0
+        s = np.where(pulled, self.falloff.weights.sum(axis=1), 0.0)  # s(D) of the full set
+        interp = g + np.divide(w, wsum[:, None], out=np.zeros_like(w), where=pulled[:, None]) @ slide
+        move = visible[rows] & pulled
+        out[rows[move]] = (1.0 - s[move, None]) * uv[rows[move]] + s[move, None] * interp[move]
         out[self.bound[ok]] = target[ok]
         return out

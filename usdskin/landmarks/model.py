@@ -4,7 +4,11 @@ Per eye: crop features (:mod:`.features`) are projected onto the first ``pca_dim
 principal components (fitted on the training crops plus any unlabelled crops: PCA needs
 no labels), and a feed-forward network with one hidden layer of ``hidden`` neurons
 (OpenCV's ``cv2.ml.ANN_MLP``, symmetric sigmoid, RPROP; OpenCV is already a dependency,
-so no new one is needed) maps the scores to the control points. The network's targets
+so no new one is needed) maps the scores to the control points. The scores are scaled
+by one factor (the first component's get unit standard deviation) and the network's own
+per-input standardisation is off: standardised, the weak components (lash flicker,
+sensor noise) weigh as much as the blink and 110 dimensions overfit 80 frames
+(docs/landmarks.md has the figures). The network's targets
 are the points relative to the crop box, ``((x - x0) / w, (y - y0) / h)``; predictions
 come back in plate pixels, ``(x, y)`` from the top-left corner.
 
@@ -71,7 +75,8 @@ def _train_network(z: np.ndarray, y: np.ndarray, settings: TrainSettings) -> cv2
         ann.setActivationFunction(cv2.ml.ANN_MLP_SIGMOID_SYM, 1.0, 1.0)
         ann.setTrainMethod(cv2.ml.ANN_MLP_RPROP)
         ann.setTermCriteria((cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, settings.iterations, 1e-9))
-        ann.train(z.astype(np.float32), cv2.ml.ROW_SAMPLE, y.astype(np.float32))
+        data = cv2.ml.TrainData_create(z.astype(np.float32), cv2.ml.ROW_SAMPLE, y.astype(np.float32))
+        ann.train(data, cv2.ml.ANN_MLP_NO_INPUT_SCALE)
         err = float(np.mean((ann.predict(z.astype(np.float32))[1] - y) ** 2))
         if err < best_err:
             best, best_err = ann, err
@@ -94,6 +99,9 @@ class EyeRegressor:
         ``unlabelled (U, D)`` crops join the PCA only."""
         pool = x if unlabelled is None or not len(unlabelled) else np.concatenate([x, unlabelled])
         mean, axes = fit_pca(pool, settings.pca_dims)
+        # one scale for every axis (the first component's scores get unit std): the network
+        # sees the scores unwhitened, so weak components (lash flicker, noise) weigh less
+        axes = axes / max(float(((x - mean) @ axes[0]).std()), 1e-12)
         z = (x - mean) @ axes.T
         ann = _train_network(z, to_unit(points, eye.crop), settings)
         return cls(eye, settings.feature_width, mean, axes, ann)
