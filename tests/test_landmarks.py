@@ -34,8 +34,8 @@ from usdskin.tracker import FrameInput, body_coordinates
 EYE = dict(preset="eye-long", width=224, height=140, frames=36, motion_cycles=2, supersample=1,
            skin_vertices=1500, texture_source="procedural", seed=3)
 FAST = TrainSettings(pca_dims=15, hidden=5, feature_width=24, iterations=400, restarts=1, folds=4)
-#: CV RMSE per marker (px) that the small, fast model must reach on these 224 x 140 plates
-#: (measured 0.5-0.7 px mean; docs/landmarks.md has the full-size figures).
+#: CV RMSE per marker (px) that the small, fast model must reach on these 224 x 140 plates:
+#: the paper's 1.2 px (docs/landmarks.md has the full-size figures).
 CV_TOLERANCE_PX = 1.2
 SKIN = "/World/Face/Skin"
 
@@ -249,10 +249,15 @@ def test_constraint_puts_bound_vertices_on_the_margins_and_slides_their_neighbou
     np.testing.assert_allclose(moved[bound], con.last_prediction, atol=1e-12)
     far = np.setdiff1d(np.arange(len(rest_uv)), con.falloff.rows)
     np.testing.assert_array_equal(moved[far], rest_uv[far])
-    near = np.setdiff1d(con.falloff.rows, bound)
+    # neighbours where the blend weight s is >= 0.75 take the margins' slide, and err far less
+    strong = con.falloff.rows[con.falloff.weights.sum(axis=1) >= 0.75]
+    near = np.setdiff1d(strong, bound)
     before = np.linalg.norm(rest_uv[near] - uv_true[k, near], axis=1)
     after = np.linalg.norm(moved[near] - uv_true[k, near], axis=1)
-    assert before.mean() > 1.0 and after.mean() < 0.5 * before.mean()  # the margins' slide, carried over
+    assert near.size > 20 and before.mean() > 1.0 and after.mean() < 0.5 * before.mean()
+    weak = np.setdiff1d(con.falloff.rows, strong)
+    shift = np.linalg.norm(moved[weak] - rest_uv[weak], axis=1)
+    assert shift.max() < np.linalg.norm(moved[near] - rest_uv[near], axis=1).max()  # fading out
     hidden = visible.copy()
     hidden[bound] = False
     np.testing.assert_array_equal(con.apply(fin, rest_uv, hidden), rest_uv)  # no pull from hidden ones

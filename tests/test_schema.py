@@ -53,6 +53,9 @@ FALLBACKS = {
     "skinTracking:texture": None,
     "skinTracking:version": None,
     "skinTracking:confidence": None,
+    "skinTracking:landmarks:vertexIndices": None,
+    "skinTracking:landmarks:model": None,
+    "skinTracking:landmarks:radius": 12.0,
 }
 #: Time-sampled record properties (every other attribute is uniform).
 VARYING = ("skinTracking:confidence",)
@@ -349,6 +352,6 @@ def test_schema_fallbacks_are_the_tracking_config_defaults():
     pairs = {"flow": "flow", "lambda": "lambda_", "driftCorrection": "drift_correction",
              "bodyMap": "body_map", "initImage": "init_image",
              "correctionIterations": "correction_iterations", "prediction": "prediction",
-             "correction": "correction", "smoothness": "smoothness"}
+             "correction": "correction", "smoothness": "smoothness", "landmarks:radius": "landmarks_radius"}
     for attr, field in pairs.items():
         assert props[f"skinTracking:{attr}"].fallback == pytest.approx(getattr(cfg, field)), attr

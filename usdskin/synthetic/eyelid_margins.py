@@ -60,19 +60,17 @@ def control_vertices(material: np.ndarray) -> np.ndarray:
     """Skin vertex index of each control point, ``(20,)`` int, upper margin first.
 
     ``material (N, 2)`` are the skin vertices' material coordinates (cm); each control
-    point takes the vertex nearest to its curve point (distinct vertices for a skin mesh
-    finer than the control points' spacing, about 2 mm).
+    point takes the vertex nearest to its curve point that no earlier point took (on a
+    skin coarser than the points' spacing, about 2 mm, two points could share one).
     """
     xs = np.linspace(MARGIN_X[0], MARGIN_X[1], POINTS_PER_MARGIN)
-    out = []
+    taken: list[int] = []
     for name in MARGIN_NAMES:
-        target = np.stack([xs, margin_y(name, xs)], axis=1)
-        d = np.linalg.norm(material[None, :, :] - target[:, None, :], axis=2)
-        out.append(np.argmin(d, axis=1))
-    idx = np.concatenate(out).astype(np.int64)
-    if len(np.unique(idx)) != idx.size:
-        raise ValueError("the skin mesh is too coarse for distinct margin control points")
-    return idx
+        for x, y in zip(xs, margin_y(name, xs), strict=True):
+            d = np.linalg.norm(material - [x, y], axis=1)
+            d[taken] = np.inf
+            taken.append(int(np.argmin(d)))
+    return np.asarray(taken, np.int64)
 
 
 def lash_coverage(alpha: np.ndarray, sigma: np.ndarray, seed: int, frame: int) -> np.ndarray:
