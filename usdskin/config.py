@@ -74,6 +74,13 @@ class TrackingConfig:
         Resolution, as a fraction of the plate's (``0 < s <= 1``), at which the flows and
         the mesh registration run: 2K and 4K plates can be registered at half or quarter
         size; the points come back in full-resolution pixels.
+    landmarks_model:
+        Absolute path of an eyelid-margin model (``usdskin landmarks train``), or ``None``
+        (off). With one, the vertices the shot binds to the margin control points follow
+        the margins the model predicts on each plate (:mod:`usdskin.landmarks.constraint`).
+    landmarks_radius:
+        Radius (px of the first plate, along the skin mesh's edges) within which the
+        vertices around the bound ones blend towards the margins; ``> 0``.
     """
 
     flow: str = "dis"
@@ -89,6 +96,8 @@ class TrackingConfig:
     grid_spacing: float = 10.0
     refine_edge: float = 4.0
     flow_scale: float = 1.0
+    landmarks_model: str | None = None
+    landmarks_radius: float = 12.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
@@ -110,6 +119,9 @@ class TrackingConfig:
                 f"refine edge must be 0 (off) or a finite number of pixels >= 1, got {self.refine_edge}")
         if not (0.0 < self.flow_scale <= 1.0):
             raise UsageError(f"flow scale must be in (0, 1], got {self.flow_scale}")
+        if not (0.0 < self.landmarks_radius < float("inf")):
+            raise UsageError(f"landmarks radius must be a finite number of px > 0, "
+                             f"got {self.landmarks_radius}")
         if self.correction_iterations < 1:
             raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
         if self.frame_range is not None:

@@ -216,8 +216,10 @@ def _output_prim(req: Request) -> str:
 
 
 def _provenance(req: Request) -> Provenance:
+    # a landmarks model is used whenever one is given (see _landmark_constraint)
+    bound = req.landmark_vertices if req.config.landmarks_model is not None else None
     return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params())
+                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound)
 
 
 def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str,
@@ -253,6 +255,9 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
     tracker.eq5_solver = eq5_solver
+    # on the skin the tracker works on: the reference's vertices first, so the binding holds
+    tracker.constraint = _landmark_constraint(reader, req, cameras[first], fine.points, fine.triangles, size,
+                                              body0)
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
     return _Run(req, tracker, guard, cameras, body0, _output_prim(req), _provenance(req), fine.original,
                 cache)
@@ -384,6 +389,28 @@ class _ClipSink(_Sink):
         clips = self.stream.close()
         self.writer.stitch_clips(self.handle, clips, self.stream.blocks[-1][-1],
                                  manifest_path(self.folder, self.handle.path))
+
+
+def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndarray, triangles: np.ndarray,
+                         size: tuple[int, int], body0: BodySurface):
+    """The eyelid-margin constraint of ``req`` (:mod:`usdskin.landmarks`), or ``None`` without a model."""
+    cfg = req.config
+    if cfg.landmarks_model is None:
+        return None
+    from .landmarks.constraint import MarginConstraint
+    from .landmarks.model import LandmarkModel
+
+    model = LandmarkModel.load(cfg.landmarks_model)
+    if tuple(model.image_size) != tuple(size):
+        raise UsageError(f"{cfg.landmarks_model}: trained on {model.image_size[0]} x {model.image_size[1]} "
+                         f"plates, the plates of {req.prim_path} are {size[0]} x {size[1]}")
+    uv0, _ = camera.project(rest)
+    tri, bary, _ = body_coordinates(body0, rest)
+    try:
+        return MarginConstraint(model, req.landmark_vertices, uv0, triangles, cfg.landmarks_radius, tri, bary)
+    except ValueError as exc:
+        raise ShotError(f"{reader.path}: {req.prim_path}: skinTracking:landmarks:vertexIndices: "
+                        f"{exc}") from None
 
 
 def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> None:
