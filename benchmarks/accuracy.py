@@ -29,8 +29,10 @@ WORSE_TOLERANCE_MM = 1e-3
 CONFIGS: dict[str, dict[str, object]] = {
     "default": {},
     "no-drift-correction": {"drift_correction": False},
-    "paper (dis flow + flow correction)": {"prediction": "flow", "correction": "flow", "refine_edge": 0.0},
-    "paper, deepflow": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "refine_edge": 0.0},
+    "paper (dis flow + flow correction)": {"prediction": "flow", "correction": "flow", "refine_edge": 0.0,
+                                           "correction_iterations": 1},
+    "paper, deepflow": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "refine_edge": 0.0,
+                        "correction_iterations": 1},
     "flow prediction + mesh correction": {"prediction": "flow"},
     "body prediction + flow correction": {"correction": "flow"},
     "smoothness 5": {"smoothness": 5.0},

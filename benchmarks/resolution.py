@@ -1,6 +1,6 @@
 """2K and 4K plates: seconds per frame and accuracy at full and reduced flow resolution.
 
-    python benchmarks/resolution.py [--sizes 2048x1556,4096x3112] [--frames 6]
+    python benchmarks/resolution.py [--sizes 2048x1556,4096x3112] [--frames 6] [--slide-scale 0.2]
                                     [--scales 1,0.5,0.25] [--work DIR] [--markdown]
 
 For each plate size, makes (once, cached in ``--work``) a short finger shot with the
@@ -23,13 +23,18 @@ import sys
 import time
 
 
-def make_shot(work: str, width: int, height: int, frames: int) -> str:
-    """The cached shot folder for one plate size; returns its root."""
+def make_shot(work: str, width: int, height: int, frames: int, slide_scale: float) -> str:
+    """The cached shot folder for one plate size; returns its root.
+
+    The finger's whole flex happens over ``frames``; ``slide_scale`` keeps the skin's slide
+    per frame near a real shot's (a few pixels at 4K) when ``frames`` is short.
+    """
     from usdskin.synthetic import make_shot as generate
 
-    root = os.path.join(work, f"finger_{width}x{height}_{frames}")
+    root = os.path.join(work, f"finger_{width}x{height}_{frames}_slide{slide_scale:g}")
     if not os.path.exists(os.path.join(root, "shot", "shot.usda")):
-        generate(root, scene="finger", width=width, height=height, frames=frames, seed=0, supersample=1)
+        generate(root, scene="finger", width=width, height=height, frames=frames, seed=0, supersample=1,
+                 slide_scale=slide_scale)
     return root
 
 
@@ -64,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="2048x1556,4096x3112")
     ap.add_argument("--scales", default="1,0.5,0.25")
     ap.add_argument("--frames", type=int, default=6)
+    ap.add_argument("--slide-scale", type=float, default=0.2)
     ap.add_argument("--work", default=os.path.join("build", "bench"))
     ap.add_argument("--markdown", action="store_true")
     ap.add_argument("--run", nargs=2, help=argparse.SUPPRESS)
@@ -75,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.lower().split("x"))
         t0 = time.perf_counter()
-        root = make_shot(args.work, w, h, args.frames)
+        root = make_shot(args.work, w, h, args.frames, args.slide_scale)
         print(f"{size}: {root} ({time.perf_counter() - t0:.0f} s to make or find)", file=sys.stderr)
         for scale in args.scales.split(","):
             cmd = [sys.executable, os.path.abspath(__file__), "--run", root, scale]

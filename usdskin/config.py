@@ -25,7 +25,7 @@ PRESETS: dict[str, dict[str, object]] = {
     "default": {},
     "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5},
     "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
-              "refine_edge": 0.0},
+              "refine_edge": 0.0, "correction_iterations": 1},
 }
 
 
