@@ -27,14 +27,16 @@ from usdskin.errors import EXIT_INTERRUPTED
 from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
 
-FRAMES = 24
+#: Long enough that a run is still going when the signal arrives, on a loaded machine too
+#: (the tracker does ~10 of these frames a second).
+FRAMES = 80
 SHOT = dict(scene="finger", width=128, height=96, frames=FRAMES, seed=1, supersample=1,
             body_resolution=(24, 32))
 
 
 @pytest.fixture(scope="module")
 def shot(tmp_path_factory: pytest.TempPathFactory):
-    """A 24-frame shot with a previous output (three frames tracked) beside it."""
+    """An 80-frame shot with a previous output (three frames tracked) beside it."""
     files = make_shot(tmp_path_factory.mktemp("signals"), **SHOT)
     track_shot(files.shot, overrides=dict(frame_range=(1001, 1003)))
     return files
