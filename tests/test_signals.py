@@ -28,15 +28,15 @@ from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
 
 #: Long enough that a run is still going when the signal arrives, on a loaded machine too
-#: (the tracker does ~10 of these frames a second).
-FRAMES = 80
-SHOT = dict(scene="finger", width=128, height=96, frames=FRAMES, seed=1, supersample=1,
+#: (at 128×96 the tracker did 40 frames a second, and a loaded CI run finished first).
+FRAMES = 60
+SHOT = dict(scene="finger", width=384, height=288, frames=FRAMES, seed=1, supersample=1,
             body_resolution=(24, 32))
 
 
 @pytest.fixture(scope="module")
 def shot(tmp_path_factory: pytest.TempPathFactory):
-    """An 80-frame shot with a previous output (three frames tracked) beside it."""
+    """A 60-frame shot with a previous output (three frames tracked) beside it."""
     files = make_shot(tmp_path_factory.mktemp("signals"), **SHOT)
     track_shot(files.shot, overrides=dict(frame_range=(1001, 1003)))
     return files
