@@ -55,8 +55,12 @@ class Run:
     """``usdskin track`` in a subprocess, its stderr collected line by line."""
 
     def __init__(self, *argv: str) -> None:
+        # SIGINT at its default in the child: a disposition of SIG_IGN is inherited across exec
+        # (a shell's background job, or something earlier in this process), and Python then
+        # leaves Ctrl-C ignored, which is the parent's choice and not what this test is about
         self.proc = subprocess.Popen([script_path(), "track", *argv], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
+                                     stderr=subprocess.PIPE, text=True,
+                                     preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
