@@ -22,6 +22,8 @@ import subprocess
 import sys
 import time
 
+from frame_clock import FrameClock
+
 
 def make_shot(work: str, width: int, height: int, frames: int, slide_scale: float) -> str:
     """The cached shot folder for one plate size; returns its root.
@@ -44,17 +46,10 @@ def run_one(root: str, scale: float) -> dict:
     from usdskin.pipeline import track_shot
 
     out = os.path.join(root, f"scale_{scale:g}.skin.usdc")
-    ends: list[float] = []
-    last = [time.perf_counter()]
-
-    def on_frame(prim, done, total, res):
-        now = time.perf_counter()
-        if done > 1:
-            ends.append(now - last[0])
-        last[0] = now
-
+    clock = FrameClock()
     track_shot(os.path.join(root, "shot", "shot.usda"), out, overrides={"flow_scale": scale},
-               on_frame=on_frame, checkpoint_every=0)
+               on_frame=clock, checkpoint_every=0)
+    ends = clock.seconds
     rows = evaluate_layer(out, os.path.join(root, "truth"))
     figures = summary(rows)
     return dict(

@@ -28,6 +28,7 @@ import sys
 import time
 
 import numpy as np
+from frame_clock import FrameClock
 
 from usdskin.config import PRESETS
 
@@ -98,16 +99,9 @@ def run_one(shot: str, name: str, frames: int | None) -> dict:
         overrides["frame_range"] = (1001, 1000 + frames)
     eq5 = "bfgs" if name == "paper" else "gauss-newton"  # as usdskin track --preset paper
     out = os.path.join(os.path.dirname(shot), f"bench_{name}.skin.usdc")
-    frame_ends: list[float] = []
-    last = [time.perf_counter()]
-
-    def on_frame(prim, done, total, res):
-        now = time.perf_counter()
-        if done > 1:
-            frame_ends.append(now - last[0])
-        last[0] = now
-
-    track_shot(shot, out, overrides=overrides, on_frame=on_frame, times=times, eq5_solver=eq5)
+    clock = FrameClock()
+    track_shot(shot, out, overrides=overrides, on_frame=clock, times=times, eq5_solver=eq5)
+    frame_ends = clock.seconds
     n = max(1, len(frame_ends))
     stages = {k: sum(v) / n for k, v in times.seconds.items()}
     return dict(
