@@ -208,6 +208,28 @@ def test_misses_and_bad_rays_are_flagged(sphere):
     assert empty.triangle.shape == (0,) and empty.points.shape == (0, 3)
 
 
+def test_occluded_agrees_with_the_exact_first_hit(sphere):
+    """The visibility query: a point on the far side of the sphere is behind the near side,
+    a point on the near side is not (its own surface ends the segment), and a point in
+    open space beyond the sphere's silhouette is not; the float32 query agrees with the
+    exact first hit of ``raycast`` on every one of a few thousand points on the sphere."""
+    surface, c, r, _ = sphere
+    eye = c + np.array([0.0, 0.0, 10.0])
+    near, far, beside = c + [0, 0, r], c - [0, 0, r], c + [3 * r, 0, 0]
+    np.testing.assert_array_equal(surface.occluded(eye, np.array([near, far, beside]), 0.01),
+                                  [False, True, False])
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(3000, 3))
+    pts = c + r * d / np.linalg.norm(d, axis=1, keepdims=True)
+    to = pts - eye
+    dist = np.linalg.norm(to, axis=1)
+    hits = surface.raycast(np.broadcast_to(eye, pts.shape), to)
+    exact = hits.distance < dist * (1.0 - 0.01)
+    np.testing.assert_array_equal(surface.occluded(eye, pts, 0.01), exact)
+    # a target that is not a point cannot be seen
+    assert surface.occluded(eye, np.array([[np.nan, 0.0, 0.0]]), 0.01).tolist() == [True]
+
+
 @pytest.mark.parametrize("method", ["raycast", "linear", "natural"])
 def test_non_finite_pixels_are_not_valid(sphere, method):
     surface, *_ = sphere

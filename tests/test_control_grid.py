@@ -5,8 +5,9 @@ import pytest
 import scipy.sparse as sp
 from test_drift_correction import grid_mesh, shifted, textured
 
-from usdskin.control_grid import BlockPattern, ControlGrid
+from usdskin.control_grid import BlockPattern, ControlGrid, bilinear
 from usdskin.drift_correction import synthesize
+from usdskin.flow.sampling import sample_bilinear
 from usdskin.mesh_registration import MeshRegistrar, MeshRegistration
 
 SIZE = 160
@@ -118,3 +119,60 @@ def test_lattice_spacing_must_be_positive():
     with pytest.raises(ValueError, match="spacing"):
         ControlGrid(pts[tris], tris, len(pts), spacing=0.0)
 
+
+
+def test_samples_and_chord_residual_match_their_definitions():
+    """The compiled per-pixel passes equal the lattice's definitions written out in numpy:
+    cells and bilinear weights of ``locate``; the residual ``template - I(x + J s(x))``
+    with ``I`` read bilinearly in float64 (clamped at the border); ``b = Σ (w_a J ∇I) r``."""
+    pts, tris, plate, _ = _dense((0.0, 0.0))
+    grid = ControlGrid(pts[tris], tris, len(pts), 8.0)
+    rng = np.random.default_rng(2)
+    texel = rng.uniform(10, 150, size=(500, 2))
+    texel[0] = [-50.0, -50.0]  # beyond the atlas: clamped into the corner cell, as locate does
+    samples, inside = grid.samples(texel)
+    cell, frac = grid.locate(texel)
+    np.testing.assert_array_equal(inside, cell >= 0)
+    np.testing.assert_array_equal(samples.cell, cell[inside])
+    np.testing.assert_allclose(samples.weights, bilinear(frac[inside]), rtol=0, atol=1e-15)
+
+    m = len(samples.cell)
+    slide = rng.normal(scale=0.5, size=(grid.nodes, 2))
+    pixel_jac = rng.normal(size=(m, 2, 2)) + 2 * np.eye(2)
+    centres = texel[inside] + 0.25
+    centres[0] = [-40.0, 500.0]  # read past the border: clamped
+    template = rng.uniform(size=m)
+    grad = rng.normal(size=(m, 2))
+    r, rhs = grid.chord_residual(samples, slide, pixel_jac, centres, plate, template, grad)
+    s_px = np.einsum("ma,mac->mc", samples.weights, slide[grid.cell_nodes[samples.cell]])
+    moved = centres + np.einsum("mij,mj->mi", pixel_jac, s_px)
+    want_r = template - sample_bilinear(plate.astype(np.float64), moved)
+    np.testing.assert_allclose(r, want_r, rtol=0, atol=1e-6)
+    want_b = np.zeros(2 * grid.nodes)
+    nodes = grid.cell_nodes[samples.cell]
+    for a in range(4):
+        for c in range(2):
+            np.add.at(want_b, 2 * nodes[:, a] + c, samples.weights[:, a] * grad[:, c] * r)
+    np.testing.assert_allclose(rhs, want_b, rtol=1e-12, atol=1e-12)
+
+
+def test_the_registration_reports_how_well_it_fits():
+    """``last_fit`` is the agreement the frame guard would measure with a warp of its own
+    at the registered positions, and it tells a matching plate from an unrelated one."""
+    from usdskin.frame_quality import agreement
+
+    pts, tris, plate, warp = _dense((1.1, -0.6), noise=0.05)
+    reg = MeshRegistrar(tris, len(pts), pts[tris])
+    uv, _ = reg.register(warp, plate, pts, np.ones(len(pts), bool), MeshRegistration(grid_px=8.0))
+    fit = reg.last_fit
+    synth = warp(uv)
+    assert fit is not None and fit.pixels > 5000
+    # the plate read between pixels averages some of its noise: the fit reads a little higher
+    # (0.966 against 0.925 here; equal to 1e-3 on a clean plate)
+    assert 0.0 <= fit.agreement - agreement(synth.image, synth.covered, plate) < 0.05
+    assert fit.agreement > 0.8
+    assert abs(fit.plate_mean - float(plate[synth.covered].mean())) < 0.02
+    assert abs(fit.texture_mean - float(synth.image[synth.covered].mean())) < 0.02
+    other = textured(SIZE, seed=9)  # another skin altogether
+    reg.register(warp, other, pts, np.ones(len(pts), bool), MeshRegistration(grid_px=8.0))
+    assert reg.last_fit.agreement < 0.3

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from usdskin.raster import interpolate, rasterize, warp_texture
+from usdskin.raster import interpolate, mix_corners, mix_vertices, rasterize, warp_texture
 
 
 def grid(n, lo, hi):
@@ -55,3 +55,16 @@ def test_disabled_and_non_finite_triangles_are_skipped():
     enabled[1] = False
     r = rasterize(xy, np.zeros(tris.shape), (16, 16), enabled=enabled)
     assert 0 not in r.triangle and 1 not in r.triangle
+
+
+def test_mixing_corner_and_vertex_values_is_the_barycentric_sum():
+    """The compiled mixes equal ``Σ_k β_k v_k`` for values of any trailing shape."""
+    rng = np.random.default_rng(5)
+    tris = rng.integers(0, 40, size=(30, 3))
+    values = rng.normal(size=(40, 2, 2))
+    tri = rng.integers(0, 30, size=200)
+    beta = rng.dirichlet(np.ones(3), size=200).astype(np.float32)
+    want = np.einsum("mk,mkij->mij", beta.astype(np.float64), values[tris[tri]])
+    np.testing.assert_allclose(mix_vertices(tri, beta, tris, values), want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mix_corners(tri, beta, values[tris]), want, rtol=0, atol=1e-12)
+    assert mix_corners(tri, beta, rng.normal(size=(30, 3, 2))).shape == (200, 2)

@@ -253,6 +253,7 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     # made from the skin and the settings again on resume (the previous plate: read from disk)
     rebuilt = {"config", "skin", "texture", "flow", "times", "eq5_solver", "_laplacian", "_registrar",
                "_reduced_texture", "constraint", "_prev_plate"}
+    rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
     saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS}
     unknown = set(vars(tracker)) - rebuilt - saved
     assert not unknown, (f"SkinTracker has new state {sorted(unknown)}: save it in export_state/import_state "

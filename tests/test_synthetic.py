@@ -334,10 +334,15 @@ def test_committed_example_is_what_the_generator_makes():
     params = {k: tuple(v) if isinstance(v, list) else v
               for k, v in meta["generator"]["params"].items()}
     truth = compute_truth(Scene(SceneParams(**params)))
+    stale = "stale example: regenerate it with the command in studio_examples/README.md"
     for name in TRUTH_FILES:
-        np.testing.assert_array_equal(
-            np.load(os.path.join(EXAMPLE, "truth", f"{name}.npy")), getattr(truth, name),
-            err_msg="stale example: regenerate it with the command in studio_examples/README.md")
+        saved, made = np.load(os.path.join(EXAMPLE, "truth", f"{name}.npy")), getattr(truth, name)
+        # to rounding: a numpy release can move the last bit of the generator's float64
+        # arithmetic (numpy 2.4.6 did, at 3 of 10,560 values); a stale example differs by far more
+        if np.issubdtype(saved.dtype, np.floating):
+            np.testing.assert_allclose(saved, made, rtol=1e-12, atol=1e-12, err_msg=stale)
+        else:
+            np.testing.assert_array_equal(saved, made, err_msg=stale)
     w, h = meta["image_size"]
     for tc in meta["time_codes"]:
         inp = oiio.ImageInput.open(os.path.join(EXAMPLE, "shot", "plates", f"finger.{tc}.exr"))

@@ -247,6 +247,32 @@ class BodySurface:
         pts[hit] = o[hit] + dist[hit, None] * d[hit]
         return RayHits(triangle=tri, barycentric=bary, points=pts, distance=dist)
 
+    def occluded(self, origin: np.ndarray, targets: np.ndarray, tolerance: float) -> np.ndarray:
+        """Whether the surface crosses the segment from ``origin (3,)`` to each of ``targets (N, 3)``
+        before ``1 - tolerance`` of its length, ``(N,)`` bool.
+
+        The visibility test needs only *whether* something is in front, not where: one
+        float32 occlusion query per ray, with none of :meth:`raycast`'s exact refinement or
+        crack guard (a relative ``tolerance`` of 1e-3 or more is far above float32's error;
+        a ray that slips through a vertex of its fan reads as unoccluded, which at worst
+        lets one vertex be tried on the plate, where the lift checks it again).
+        Non-finite targets read as occluded.
+        """
+        t = np.asarray(targets, np.float64).reshape(-1, 3)
+        o = np.asarray(origin, np.float64).reshape(3)
+        d = t - o
+        length = np.linalg.norm(d, axis=1)
+        good = np.isfinite(length) & (length > 0)
+        out = np.ones(len(t), bool)
+        if good.any():
+            dg = d[good] / length[good, None]
+            og = np.broadcast_to(o - self._shift, dg.shape)
+            far = (length[good] * (1.0 - tolerance)).astype(np.float32)
+            hit = self._scene.run(np.ascontiguousarray(og, np.float32), np.ascontiguousarray(dg, np.float32),
+                                  dists=far, query="OCCLUDED")
+            out[good] = np.asarray(hit) >= 0
+        return out
+
     def raycast_near(self, origins: np.ndarray, directions: np.ndarray, start: np.ndarray) -> RayHits:
         """The hit of each ray on the surface near triangle ``start (N,)``, else its first hit.
 

@@ -45,6 +45,11 @@ class PinholeCamera:
         m = self.world_to_camera
         return np.asarray(points, np.float64) @ m[:3, :3].T + m[:3, 3]
 
+    def pixel_scale(self) -> tuple[float, float, float, float]:
+        """``(su, sv, cu, cv)``: the affine pixel map of the image plane, ``u = su * x/-z + cu``,
+        ``v = sv * y/-z + cv`` for camera-space ``(x, y, z)`` (for compiled code that projects)."""
+        return self._scale()
+
     def _scale(self) -> tuple[float, float, float, float]:
         """Affine pixel map of the normalised image plane: ``u = su * x/-z + cu``."""
         su = self.focal_length / (self.horizontal_aperture / 2.0) * self.width / 2.0

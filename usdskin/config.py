@@ -23,7 +23,7 @@ CORRECTIONS = ("mesh", "flow")
 #: pipeline's ``eq5_solver="bfgs"``).
 PRESETS: dict[str, dict[str, object]] = {
     "default": {},
-    "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5},
+    "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5, "correction_iterations": 1},
     "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
               "refine_edge": 0.0, "correction_iterations": 1},
 }

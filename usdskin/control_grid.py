@@ -151,10 +151,17 @@ class ControlGrid:
         return self._cell_index[lattice_cell], frac
 
     def samples(self, texel: np.ndarray) -> tuple[PixelSamples, np.ndarray]:
-        """Cells and weights of pixels at atlas positions ``texel (M, 2)``; also which fell in a cell."""
-        cell, frac = self.locate(texel)
+        """Cells and weights of pixels at atlas positions ``texel (M, 2)``; also which fell in a cell.
+
+        The same as :meth:`locate` and :func:`bilinear`, in one compiled pass (it runs on
+        every registered pixel, twice a frame).
+        """
+        t = np.ascontiguousarray(texel, np.float64)
+        cell = np.empty(len(t), np.int64)
+        weights = np.empty((len(t), 4))
+        _locate(t, self.origin, self.spacing, self.shape, self._cell_index, cell, weights)
         inside = cell >= 0
-        return PixelSamples(cell[inside], bilinear(frac[inside])), inside
+        return PixelSamples(cell[inside], weights[inside]), inside
 
     def normal_equations(
         self, samples: PixelSamples, grad: np.ndarray, residual: np.ndarray
@@ -176,23 +183,30 @@ class ControlGrid:
                           minlength=2 * self.nodes)
         return data, rhs
 
-    def gradient(self, samples: PixelSamples, grad: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """Only ``b (2K,)`` of :meth:`normal_equations` (the later chord passes need no ``H``)."""
+    def chord_residual(
+        self, samples: PixelSamples, node_slide: np.ndarray, pixel_jac: np.ndarray, centres: np.ndarray,
+        image: np.ndarray, template: np.ndarray, grad: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A later pass's residual and ``b``: ``r = template - image(x + d(x))`` and :meth:`gradient`.
+
+        ``d(x)`` is :meth:`pixel_motion` of ``node_slide (K, 2)``; ``image (H, W)`` is read
+        bilinearly in float64 at ``centres (M, 2)`` (pixel coordinates, centres at ``+0.5``)
+        moved by it, clamped at the border. One compiled loop instead of the motion, a
+        remap (whose weights are quantised to 1/32 px) and the gradient sum. Returns
+        ``(r (M,), b (2K,))``.
+        """
+        r = np.empty(len(samples.cell))
         rg = np.zeros((len(self.cell_nodes), 8))
-        _accumulate_rhs(samples.cell, samples.weights, np.ascontiguousarray(grad, np.float64),
-                        np.ascontiguousarray(residual, np.float64), rg)
+        _chord(samples.cell, samples.weights, self.cell_nodes, np.ascontiguousarray(node_slide, np.float64),
+               np.ascontiguousarray(pixel_jac, np.float64), np.ascontiguousarray(centres, np.float64),
+               np.ascontiguousarray(image, np.float32), np.ascontiguousarray(template, np.float64),
+               np.ascontiguousarray(grad, np.float64), r, rg)
+        return r, self._scatter(rg)
+
+    def _scatter(self, rg: np.ndarray) -> np.ndarray:
+        """Per-cell right-hand sides ``(C, 8)`` summed into ``b (2K,)``."""
         return np.bincount((2 * self.cell_nodes[:, :, None] + np.arange(2)).ravel(), weights=rg.ravel(),
                            minlength=2 * self.nodes)
-
-    def pixel_motion(self, samples: PixelSamples, node_slide: np.ndarray, pixel_jac: np.ndarray
-                     ) -> np.ndarray:
-        """``(M, 2)`` pixels: the lattice's slide ``node_slide (K, 2)`` at each pixel's atlas
-        position, mapped to the plate by that pixel's ``pixel_jac (M, 2, 2)``."""
-        out = np.empty((len(samples.cell), 2))
-        slide = np.ascontiguousarray(node_slide, np.float64)
-        _pixel_motion(samples.cell, samples.weights, self.cell_nodes, slide,
-                      np.ascontiguousarray(pixel_jac, np.float64), out)
-        return out
 
     def factorize(self, data: np.ndarray, smoothness: float) -> LatticeSystem:
         """``H + α s L + ε s I`` factorised once (``s``: the mean data weight per node).
@@ -244,27 +258,54 @@ def _accumulate(cell, weights, grad, residual, blocks, rg):  # pragma: no cover 
 
 
 @numba.njit(cache=True, nogil=True)
-def _accumulate_rhs(cell, weights, grad, residual, rg):  # pragma: no cover - compiled
-    """Per cell: ``Σ q r`` only (see :func:`_accumulate`)."""
+def _locate(texel, origin, spacing, shape, cell_index, cell, weights):  # pragma: no cover - compiled
+    """:meth:`ControlGrid.locate` and :func:`bilinear` per point; ``cell`` -1 outside the used cells."""
+    nx, ny = shape[0], shape[1]
+    for m in range(texel.shape[0]):
+        gx = (texel[m, 0] - origin[0]) / spacing
+        gy = (texel[m, 1] - origin[1]) / spacing
+        if not (np.isfinite(gx) and np.isfinite(gy)):
+            cell[m] = -1
+            continue
+        ix = min(max(int(np.floor(gx)), 0), nx - 1)
+        iy = min(max(int(np.floor(gy)), 0), ny - 1)
+        fx = min(max(gx - ix, 0.0), 1.0)
+        fy = min(max(gy - iy, 0.0), 1.0)
+        cell[m] = cell_index[iy * nx + ix]
+        weights[m, 0] = (1 - fx) * (1 - fy)
+        weights[m, 1] = fx * (1 - fy)
+        weights[m, 2] = (1 - fx) * fy
+        weights[m, 3] = fx * fy
+
+
+@numba.njit(cache=True, nogil=True)
+def _chord(cell, weights, cell_nodes, node_slide, pixel_jac, centres, image, template, grad, r_out,
+           rg):  # pragma: no cover - compiled
+    """:meth:`ControlGrid.chord_residual`: motion, float64 bilinear read, residual, ``Σ q r``."""
+    h, w = image.shape
     for m in range(cell.shape[0]):
         k = cell[m]
-        r = residual[m]
+        sx = 0.0
+        sy = 0.0
+        for a in range(4):
+            node = cell_nodes[k, a]
+            sx += weights[m, a] * node_slide[node, 0]
+            sy += weights[m, a] * node_slide[node, 1]
+        x = centres[m, 0] + pixel_jac[m, 0, 0] * sx + pixel_jac[m, 0, 1] * sy - 0.5
+        y = centres[m, 1] + pixel_jac[m, 1, 0] * sx + pixel_jac[m, 1, 1] * sy - 0.5
+        if not (np.isfinite(x) and np.isfinite(y)):
+            x, y = centres[m, 0] - 0.5, centres[m, 1] - 0.5
+        x = min(max(x, 0.0), w - 1.0)
+        y = min(max(y, 0.0), h - 1.0)
+        x0, y0 = int(x), int(y)
+        x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+        fx, fy = x - x0, y - y0
+        top = (1.0 - fx) * image[y0, x0] + fx * image[y0, x1]
+        bottom = (1.0 - fx) * image[y1, x0] + fx * image[y1, x1]
+        r = template[m] - ((1.0 - fy) * top + fy * bottom)
+        r_out[m] = r
         gx = grad[m, 0] * r
         gy = grad[m, 1] * r
         for a in range(4):
             rg[k, 2 * a] += weights[m, a] * gx
             rg[k, 2 * a + 1] += weights[m, a] * gy
-
-
-@numba.njit(cache=True, nogil=True)
-def _pixel_motion(cell, weights, cell_nodes, node_slide, pixel_jac, out):  # pragma: no cover - compiled
-    """``out[m] = J_m Σ_a w_ma s[node_a]``: one pass over the pixels, no (M, 4, 2) temporaries."""
-    for m in range(cell.shape[0]):
-        sx = 0.0
-        sy = 0.0
-        for a in range(4):
-            node = cell_nodes[cell[m], a]
-            sx += weights[m, a] * node_slide[node, 0]
-            sy += weights[m, a] * node_slide[node, 1]
-        out[m, 0] = pixel_jac[m, 0, 0] * sx + pixel_jac[m, 0, 1] * sy
-        out[m, 1] = pixel_jac[m, 1, 0] * sx + pixel_jac[m, 1, 1] * sy

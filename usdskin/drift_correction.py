@@ -80,6 +80,23 @@ def masked_normalize(image: np.ndarray, mask: np.ndarray, sigma: float = 6.0) ->
     return np.where(mask, np.clip(out, 0.0, 1.0), 0.5).astype(np.float32)
 
 
+def correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Normalised cross-correlation in ``[-1, 1]`` of two equally long sets of values.
+
+    0 when either is flat (or the values are not finite): a black plate agrees with nothing.
+    """
+    a = np.asarray(a, np.float64).ravel()
+    b = np.asarray(b, np.float64).ravel()
+    if a.size == 0:
+        return 0.0
+    a, b = a - a.mean(), b - b.mean()
+    den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
+    if not np.isfinite(den) or den < 1e-9 * a.size:
+        return 0.0
+    value = float(np.sum(a * b) / den)
+    return value if np.isfinite(value) else 0.0
+
+
 def composite(synth: Synthesized, plate: np.ndarray) -> np.ndarray:
     """``I*`` where the skin was warped, the plate elsewhere: the flow sees no false edge there."""
     return np.where(synth.raster.covered, synth.image, plate).astype(np.float32)

@@ -10,7 +10,12 @@ tracked skin agrees with the plate:
 
 where ``I*_t`` is the atlas warped to the tracked points, ``I_t`` the plate and ``N`` the
 local normalisation of :func:`~usdskin.drift_correction.masked_normalize` (the atlas is
-albedo, the plate is lit). Agreement depends on the shot (plate noise, resolution,
+albedo, the plate is lit). With the mesh registration the tracker has it already: the
+registration's last pass correlates its normalised ``I*`` with the plate read where the
+pass left each pixel (:class:`~usdskin.mesh_registration.Fit`), so a good frame costs no
+warp here; it reads a few hundredths higher than a warp would on noisy plates (the plate
+read between pixels averages some noise), and a flagged frame is scored again with warps,
+so that the tracked and the body-following results are compared alike. Agreement depends on the shot (plate noise, resolution,
 lighting), so the *confidence* is it relative to the best agreement seen so far, which
 starts with the first frame, where ``u_0 = P(x̃_0)`` is exact::
 
@@ -47,7 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .drift_correction import masked_normalize
+from .drift_correction import correlation, masked_normalize
 from .flow import FlowBackend
 from .flow.base import PointFlow
 from .tracker import FrameInput, FrameResult, SkinTracker
@@ -93,14 +98,9 @@ def agreement(synth_image: np.ndarray, covered: np.ndarray, plate: np.ndarray,
     r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
     c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
     mask = mask[r0:r1, c0:c1]
-    ref = masked_normalize(synth_image[r0:r1, c0:c1], mask, sigma)[mask].astype(np.float64)
-    mov = masked_normalize(plate[r0:r1, c0:c1], mask, sigma)[mask].astype(np.float64)
-    a, b = ref - ref.mean(), mov - mov.mean()
-    den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
-    if not np.isfinite(den) or den < 1e-9 * mask.sum():
-        return 0.0
-    value = float(np.sum(a * b) / den)
-    return value if np.isfinite(value) else 0.0
+    ref = masked_normalize(synth_image[r0:r1, c0:c1], mask, sigma)[mask]
+    mov = masked_normalize(plate[r0:r1, c0:c1], mask, sigma)[mask]
+    return correlation(ref, mov)
 
 
 def plate_problems(synth_image: np.ndarray, covered: np.ndarray, plate: np.ndarray) -> list[str]:
@@ -110,17 +110,25 @@ def plate_problems(synth_image: np.ndarray, covered: np.ndarray, plate: np.ndarr
     :data:`WHITE_LEVEL`), or under the skin :data:`EXPOSURE_RATIO` times darker or
     brighter than the warped texture; no skin on the plate at all.
     """
+    mask = np.asarray(covered, bool)
+    pixels = int(mask.sum())
+    tex = float(np.mean(synth_image[mask])) if pixels else 0.0
+    img = float(np.mean(np.asarray(plate, np.float32)[mask])) if pixels else 0.0
+    return level_problems(plate, tex, img, pixels)
+
+
+def level_problems(plate: np.ndarray, texture_mean: float, plate_mean: float, pixels: int) -> list[str]:
+    """:func:`plate_problems` from the plate and the mean levels of the warped texture and
+    the plate over the ``pixels`` the skin covers (as the registration's :class:`Fit` has them)."""
     p = np.asarray(plate, np.float32)
     sample = p[::4, ::4]  # levels of a 1-in-16 sample are plenty for black / blown out
     if float(np.percentile(sample, 99)) < BLACK_LEVEL:
         return ["plate is black"]
     if float(np.percentile(sample, 1)) > WHITE_LEVEL:
         return ["plate is blown out"]
-    mask = np.asarray(covered, bool)
-    if int(mask.sum()) < MIN_PIXELS:
+    if pixels < MIN_PIXELS:
         return ["no skin on the plate"]
-    tex = float(np.mean(synth_image[mask]))
-    img = float(np.mean(p[mask]))
+    tex, img = texture_mean, plate_mean
     if tex > 1e-6 and img < tex / EXPOSURE_RATIO:
         return [f"plate is {tex / max(img, 1e-6):.0f}x darker than the texture"]
     if img > 1e-6 and tex < img / EXPOSURE_RATIO:
@@ -224,13 +232,20 @@ class FrameGuard:
         if self.flow is not None:
             self.flow.reset_counts()
         res = self.tracker.step(fin)
-        synth = self.tracker.synthesized(fin, res.uv, res.visible)
-        a = agreement(synth.image, synth.covered, fin.plate)
+        fit = self.tracker.last_fit  # the registration measured it: no warp needed
+        if fit is not None:
+            a = fit.agreement if fit.pixels >= MIN_PIXELS else 0.0
+        else:
+            synth = self.tracker.synthesized(fin, res.uv, res.visible)
+            a = agreement(synth.image, synth.covered, fin.plate)
         conf = self._confidence(a)
         finite = bool(np.all(np.isfinite(res.points)))
         if not self.uses_plate and finite:
             return GuardedFrame(res, conf)
-        problems = plate_problems(synth.image, synth.covered, fin.plate)
+        if fit is not None:
+            problems = level_problems(fin.plate, fit.texture_mean, fit.plate_mean, fit.pixels)
+        else:
+            problems = plate_problems(synth.image, synth.covered, fin.plate)
         if self.flow is not None:
             checked, rejected = self.flow.reset_counts()
             if checked and rejected > FB_REPORT_FRACTION * checked:
@@ -239,6 +254,10 @@ class FrameGuard:
             self.reference = max(self.reference, a)
             return GuardedFrame(res, conf, problems)
         # flagged: score following the body instead, from the state before this frame
+        if fit is not None:  # both scored alike: the tracked result warped as well
+            synth = self.tracker.synthesized(fin, res.uv, res.visible)
+            a = agreement(synth.image, synth.covered, fin.plate)
+            conf = self._confidence(a)
         after = self.tracker.export_state()
         self.tracker.import_state(before, before_plate)
         body = self.tracker.follow_body(fin)

@@ -32,8 +32,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .control_grid import BlockPattern, ControlGrid
-from .drift_correction import Synthesized, masked_normalize
-from .raster import sample_image
+from .drift_correction import Synthesized, correlation, masked_normalize
+from .raster import mix_corners, mix_vertices
 
 #: The atlas lattice has at least this many cells across the skin's extent on the plate.
 MIN_CELLS_ACROSS = 20
@@ -66,6 +66,24 @@ class MeshRegistration:
     grid_px: float = 0.0
 
 
+@dataclass(frozen=True)
+class Fit:
+    """How well the atlas matches the plate where the registration left it, measured on
+    the registration's own images (no warp of its own).
+
+    agreement: correlation in ``[-1, 1]`` of the locally normalised ``I*`` and plate over the
+        registered pixels (:func:`usdskin.drift_correction.correlation`), the plate taken
+        where the final displacement puts each pixel of ``I*``.
+    texture_mean, plate_mean: mean display-encoded level of ``I*`` and of the plate there.
+    pixels: how many pixels took part.
+    """
+
+    agreement: float
+    texture_mean: float
+    plate_mean: float
+    pixels: int
+
+
 class MeshRegistrar:
     """The registration's unknowns and sparse pattern for one skin mesh, built once.
 
@@ -84,6 +102,8 @@ class MeshRegistrar:
         self.vertex_system = BlockPattern(t, n, np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]))
         self.grid: ControlGrid | None = None
         self._grid_decided = False
+        #: the :class:`Fit` of the last :meth:`register` call (``None``: nothing was registered)
+        self.last_fit: Fit | None = None
 
     def control_grid(self, uv: np.ndarray, grid_px: float) -> ControlGrid | None:
         """The lattice to solve on, or ``None`` for per-vertex unknowns (decided once)."""
@@ -130,6 +150,7 @@ class MeshRegistrar:
         uv0 = np.asarray(uv, np.float64)
         uv = uv0.copy()
         has_data = np.zeros(n, bool)
+        self.last_fit = None
         synth = synthesize(uv0)
         mask_full = synth.raster.covered
         if not mask_full.any():
@@ -142,22 +163,25 @@ class MeshRegistrar:
         tri_img = synth.raster.triangle[r0:r1, c0:c1]
         bary_img = synth.raster.barycentric[r0:r1, c0:c1]
         image0 = synth.image[r0:r1, c0:c1]
-        mov = masked_normalize(plate[r0:r1, c0:c1], mask, settings.normalize_sigma)
+        plate_crop = plate[r0:r1, c0:c1]
+        mov = masked_normalize(plate_crop, mask, settings.normalize_sigma)
         inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         pix = np.flatnonzero(inner.ravel())
         tri = tri_img.ravel()[pix]
-        verts = self.triangles[tri]
-        keep = np.all(active[verts], axis=1)
-        pix, tri, verts = pix[keep], tri[keep], verts[keep]
+        t = self.triangles
+        keep = (active[t[:, 0]] & active[t[:, 1]] & active[t[:, 2]])[tri]
+        pix, tri = pix[keep], tri[keep]
         if pix.size == 0:
             return uv, has_data
         beta = bary_img.reshape(-1, 3)[pix].astype(np.float64)
+        levels = (float(np.mean(image0.ravel()[pix])), float(np.mean(plate_crop.ravel()[pix])))
         h, w = mask.shape
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
         grid = self.control_grid(uv0, settings.grid_px)
         if grid is not None:
             return self._register_on_lattice(grid, image0, mask, mov, pix, tri, beta, jac, uv0, active,
-                                             settings)
+                                             settings, levels)
+        verts = self.triangles[tri]
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         traces = None  # tr((H+R)⁻¹H) and tr(((H+R)⁻¹H)²), estimated on the first pass
         for k in range(settings.passes):
@@ -185,10 +209,12 @@ class MeshRegistrar:
                 sigma2 = float(np.mean(r**2))
                 noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
                 if gain <= noise_mean + settings.significance * noise_std:
+                    self.last_fit = _fit(ref.ravel()[pix], r, levels)
                     return uv, has_data  # what is left to fit is noise
             delta = np.einsum("nij,nj->ni", jac, slide)
             move = active & np.all(np.isfinite(delta), axis=1)
             uv[move] += delta[move]
+        self.last_fit = _fit(ref.ravel()[pix], r, levels)  # as of the last pass's start
         return uv, has_data
 
     def _solve(self, tri, verts, beta, gx, gy, r, jac, settings, estimate_traces, traces):
@@ -248,7 +274,7 @@ class MeshRegistrar:
     def _register_on_lattice(
         self, grid: ControlGrid, image0: np.ndarray, mask: np.ndarray, mov: np.ndarray, pix: np.ndarray,
         tri: np.ndarray, beta: np.ndarray, jac: np.ndarray, uv0: np.ndarray, active: np.ndarray,
-        settings: MeshRegistration,
+        settings: MeshRegistration, levels: tuple[float, float],
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`register`'s passes with the slide on the atlas lattice, inverse compositional.
 
@@ -259,13 +285,13 @@ class MeshRegistrar:
         later pass costs one sample of the plate and one back-substitution.
         """
         n = self.n
-        texel = np.einsum("mk,mkc->mc", beta, np.asarray(self.corner_texel, np.float64)[tri])
+        texel = mix_corners(tri, beta, self.corner_texel)
         samples, inside = grid.samples(texel)
         pix, tri, beta = pix[inside], tri[inside], beta[inside]
         has_data = np.zeros(n, bool)
         if pix.size == 0:
             return uv0.copy(), has_data
-        pixel_jac = np.einsum("mk,mkij->mij", beta, jac[self.triangles[tri]])  # pixels per unit of slide
+        pixel_jac = mix_vertices(tri, beta, self.triangles, jac)  # (M, 2, 2): pixels per unit of slide
         ref0 = masked_normalize(image0, mask, settings.normalize_sigma)
         gx = cv2.Sobel(ref0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
         gy = cv2.Sobel(ref0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
@@ -286,9 +312,7 @@ class MeshRegistrar:
         total = np.zeros((grid.nodes, 2))
         for k in range(settings.passes):
             if k > 0:  # the plate where the slide so far has moved each pixel of I*
-                disp = grid.pixel_motion(samples, total, pixel_jac)
-                r = template - sample_image(mov, centres + disp).astype(np.float64)
-                rhs = grid.gradient(samples, grad, r)
+                r, rhs = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
             step = system.solve(rhs[:, None])[:, 0].reshape(-1, 2)
             gain = float(rhs @ step.ravel())
             if test:
@@ -297,11 +321,20 @@ class MeshRegistrar:
                 if gain <= noise_mean + settings.significance * noise_std:
                     break  # what is left to fit is noise
             total += step
+        else:  # every pass was kept: the residual at the final slide, for the fit
+            r, _ = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
+        self.last_fit = _fit(template, r, levels)
         uv = uv0.copy()
         delta = np.einsum("nij,nj->ni", jac, grid.to_vertices @ total)
         move = active & np.all(np.isfinite(delta), axis=1)
         uv[move] += delta[move]
         return uv, has_data
+
+
+def _fit(template: np.ndarray, residual: np.ndarray, levels: tuple[float, float]) -> Fit:
+    """:class:`Fit` of normalised ``I*`` values ``template (M,)`` against the plate's
+    ``template - residual``; ``levels``: the raw means of ``I*`` and the plate."""
+    return Fit(correlation(template, template - residual), levels[0], levels[1], int(template.size))
 
 
 def block_pcg(

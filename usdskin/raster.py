@@ -51,9 +51,8 @@ def rasterize(
     width, height = int(size[0]), int(size[1])
     xy = np.ascontiguousarray(corner_xy, np.float64)
     z = np.ascontiguousarray(corner_depth, np.float64)
-    ok = np.all(np.isfinite(xy), axis=(1, 2)) & np.all(np.isfinite(z), axis=1)
-    if enabled is not None:
-        ok &= np.asarray(enabled, bool)
+    # non-finite corners are skipped in the scan itself
+    ok = np.ones(len(xy), bool) if enabled is None else np.ascontiguousarray(enabled, bool)
     triangle = np.full((height, width), -1, np.int32)
     bary = np.zeros((height, width, 3), np.float32)
     _scan(xy, z, ok, triangle, bary, np.full((height, width), np.inf))
@@ -76,7 +75,7 @@ def _scan(xy, z, ok, triangle, bary, zbuf):  # pragma: no cover - compiled
         bx, by = xy[t, 1, 0], xy[t, 1, 1]
         cx, cy = xy[t, 2, 0], xy[t, 2, 1]
         area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-        if abs(area) <= 1e-12:
+        if not (np.isfinite(area) and np.isfinite(z[t, 0] + z[t, 1] + z[t, 2])) or abs(area) <= 1e-12:
             continue
         x0 = max(int(np.ceil(min(ax, bx, cx) - 0.5)), 0)
         x1 = min(int(np.floor(max(ax, bx, cx) - 0.5)), width - 1)
@@ -108,10 +107,56 @@ def interpolate(raster: Raster, corner_values: np.ndarray) -> tuple[np.ndarray, 
     """
     flat_tri = raster.triangle.ravel()
     pix = np.flatnonzero(flat_tri >= 0)
-    tri = flat_tri[pix]
-    w = raster.barycentric.reshape(-1, 3)[pix].astype(np.float64)
-    vals = np.einsum("mk,mkc->mc", w, np.asarray(corner_values, np.float64)[tri])
+    vals = mix_corners(flat_tri[pix], raster.barycentric.reshape(-1, 3)[pix], corner_values)
     return vals, pix
+
+
+def mix_corners(tri: np.ndarray, beta: np.ndarray, corner_values: np.ndarray) -> np.ndarray:
+    """``Σ_k beta[m, k] corner_values[tri[m], k]``: values ``(F, 3, ...)`` given per triangle
+    corner, at ``M`` points with triangles ``tri (M,)`` and barycentrics ``beta (M, 3)``.
+
+    Returns ``(M, ...)`` float64 (the trailing shape of ``corner_values``). One compiled
+    pass: gathering ``(M, 3, C)`` corners for ``einsum`` costs more than the sum itself
+    at the ~10⁵-10⁶ pixels a skin covers.
+    """
+    cv = np.asarray(corner_values, np.float64)
+    tail = cv.shape[2:]
+    flat = np.ascontiguousarray(cv.reshape(cv.shape[0], 3, -1))
+    out = np.empty((len(tri), flat.shape[2]))
+    _mix(np.ascontiguousarray(tri, np.int64), np.ascontiguousarray(beta), flat, out)
+    return out.reshape((len(tri),) + tail)
+
+
+def mix_vertices(tri: np.ndarray, beta: np.ndarray, triangles: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """:func:`mix_corners` for values ``(N, ...)`` given per vertex of ``triangles (F, 3)``
+    (no ``(F, 3, ...)`` gather of the corners first)."""
+    v = np.asarray(values, np.float64)
+    tail = v.shape[1:]
+    flat = np.ascontiguousarray(v.reshape(v.shape[0], -1))
+    out = np.empty((len(tri), flat.shape[1]))
+    _mix_vertices(np.ascontiguousarray(tri, np.int64), np.ascontiguousarray(beta),
+                  np.ascontiguousarray(triangles, np.int64), flat, out)
+    return out.reshape((len(tri),) + tail)
+
+
+@numba.njit(cache=True, nogil=True)
+def _mix_vertices(tri, beta, triangles, values, out):  # pragma: no cover - compiled
+    for m in range(tri.shape[0]):
+        t = tri[m]
+        i0, i1, i2 = triangles[t, 0], triangles[t, 1], triangles[t, 2]
+        b0, b1, b2 = np.float64(beta[m, 0]), np.float64(beta[m, 1]), np.float64(beta[m, 2])
+        for c in range(out.shape[1]):
+            out[m, c] = b0 * values[i0, c] + b1 * values[i1, c] + b2 * values[i2, c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _mix(tri, beta, corner_values, out):  # pragma: no cover - compiled
+    for m in range(tri.shape[0]):
+        t = tri[m]
+        b0, b1, b2 = np.float64(beta[m, 0]), np.float64(beta[m, 1]), np.float64(beta[m, 2])
+        for c in range(out.shape[1]):
+            out[m, c] = (b0 * corner_values[t, 0, c] + b1 * corner_values[t, 1, c]
+                         + b2 * corner_values[t, 2, c])
 
 
 def warp_texture(raster: Raster, corner_texel: np.ndarray, texture: np.ndarray) -> np.ndarray:

@@ -3,8 +3,8 @@
     x_t = argmin_x ||P(x) - u_t||^2 + λ ||x - M_t(u_t)||^2
 
 The reprojection term is in pixels², the body term in scene units², so λ weighs one
-against the other (the paper's λ = 0.1). The problem separates per vertex; it is solved
-for all vertices at once by damped Gauss-Newton on batched 3×3 normal equations, which
+against the other (the paper's λ = 0.1). The problem separates per vertex; each vertex is
+solved by damped Gauss-Newton on its 3×3 normal equations (one compiled loop), which
 converges in a few steps because ``M_t(u_t)`` starts next to the answer. With the exact
 ray-cast body map, ``M_t(u_t)`` already reprojects onto ``u_t`` and is the minimiser.
 The paper's per-vertex quasi-Newton (BFGS) is kept for comparison.
@@ -12,6 +12,7 @@ The paper's per-vertex quasi-Newton (BFGS) is kept for comparison.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from .camera import PinholeCamera
@@ -53,21 +54,66 @@ def solve_eq5(
         return _solve_bfgs(camera, uv, m, lam)
     if solver != "gauss-newton":
         raise ValueError(f"unknown Eq. 5 solver {solver!r}; use one of {SOLVERS}")
-    damping = max(lam, 1e-9)
     x = m.copy()
-    eye = np.eye(3)
-    for _ in range(iterations):
-        proj, _ = camera.project(x)
-        r = proj - uv
-        jac = camera.jacobian(x)
-        jt = np.transpose(jac, (0, 2, 1))
-        lhs = jt @ jac + damping * eye
-        rhs = -(np.einsum("nij,nj->ni", jt, r) + lam * (x - m))
-        step = np.linalg.solve(lhs, rhs[..., None])[..., 0]
-        x += step
-        if float(np.max(np.abs(step), initial=0.0)) < tol * (1.0 + float(np.max(np.abs(x), initial=0.0))):
-            break
+    if len(x) == 0:
+        return x
+    su, sv, cu, cv = camera.pixel_scale()
+    # each vertex stops on its own once its step is below tol times the scene's size
+    size = 1.0 + float(np.max(np.abs(m[np.isfinite(m)]), initial=0.0))
+    _gauss_newton(np.ascontiguousarray(camera.world_to_camera, np.float64), su, sv, cu, cv,
+                  np.ascontiguousarray(uv), np.ascontiguousarray(m), float(lam), max(lam, 1e-9),
+                  iterations, tol * size, x)
     return x
+
+
+@numba.njit(cache=True, nogil=True)
+def _gauss_newton(w2c, su, sv, cu, cv, uv, m, lam, damping, iterations, step_tol,
+                  x):  # pragma: no cover - compiled
+    """Damped Gauss-Newton on each vertex's 3×3 normal equations, in place on ``x``.
+
+    Compiled: the batched numpy version spent its time in temporaries of (N, 2, 3) and a
+    batched LAPACK solve, for a problem that converges in one or two steps per vertex.
+    """
+    for i in range(x.shape[0]):
+        for _ in range(iterations):
+            px = w2c[0, 0] * x[i, 0] + w2c[0, 1] * x[i, 1] + w2c[0, 2] * x[i, 2] + w2c[0, 3]
+            py = w2c[1, 0] * x[i, 0] + w2c[1, 1] * x[i, 1] + w2c[1, 2] * x[i, 2] + w2c[1, 3]
+            pz = w2c[2, 0] * x[i, 0] + w2c[2, 1] * x[i, 1] + w2c[2, 2] * x[i, 2] + w2c[2, 3]
+            z = -pz
+            ru = su * px / z + cu - uv[i, 0]
+            rv = sv * py / z + cv - uv[i, 1]
+            # d(u, v)/d(camera point), then to world through the rotation part of w2c
+            a0, a2 = su / z, su * px / (z * z)
+            b1, b2 = sv / z, sv * py / (z * z)
+            j = np.empty((2, 3))
+            for c in range(3):
+                j[0, c] = a0 * w2c[0, c] + a2 * w2c[2, c]
+                j[1, c] = b1 * w2c[1, c] + b2 * w2c[2, c]
+            h = np.empty((3, 3))
+            g = np.empty(3)
+            for r in range(3):
+                g[r] = -(j[0, r] * ru + j[1, r] * rv + lam * (x[i, r] - m[i, r]))
+                for c in range(3):
+                    h[r, c] = j[0, r] * j[0, c] + j[1, r] * j[1, c] + (damping if r == c else 0.0)
+            det = (h[0, 0] * (h[1, 1] * h[2, 2] - h[1, 2] * h[2, 1])
+                   - h[0, 1] * (h[1, 0] * h[2, 2] - h[1, 2] * h[2, 0])
+                   + h[0, 2] * (h[1, 0] * h[2, 1] - h[1, 1] * h[2, 0]))
+            if not (np.isfinite(det) and det != 0.0):
+                for c in range(3):
+                    x[i, c] = np.nan
+                break
+            # Cramer's rule on the symmetric 3×3 system
+            s0 = (g[0] * (h[1, 1] * h[2, 2] - h[1, 2] * h[2, 1]) - h[0, 1] * (g[1] * h[2, 2] - h[1, 2] * g[2])
+                  + h[0, 2] * (g[1] * h[2, 1] - h[1, 1] * g[2])) / det
+            s1 = (h[0, 0] * (g[1] * h[2, 2] - h[1, 2] * g[2]) - g[0] * (h[1, 0] * h[2, 2] - h[1, 2] * h[2, 0])
+                  + h[0, 2] * (h[1, 0] * g[2] - g[1] * h[2, 0])) / det
+            s2 = (h[0, 0] * (h[1, 1] * g[2] - g[1] * h[2, 1]) - h[0, 1] * (h[1, 0] * g[2] - g[1] * h[2, 0])
+                  + g[0] * (h[1, 0] * h[2, 1] - h[1, 1] * h[2, 0])) / det
+            x[i, 0] += s0
+            x[i, 1] += s1
+            x[i, 2] += s2
+            if max(abs(s0), abs(s1), abs(s2)) < step_tol:
+                break
 
 
 def _solve_bfgs(camera: PinholeCamera, uv: np.ndarray, m: np.ndarray, lam: float) -> np.ndarray:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
+import numba
 import numpy as np
 
 from .body_map import lift
@@ -26,7 +27,7 @@ from .camera import PinholeCamera
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
-from .mesh_registration import MeshRegistrar, MeshRegistration
+from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
 from .reconstruct import solve_eq5
 from .timing import StageTimes
 
@@ -136,6 +137,10 @@ class SkinTracker:
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
         #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
         self.constraint: PointConstraint | None = None
+        #: How well the last :meth:`step`'s skin matches its plate, as the mesh registration
+        #: measured it on its last pass (:class:`~usdskin.mesh_registration.Fit`); ``None``
+        #: when no registration ran or something moved the points after it (a constraint).
+        self.last_fit: Fit | None = None
 
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
@@ -158,10 +163,11 @@ class SkinTracker:
         assert self._uv is not None and self._visible is not None, "call start() first"
         cam, body, plate = fin.camera, fin.body, fin.plate
         times = self.times
+        self.last_fit = None
         with times("body map"):
             anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
-            anchor_uv, _ = cam.project(anchor_pts)
-            visible = self._visibility(cam, body, anchor_pts)
+            anchor_uv, anchor_depth = cam.project(anchor_pts)
+            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth))
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
@@ -184,7 +190,7 @@ class SkinTracker:
 
             def warp(u: np.ndarray):
                 with times("warp"):
-                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture)
+                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
 
             for _ in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
@@ -194,6 +200,7 @@ class SkinTracker:
                 times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
                 correction += np.linalg.norm(uv_new - uv_t, axis=1)
                 uv_t = uv_new
+                self.last_fit = self._registrar.last_fit
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
@@ -206,6 +213,7 @@ class SkinTracker:
 
         if self.constraint is not None:  # bound vertices follow their landmarks (issue 7)
             uv_t = self.constraint.apply(fin, uv_t, visible)
+            self.last_fit = None  # the registration's fit no longer describes these points
 
         # line 9: lift through the body map and solve Eq. 5
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
@@ -264,10 +272,12 @@ class SkinTracker:
         return rcam, small, self._reduced_texture, np.array([size[0] / cam.width, size[1] / cam.height])
 
     def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray,
-                    anchor_pts: np.ndarray | None = None, texture: np.ndarray | None = None):
-        _, depth = cam.project(self._anchor_points(body, anchor_pts))
+                    anchor_pts: np.ndarray | None = None, texture: np.ndarray | None = None,
+                    depth: np.ndarray | None = None):
+        if depth is None:  # the z-buffer's depth: the vertices' body-surface points
+            _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
-        enabled = np.all(visible[tris], axis=1)
+        enabled = visible[tris[:, 0]] & visible[tris[:, 1]] & visible[tris[:, 2]]
         # a triangle seen from behind, or folded over in the image, must not paint
         a, b, c = uv[tris[:, 0]], uv[tris[:, 1]], uv[tris[:, 2]]
         signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
@@ -280,19 +290,20 @@ class SkinTracker:
     def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface,
                           anchor_pts: np.ndarray | None = None) -> np.ndarray:
         """``(N, 2, 2)``: pixels per scene unit of slide along two tangent directions of the body."""
-        pts = self._anchor_points(body, anchor_pts)
-        n = body.face_normals[self._anchor_tri]
-        helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        e1 = np.cross(n, helper)
-        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-        e2 = np.cross(n, e1)
-        return cam.jacobian(pts) @ np.stack([e1, e2], axis=2)
+        pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
+        normals = np.ascontiguousarray(body.face_normals[self._anchor_tri], np.float64)
+        out = np.empty((len(pts), 2, 2))
+        _tangent_jacobian(np.ascontiguousarray(cam.world_to_camera, np.float64), *cam.pixel_scale()[:2],
+                          pts, normals, out)
+        return out
 
-    def _visibility(self, cam: PinholeCamera, body: BodySurface,
-                    anchor_pts: np.ndarray | None = None) -> np.ndarray:
-        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded."""
+    def _visibility(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
+                    projected: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded.
+
+        ``projected``: ``cam.project`` of the body-surface points, when the caller has it."""
         pts = self._anchor_points(body, anchor_pts)
-        uv, depth = cam.project(pts)
+        uv, depth = projected if projected is not None else cam.project(pts)
         to_cam = cam.center - pts
         dist = np.linalg.norm(to_cam, axis=1)
         normals = body.face_normals[self._anchor_tri]
@@ -300,11 +311,7 @@ class SkinTracker:
         vis = (depth > 0) & cam.in_frame(uv, PLATE_MARGIN_PX) & facing
         if vis.any():
             idx = np.flatnonzero(vis)
-            origins = np.broadcast_to(cam.center, (idx.size, 3))
-            dirs = -to_cam[idx] / dist[idx, None]
-            hits = body.raycast(origins, dirs)
-            first = np.where(hits.hit, hits.distance, np.inf)
-            vis[idx] = first >= dist[idx] * (1.0 - OCCLUSION_TOLERANCE)
+            vis[idx] = ~body.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
         return vis
 
     @staticmethod
@@ -407,3 +414,35 @@ def body_coordinates(
     bary = np.clip(bary, 0.0, 1.0)
     bary /= bary.sum(axis=1, keepdims=True)
     return tri.astype(np.int64), bary, dist[np.arange(len(points)), best]
+
+
+@numba.njit(cache=True, nogil=True)
+def _tangent_jacobian(w2c, su, sv, pts, normals, out):  # pragma: no cover - compiled
+    """Per point: a tangent frame ``(e1, e2)`` of its body normal (``e1 = n × x̂``, or ``n × ŷ``
+    where ``n`` is near ``x̂``; ``e2 = n × e1``) and ``d(u, v)/d(world) · [e1 e2]``.
+
+    One compiled pass instead of a dozen (N, 3) temporaries a frame.
+    """
+    for i in range(pts.shape[0]):
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        if abs(nx) < 0.9:  # n × (1, 0, 0)
+            ax, ay, az = 0.0, nz, -ny
+        else:  # n × (0, 1, 0)
+            ax, ay, az = -nz, 0.0, nx
+        norm = np.sqrt(ax * ax + ay * ay + az * az)
+        ax, ay, az = ax / norm, ay / norm, az / norm
+        bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
+        px = w2c[0, 0] * pts[i, 0] + w2c[0, 1] * pts[i, 1] + w2c[0, 2] * pts[i, 2] + w2c[0, 3]
+        py = w2c[1, 0] * pts[i, 0] + w2c[1, 1] * pts[i, 1] + w2c[1, 2] * pts[i, 2] + w2c[1, 3]
+        pz = w2c[2, 0] * pts[i, 0] + w2c[2, 1] * pts[i, 1] + w2c[2, 2] * pts[i, 2] + w2c[2, 3]
+        z = -pz
+        a0, a2 = su / z, su * px / (z * z)
+        b1, b2 = sv / z, sv * py / (z * z)
+        for k in range(2):
+            ex, ey, ez = (ax, ay, az) if k == 0 else (bx, by, bz)
+            # the tangent direction in camera space (rotation part of w2c)
+            cx = w2c[0, 0] * ex + w2c[0, 1] * ey + w2c[0, 2] * ez
+            cy = w2c[1, 0] * ex + w2c[1, 1] * ey + w2c[1, 2] * ez
+            cz = w2c[2, 0] * ex + w2c[2, 1] * ey + w2c[2, 2] * ez
+            out[i, 0, k] = a0 * cx + a2 * cz
+            out[i, 1, k] = b1 * cy + b2 * cz
