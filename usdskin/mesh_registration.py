@@ -14,12 +14,16 @@ are locally normalised first (the atlas is albedo, the plate is lit). ``δ`` is 
 corrective flow ``w_c`` at the vertices, in the same direction as the flow from ``I*_t``
 to ``I_t`` (see :mod:`usdskin.drift_correction`).
 
-Cost. The atlas is rasterised once per frame; later passes move the first pass's ``I*``
-by the displacement found so far (one ``cv2.remap``) instead of rasterising again. Image
-work is cropped to the skin's bounding box. Pixel terms are summed per triangle
-(``bincount``) and scattered into a sparse pattern fixed by the mesh and built once; the
-system is solved by Jacobi-preconditioned conjugate gradients, which needs a few tens
-of sparse products where a direct factorisation of a 100k-unknown system takes seconds.
+Cost. The atlas is rasterised once per call; image work is cropped to the skin's
+bounding box. On a dense skin (the usual case) the unknowns live on an atlas lattice
+(:mod:`usdskin.control_grid`): the normal equations are summed per cell in one compiled
+loop and factorised directly once per call, and every later pass is inverse
+compositional: one compiled read of the plate where the slide so far puts each pixel of
+``I*`` and one back-substitution. The last pass also gives the :class:`Fit` the frame
+guard scores the frame by. On a coarse mesh (one unknown per vertex) the pixel terms are
+summed per triangle (``bincount``) into a sparse pattern fixed by the mesh, later passes
+move the first pass's ``I*`` by the displacement so far (one ``cv2.remap``), and the
+system is solved by Jacobi-preconditioned conjugate gradients.
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ class MeshRegistration:
     """
 
     smoothness: float = 20.0
-    significance: float = 3.0
+    significance: float = 1.0
     passes: int = 10
     normalize_sigma: float = 8.0
     grid_px: float = 0.0
