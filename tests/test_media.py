@@ -94,3 +94,18 @@ def test_baked_texture_reproduces_the_plate_under_the_skin():
     tris = np.array([[0, 1, 2], [0, 2, 3]])
     tex = bake_texture(st[tris], quad_uv[tris], np.ones((2, 3)), plate, (32, 32))
     np.testing.assert_allclose(tex.image, plate, atol=1e-5)
+
+
+def test_display_grey_is_the_srgb_curve_then_luma_per_pixel():
+    """The compiled conversion is sRGB per channel (clipped to [0, 1]) then Rec. 709 luma,
+    clipped, for 1, 3 and 4 channels; display-encoded input skips the curve."""
+    from usdskin.image_io import to_display_grey
+
+    rng = np.random.default_rng(8)
+    luma = np.array([0.2126, 0.7152, 0.0722], np.float32)
+    for c in (1, 3, 4):
+        px = (rng.normal(size=(31, 17, c)) * 0.8 + 0.4).astype(np.float32)  # out of range too
+        rgb = px[..., :3] if c >= 3 else np.repeat(px, 3, axis=2)
+        np.testing.assert_allclose(to_display_grey(px, True), np.clip(srgb_encode(rgb) @ luma, 0, 1),
+                                   rtol=0, atol=1e-6)
+        np.testing.assert_allclose(to_display_grey(px, False), np.clip(rgb @ luma, 0, 1), rtol=0, atol=1e-6)

@@ -15,9 +15,11 @@ registration's last pass correlates its normalised ``I*`` with the plate read wh
 pass left each pixel (:class:`~usdskin.mesh_registration.Fit`), so a good frame costs no
 warp here; it reads a few hundredths higher than a warp would on noisy plates (the plate
 read between pixels averages some noise), and a flagged frame is scored again with warps,
-so that the tracked and the body-following results are compared alike. Agreement depends on the shot (plate noise, resolution,
-lighting), so the *confidence* is it relative to the best agreement seen so far, which
-starts with the first frame, where ``u_0 = P(x̃_0)`` is exact::
+so that the tracked and the body-following results are compared alike.
+
+Agreement depends on the shot (plate noise, resolution, lighting), so the *confidence* is
+it relative to the best agreement seen so far, which starts with the first frame, where
+``u_0 = P(x̃_0)`` is exact::
 
     confidence_t = clip(agreement_t / max(reference_t, REFERENCE_FLOOR), 0, 1)
     reference_{t+1} = max(reference_t, agreement_t)   (frames that were kept)

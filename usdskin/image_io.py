@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 
+import numba
 import numpy as np
 import OpenImageIO as oiio
 
@@ -76,12 +77,36 @@ def image_size(path: str, what: str = "image") -> tuple[int, int]:
 
 
 def to_display_grey(pixels: np.ndarray, linear: bool) -> np.ndarray:
-    """Display-encoded grey ``(H, W)`` float32 in [0, 1] from ``(H, W, C)`` pixels."""
-    c = pixels.shape[2]
-    rgb = pixels[..., :3] if c >= 3 else np.repeat(pixels[..., :1], 3, axis=2)
-    if linear:
-        rgb = srgb_encode(rgb)
-    return np.clip(rgb @ _LUMA, 0.0, 1.0).astype(np.float32)
+    """Display-encoded grey ``(H, W)`` float32 in [0, 1] from ``(H, W, C)`` pixels.
+
+    ``srgb_encode`` of each of R, G, B when ``linear``, then Rec. 709 luma, clipped; one
+    compiled pass per pixel (every plate goes through it: as numpy temporaries over a
+    1024² RGB plate it cost twice the EXR decode itself).
+    """
+    px = np.ascontiguousarray(pixels, np.float32)
+    out = np.empty(px.shape[:2], np.float32)
+    _display_grey(px, bool(linear), _LUMA, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _display_grey(pixels, linear, luma, out):  # pragma: no cover - compiled
+    """:func:`to_display_grey` per pixel; a one-channel image is grey in all three."""
+    h, w, c = pixels.shape
+    inv = np.float32(1.0 / 2.4)
+    for i in range(h):
+        for j in range(w):
+            acc = np.float32(0.0)
+            for k in range(3):
+                x = pixels[i, j, k if c >= 3 else 0]
+                if linear:
+                    x = min(max(x, np.float32(0.0)), np.float32(1.0))
+                    if x <= np.float32(0.0031308):
+                        x = np.float32(12.92) * x
+                    else:
+                        x = np.float32(1.055) * x ** inv - np.float32(0.055)
+                acc += x * luma[k]
+            out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
 
 
 def read_grey(path: str, what: str = "image") -> np.ndarray:
