@@ -219,6 +219,31 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
         assert args[0] in ("track", "assemble") and args[-2:] == ["--lambda", "0.2"]
 
 
+def test_farm_commands_carry_every_tracking_flag(tmp_path: Path) -> None:
+    """Settings given to ``usdskin farm`` reach the job's track and assemble commands, so a
+    worker tracks with them (a preset, the refinement, the lattice, the flow scale, the
+    significance), and the default preset adds nothing."""
+    import yaml
+
+    argv = ["--preset", "fast", "--refine-edge", "2", "--grid-spacing", "12", "--flow-scale", "0.5",
+            "--significance", "2", "--smoothness", "5"]
+    job = tmp_path / "job"
+    r = run_script("farm", SHOT, "-o", job, "--chunk", 8, *argv)
+    assert r.code == 0, r.err
+    with open(job / "template.yaml", encoding="utf-8") as fh:
+        steps = yaml.safe_load(fh)["steps"]
+    for step in steps:
+        args = step["script"]["actions"]["onRun"]["args"]
+        for flag, value in zip(argv[::2], argv[1::2], strict=True):
+            assert flag in args, (step["name"], flag)
+            given = args[args.index(flag) + 1]
+            same = given == value if flag == "--preset" else float(given) == float(value)
+            assert same, (step["name"], flag, given)
+    plain = tmp_path / "plain"
+    assert run_script("farm", SHOT, "-o", plain, "--chunk", 8).code == 0
+    assert "--preset" not in (plain / "template.yaml").read_text(encoding="utf-8")
+
+
 def test_farm_command_errors_are_one_line(tmp_path: Path) -> None:
     r = run_script("farm", tmp_path / "missing.usda", "-o", tmp_path / "job")
     assert r.code != 0 and len(r.err.strip().splitlines()) == 1 and "missing.usda" in r.err

@@ -47,6 +47,7 @@ FALLBACKS = {
     "skinTracking:prediction": "body",
     "skinTracking:correction": "mesh",
     "skinTracking:smoothness": 20.0,
+    "skinTracking:significance": 1.0,
     "skinTracking:gridSpacing": 10.0,
     "skinTracking:refineEdge": 4.0,
     "skinTracking:flowScale": 1.0,
@@ -355,7 +356,8 @@ def test_schema_fallbacks_are_the_tracking_config_defaults():
     pairs = {"flow": "flow", "lambda": "lambda_", "driftCorrection": "drift_correction",
              "bodyMap": "body_map", "initImage": "init_image",
              "correctionIterations": "correction_iterations", "prediction": "prediction",
-             "correction": "correction", "smoothness": "smoothness", "gridSpacing": "grid_spacing",
+             "correction": "correction", "smoothness": "smoothness", "significance": "significance",
+             "gridSpacing": "grid_spacing",
              "refineEdge": "refine_edge", "flowScale": "flow_scale",
              "landmarks:radius": "landmarks_radius"}
     for attr, field in pairs.items():

@@ -53,6 +53,8 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="default",
                    help="a named set of settings (default: the shot's own); flags given with it win")
     p.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
+    p.add_argument("--significance", type=float, metavar="K",
+                   help="keep a registration pass only if it beats fitting noise by K standard deviations")
     p.add_argument("--refine-edge", type=float, metavar="PX",
                    help="split skin triangles internally to at most PX on the plate (0: off)")
     p.add_argument("--flow-scale", type=float, metavar="S",
@@ -268,6 +270,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
         prediction=args.prediction,
         correction=args.correction,
         smoothness=args.smoothness,
+        significance=args.significance,
         grid_spacing=args.grid_spacing,
         refine_edge=args.refine_edge,
         flow_scale=args.flow_scale,
@@ -369,6 +372,9 @@ _SETTING_FLAGS = (
     ("frames", "--frames"), ("flow", "--flow"), ("lambda_", "--lambda"), ("body_map", "--body-map"),
     ("init_image", "--init-image"), ("correction_iterations", "--correction-iterations"),
     ("prediction", "--prediction"), ("correction", "--correction"), ("smoothness", "--smoothness"),
+    ("significance", "--significance"), ("preset", "--preset"), ("refine_edge", "--refine-edge"),
+    ("flow_scale", "--flow-scale"), ("grid_spacing", "--grid-spacing"),
+    ("landmarks_model", "--landmarks-model"), ("landmarks_radius", "--landmarks-radius"),
 )
 
 
@@ -376,6 +382,8 @@ def _settings_argv(args: argparse.Namespace) -> list[str]:
     argv: list[str] = []
     for dest, flag in _SETTING_FLAGS:
         value = getattr(args, dest)
+        if dest == "preset" and value == "default":
+            continue  # the shot's own settings: nothing to say
         if value is not None:
             argv += [flag, f"{value[0]}:{value[1]}" if dest == "frames" else str(value)]
     if args.no_drift_correction:

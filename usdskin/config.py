@@ -23,7 +23,8 @@ CORRECTIONS = ("mesh", "flow")
 #: pipeline's ``eq5_solver="bfgs"``).
 PRESETS: dict[str, dict[str, object]] = {
     "default": {},
-    "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5, "correction_iterations": 1},
+    "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5, "correction_iterations": 1,
+             "significance": 3.0},
     "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
               "refine_edge": 0.0, "correction_iterations": 1},
 }
@@ -61,6 +62,11 @@ class TrackingConfig:
         (:mod:`usdskin.mesh_registration`).
     smoothness:
         Mesh registration's α, relative to the data weight per unknown (``>= 0``).
+    significance:
+        The mesh registration keeps a Gauss-Newton pass only when it lowers the cost by more
+        than fitting pure noise would, plus this many standard deviations of that (``>= 0``;
+        ``0``: every pass is kept). Lower follows the plate more closely, higher holds the skin
+        on the body where the plate says little (docs/accuracy.md measures 0, 1 and 3).
     grid_spacing:
         Plate pixels between the nodes of the atlas lattice that carries the mesh
         registration's unknowns when the skin mesh is denser than that
@@ -93,6 +99,7 @@ class TrackingConfig:
     prediction: str = "body"
     correction: str = "mesh"
     smoothness: float = 20.0
+    significance: float = 1.0
     grid_spacing: float = 10.0
     refine_edge: float = 4.0
     flow_scale: float = 1.0
@@ -112,6 +119,8 @@ class TrackingConfig:
             raise UsageError(f"correction {self.correction!r} is not one of {', '.join(CORRECTIONS)}")
         if not (0.0 <= self.smoothness < float("inf")):
             raise UsageError(f"smoothness must be a finite number >= 0, got {self.smoothness}")
+        if not (0.0 <= self.significance < float("inf")):
+            raise UsageError(f"significance must be a finite number >= 0, got {self.significance}")
         if not (0.0 <= self.grid_spacing < float("inf")):
             raise UsageError(f"grid spacing must be a finite number of pixels >= 0, got {self.grid_spacing}")
         if not (0.0 <= self.refine_edge < float("inf")) or 0.0 < self.refine_edge < 1.0:

@@ -251,6 +251,7 @@ class SkinLayerWriter:
         attr("prediction", t.Token, config.prediction)
         attr("correction", t.Token, config.correction)
         attr("smoothness", t.Float, float(config.smoothness))
+        attr("significance", t.Float, float(config.significance))
         attr("gridSpacing", t.Float, float(config.grid_spacing))
         attr("refineEdge", t.Float, float(config.refine_edge))
         attr("flowScale", t.Float, float(config.flow_scale))

@@ -202,6 +202,7 @@ class ShotReader:
             ("prediction", "prediction", str),
             ("correction", "correction", str),
             ("smoothness", "smoothness", float),
+            ("significance", "significance", float),
             ("grid_spacing", "gridSpacing", float),
             ("refine_edge", "refineEdge", float),
             ("flow_scale", "flowScale", float),
