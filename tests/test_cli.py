@@ -284,6 +284,8 @@ BAD: dict[str, tuple[Callable[[ShotCopy], list[str]], int, tuple[str, ...]]] = {
     "output not USD": (lambda c: ["track", c.shot, "-o", os.path.join(c.root, "out.txt")],
                        EXIT_OUTPUT, ("out.txt", "USD extension")),
     "lambda < 0": (lambda c: ["track", c.shot, "--lambda", "-1"], EXIT_USAGE, ("lambda", "-1")),
+    "significance < 0": (lambda c: ["track", c.shot, "--significance", "-0.5"], EXIT_USAGE,
+                         ("significance", "-0.5")),
     "frames not A:B": (lambda c: ["track", c.shot, "--frames", "5"], EXIT_USAGE, ("--frames", "'5'")),
     "unknown flow": (lambda c: ["track", c.shot, "--flow", "nope"], EXIT_USAGE, ("nope", "dis", "klt")),
     "unknown flag": (lambda c: ["track", c.shot, "--speed", "11"], EXIT_USAGE, ("--speed",)),
