@@ -61,10 +61,40 @@ def test_refine_zero_or_short_edges_leave_the_mesh_alone():
     for edge in (0.0, 500.0):
         fine = refine_skin(pts, tris, texel, 200.0 * pts[:, :2], body, max_edge_px=edge)
         assert fine.levels == 0 and len(fine.points) == len(pts)
-        np.testing.assert_array_equal(fine.triangles, tris)
+        np.testing.assert_array_equal(fine.points, pts)
+        # the same triangles (each with its atlas corners), in the plate order of _plate_order
+        key = {tuple(t): tuple(c.ravel()) for t, c in zip(tris.tolist(), texel, strict=True)}
+        got = {tuple(t): tuple(c.ravel()) for t, c in zip(fine.triangles.tolist(), fine.corner_texel,
+                                                          strict=True)}
+        assert got == key
 
 
 @pytest.mark.parametrize("edge", [-1.0, 0.5, float("inf"), float("nan")])
 def test_refine_edge_must_be_zero_or_at_least_a_pixel(edge):
     with pytest.raises(UsageError, match="refine edge"):
         TrackingConfig(refine_edge=edge)
+
+
+def test_triangles_come_in_plate_order_and_the_reference_vertices_stay_first():
+    """The triangles run in bands of plate rows and the added vertices in the order those
+    triangles first use them; it is the same skin (triangles, atlas corners, points)."""
+    from usdskin.refine import _ORDER_BAND_PX, _plate_order
+
+    _, pts, tris, texel = _sphere_patch()
+    uv = 200.0 * pts[:, :2]
+    both, fine_tris, fine_texel = subdivide(np.concatenate([pts, uv], axis=1), tris, texel)
+    both, fine_tris, fine_texel = subdivide(both, fine_tris, fine_texel)
+    n = len(pts)
+    p, t, c = _plate_order(both[:, :3], fine_tris, fine_texel, both[:, 3:], n)
+    np.testing.assert_array_equal(p[:n], pts)  # the reference's vertices first, unchanged
+    band = np.floor((200.0 * p[:, :2])[t].mean(axis=1)[:, 1] / _ORDER_BAND_PX)
+    assert np.all(np.diff(band) >= 0)
+    added = t.ravel()[t.ravel() >= n]
+    _, first = np.unique(added, return_index=True)
+    assert np.all(np.diff(added[np.sort(first)]) == 1)  # first uses number them n, n+1, ...
+    def corners(points, triangles, texels):
+        return {tuple(np.round(points[q].ravel(), 12)): tuple(k.ravel())
+                for q, k in zip(triangles, texels, strict=True)}
+
+    before, after = corners(both[:, :3], fine_tris, fine_texel), corners(p, t, c)
+    assert before == after

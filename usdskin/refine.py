@@ -88,4 +88,40 @@ def refine_skin(
     if levels:  # midpoints of chords lie inside a curved body: put them back on it
         tri, bary, _ = body_coordinates(body, pts[n:])
         pts[n:] = body.points_at(tri, bary)
+    pts, tris, texel = _plate_order(pts, tris, texel, px, n)
     return RefinedSkin(pts, tris, texel, n, levels)
+
+
+#: Height in first-plate pixels of the bands that :func:`_plate_order` sorts triangles in.
+_ORDER_BAND_PX = 8.0
+
+
+def _plate_order(points: np.ndarray, triangles: np.ndarray, corner_texel: np.ndarray, uv: np.ndarray,
+                 n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same skin with its triangles in the order a raster meets them on the first plate
+    (bands of rows, left to right) and the added vertices (index ``n`` on) in the order
+    those triangles first use them; the first ``n`` vertices keep their indices.
+
+    Every per-pixel pass reads the triangle and vertex data of the pixel it is at; with
+    1-to-4 splits the triangles of one image neighbourhood are scattered over the arrays,
+    and those reads miss the cache (a 128k-pixel barycentric mix took 6 ms in that order,
+    1 ms in this one). Nothing else depends on the order.
+    """
+    centre = np.nan_to_num(np.asarray(uv, np.float64)[triangles].mean(axis=1), nan=0.0, posinf=0.0,
+                           neginf=0.0)
+    band = np.floor(centre[:, 1] / _ORDER_BAND_PX)
+    order = np.lexsort((centre[:, 0], band))
+    tris, texel = triangles[order], corner_texel[order]
+    if len(points) > n:  # added vertices in first-use order
+        flat = tris.ravel()
+        added = flat[flat >= n]
+        _, first = np.unique(added, return_index=True)
+        new_order = np.unique(added)[np.argsort(first)]
+        rank = np.arange(len(points))
+        rank[new_order] = n + np.arange(len(new_order))
+        unused = np.setdiff1d(np.arange(n, len(points)), new_order)  # none after a split; kept anyway
+        rank[unused] = n + len(new_order) + np.arange(len(unused))
+        reordered = np.empty_like(points)
+        reordered[rank] = points
+        points, tris = reordered, rank[tris]
+    return points, tris, texel
