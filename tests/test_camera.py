@@ -107,3 +107,35 @@ def test_plate_aspect_mismatch_is_an_error(tmp_path):
         reader.camera("/Cam", 1, (300, 300))
     reader.camera("/Cam", 1, (3000, 2001))  # 0.05 % off: within tolerance
 
+
+
+def test_compiled_jacobians_match_the_camera():
+    """The compiled per-point Jacobian (Eq. 5's Gauss-Newton, the tangent Jacobians of the
+    registration) is ``PinholeCamera.jacobian``, and the tangent Jacobian is it times the
+    tangent frame ``e1 = n × x̂`` (``n × ŷ`` for normals near x̂), ``e2 = n × e1``."""
+    from usdskin.camera import world_jacobian
+    from usdskin.tracker import _tangent_jacobian
+
+    rng = np.random.default_rng(1)
+    c2w = look_at((0.3, 0.4, 3.0), (0.0, 0.0, 0.0))
+    cam = PinholeCamera(c2w, 50.0, 36.0, 24.0, 0.5, -0.3, 1024, 768)
+    pts = rng.normal(scale=0.3, size=(60, 3))
+    w2c = np.ascontiguousarray(cam.world_to_camera)
+    su, sv, cu, cv = cam.pixel_scale()
+    want = cam.jacobian(pts)
+    uv, depth = cam.project(pts)
+    jac = np.empty((2, 3))
+    for i, p in enumerate(pts):
+        px, py, z = world_jacobian(w2c, su, sv, p[0], p[1], p[2], jac)
+        np.testing.assert_allclose(jac, want[i], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose([su * px / z + cu, sv * py / z + cv, z], [*uv[i], depth[i]], rtol=1e-12)
+    n = rng.normal(size=(60, 3))
+    n[0] = [0.99, 0.1, 0.0]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    frames = np.stack([e1, np.cross(n, e1)], axis=2)
+    out = np.empty((60, 2, 2))
+    _tangent_jacobian(w2c, su, sv, pts, n, out)
+    np.testing.assert_allclose(out, want @ frames, rtol=1e-12, atol=1e-9)

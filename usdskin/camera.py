@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 
@@ -103,3 +104,22 @@ class PinholeCamera:
                 & (u >= margin) & (u <= self.width - margin)
                 & (v >= margin) & (v <= self.height - margin)
             )
+
+
+@numba.njit(cache=True, nogil=True)
+def world_jacobian(w2c, su, sv, x, y, z, jac):  # pragma: no cover - compiled
+    """For compiled per-point loops: the camera-space point of world ``(x, y, z)`` and
+    ``d(u, v)/d(world)`` into ``jac (2, 3)``, for ``w2c`` = ``world_to_camera`` and ``(su, sv)``
+    of :meth:`PinholeCamera.pixel_scale` (the same formula as :meth:`PinholeCamera.jacobian`).
+
+    Returns ``(px, py, depth)``: ``u = su * px / depth + cu``, ``v = sv * py / depth + cv``.
+    """
+    px = w2c[0, 0] * x + w2c[0, 1] * y + w2c[0, 2] * z + w2c[0, 3]
+    py = w2c[1, 0] * x + w2c[1, 1] * y + w2c[1, 2] * z + w2c[1, 3]
+    depth = -(w2c[2, 0] * x + w2c[2, 1] * y + w2c[2, 2] * z + w2c[2, 3])
+    a0, a2 = su / depth, su * px / (depth * depth)
+    b1, b2 = sv / depth, sv * py / (depth * depth)
+    for c in range(3):
+        jac[0, c] = a0 * w2c[0, c] + a2 * w2c[2, c]
+        jac[1, c] = b1 * w2c[1, c] + b2 * w2c[2, c]
+    return px, py, depth

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .camera import PinholeCamera
+from .camera import PinholeCamera, world_jacobian
 
 SOLVERS = ("gauss-newton", "bfgs")
 
@@ -74,23 +74,14 @@ def _gauss_newton(w2c, su, sv, cu, cv, uv, m, lam, damping, iterations, step_tol
     Compiled: the batched numpy version spent its time in temporaries of (N, 2, 3) and a
     batched LAPACK solve, for a problem that converges in one or two steps per vertex.
     """
+    j = np.empty((2, 3))
+    h = np.empty((3, 3))
+    g = np.empty(3)
     for i in range(x.shape[0]):
         for _ in range(iterations):
-            px = w2c[0, 0] * x[i, 0] + w2c[0, 1] * x[i, 1] + w2c[0, 2] * x[i, 2] + w2c[0, 3]
-            py = w2c[1, 0] * x[i, 0] + w2c[1, 1] * x[i, 1] + w2c[1, 2] * x[i, 2] + w2c[1, 3]
-            pz = w2c[2, 0] * x[i, 0] + w2c[2, 1] * x[i, 1] + w2c[2, 2] * x[i, 2] + w2c[2, 3]
-            z = -pz
+            px, py, z = world_jacobian(w2c, su, sv, x[i, 0], x[i, 1], x[i, 2], j)
             ru = su * px / z + cu - uv[i, 0]
             rv = sv * py / z + cv - uv[i, 1]
-            # d(u, v)/d(camera point), then to world through the rotation part of w2c
-            a0, a2 = su / z, su * px / (z * z)
-            b1, b2 = sv / z, sv * py / (z * z)
-            j = np.empty((2, 3))
-            for c in range(3):
-                j[0, c] = a0 * w2c[0, c] + a2 * w2c[2, c]
-                j[1, c] = b1 * w2c[1, c] + b2 * w2c[2, c]
-            h = np.empty((3, 3))
-            g = np.empty(3)
             for r in range(3):
                 g[r] = -(j[0, r] * ru + j[1, r] * rv + lam * (x[i, r] - m[i, r]))
                 for c in range(3):

@@ -23,7 +23,7 @@ import numpy as np
 
 from .body_map import lift
 from .body_surface import BodySurface
-from .camera import PinholeCamera
+from .camera import PinholeCamera, world_jacobian
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
@@ -424,6 +424,7 @@ def _tangent_jacobian(w2c, su, sv, pts, normals, out):  # pragma: no cover - com
 
     One compiled pass instead of a dozen (N, 3) temporaries a frame.
     """
+    j = np.empty((2, 3))
     for i in range(pts.shape[0]):
         nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
         if abs(nx) < 0.9:  # n × (1, 0, 0)
@@ -433,17 +434,7 @@ def _tangent_jacobian(w2c, su, sv, pts, normals, out):  # pragma: no cover - com
         norm = np.sqrt(ax * ax + ay * ay + az * az)
         ax, ay, az = ax / norm, ay / norm, az / norm
         bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
-        px = w2c[0, 0] * pts[i, 0] + w2c[0, 1] * pts[i, 1] + w2c[0, 2] * pts[i, 2] + w2c[0, 3]
-        py = w2c[1, 0] * pts[i, 0] + w2c[1, 1] * pts[i, 1] + w2c[1, 2] * pts[i, 2] + w2c[1, 3]
-        pz = w2c[2, 0] * pts[i, 0] + w2c[2, 1] * pts[i, 1] + w2c[2, 2] * pts[i, 2] + w2c[2, 3]
-        z = -pz
-        a0, a2 = su / z, su * px / (z * z)
-        b1, b2 = sv / z, sv * py / (z * z)
-        for k in range(2):
-            ex, ey, ez = (ax, ay, az) if k == 0 else (bx, by, bz)
-            # the tangent direction in camera space (rotation part of w2c)
-            cx = w2c[0, 0] * ex + w2c[0, 1] * ey + w2c[0, 2] * ez
-            cy = w2c[1, 0] * ex + w2c[1, 1] * ey + w2c[1, 2] * ez
-            cz = w2c[2, 0] * ex + w2c[2, 1] * ey + w2c[2, 2] * ez
-            out[i, 0, k] = a0 * cx + a2 * cz
-            out[i, 1, k] = b1 * cy + b2 * cz
+        world_jacobian(w2c, su, sv, pts[i, 0], pts[i, 1], pts[i, 2], j)
+        for r in range(2):
+            out[i, r, 0] = j[r, 0] * ax + j[r, 1] * ay + j[r, 2] * az
+            out[i, r, 1] = j[r, 0] * bx + j[r, 1] * by + j[r, 2] * bz
