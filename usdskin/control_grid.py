@@ -187,9 +187,11 @@ class ControlGrid:
         self, samples: PixelSamples, node_slide: np.ndarray, pixel_jac: np.ndarray, centres: np.ndarray,
         image: np.ndarray, template: np.ndarray, grad: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """A later pass's residual and ``b``: ``r = template - image(x + d(x))`` and :meth:`gradient`.
+        """A later pass's residual ``r = template - image(x + d(x))`` and its ``b`` (the
+        right-hand side of :meth:`normal_equations`; the later passes need no new ``H``).
 
-        ``d(x)`` is :meth:`pixel_motion` of ``node_slide (K, 2)``; ``image (H, W)`` is read
+        ``d(x)`` is the lattice's slide ``node_slide (K, 2)`` at each pixel's atlas position,
+        mapped to the plate by that pixel's ``pixel_jac (M, 2, 2)``; ``image (H, W)`` is read
         bilinearly in float64 at ``centres (M, 2)`` (pixel coordinates, centres at ``+0.5``)
         moved by it, clamped at the border. One compiled loop instead of the motion, a
         remap (whose weights are quantised to 1/32 px) and the gradient sum. Returns

@@ -115,8 +115,8 @@ def _plate_order(points: np.ndarray, triangles: np.ndarray, corner_texel: np.nda
     if len(points) > n:  # added vertices in first-use order
         flat = tris.ravel()
         added = flat[flat >= n]
-        _, first = np.unique(added, return_index=True)
-        new_order = np.unique(added)[np.argsort(first)]
+        used, first = np.unique(added, return_index=True)
+        new_order = used[np.argsort(first)]
         rank = np.arange(len(points))
         rank[new_order] = n + np.arange(len(new_order))
         unused = np.setdiff1d(np.arange(n, len(points)), new_order)  # none after a split; kept anyway
