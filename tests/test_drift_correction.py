@@ -4,7 +4,13 @@ import cv2
 import numpy as np
 import pytest
 
-from usdskin.drift_correction import corrective_flow, local_normalize, synthesize
+from usdskin.drift_correction import (
+    corrective_flow,
+    local_normalize,
+    mask_weight,
+    masked_normalize,
+    synthesize,
+)
 from usdskin.flow import get_backend
 
 
@@ -73,3 +79,32 @@ def test_shading_does_not_bias_the_correction():
 def test_local_normalize_is_flat_grey_on_a_flat_image():
     out = local_normalize(np.full((32, 32), 0.7, np.float32))
     np.testing.assert_allclose(out, 0.5, atol=1e-3)
+
+
+def _masked_normalize_full_resolution(image, mask, sigma):
+    """The definition: Gaussian-weighted mean and variance over the mask, at full resolution."""
+    m = mask.astype(np.float32)
+    den = cv2.GaussianBlur(m, (0, 0), sigma) + 1e-6
+    mean = cv2.GaussianBlur(image * m, (0, 0), sigma) / den
+    d = (image - mean) * m
+    var = cv2.GaussianBlur(d * d, (0, 0), sigma) / den
+    return np.where(mask, np.clip(0.5 + 0.15 * d / (np.sqrt(var) + 1e-3), 0, 1), 0.5)
+
+
+@pytest.mark.parametrize("shape", [(160, 160), (121, 143)])  # even, and odd sides (padded)
+def test_masked_normalize_at_half_resolution_stays_close_to_its_definition(shape):
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    image = textured(max(shape), 3)[: shape[0], : shape[1]] * (0.3 + 0.6 * xx / shape[1])  # lit: a ramp
+    mask = (xx - shape[1] / 2) ** 2 / 0.16 + (yy - shape[0] / 2) ** 2 / 0.1 < shape[0] ** 2
+    want = _masked_normalize_full_resolution(image, mask, 8.0)
+    got = masked_normalize(image, mask, 8.0)
+    assert got.dtype == np.float32 and got.shape == shape
+    assert np.all(got[~mask] == 0.5)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    err = np.abs(got - want)[inner]
+    assert err.max() < 0.01 and err.mean() < 0.002, (err.max(), err.mean())
+    # below the half-resolution threshold it is the definition itself
+    np.testing.assert_allclose(masked_normalize(image, mask, 3.0),
+                               _masked_normalize_full_resolution(image, mask, 3.0), atol=1e-6)
+    # one weight shared by images normalised over one mask changes nothing
+    np.testing.assert_array_equal(masked_normalize(image, mask, 8.0, mask_weight(mask, 8.0)), got)

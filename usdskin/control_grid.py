@@ -16,7 +16,7 @@ per-vertex solve), interpolated between neighbouring vertices' tangent frames, w
 vary smoothly over skin a cell wide.
 
 The normal equations are summed per lattice cell, scattered into a sparse pattern fixed
-once, and factorised directly (a few thousand unknowns): no iterative solve.
+once, and factorised directly (a few thousand unknowns, in a band: :mod:`usdskin.banded`): no iterative solve.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
+
+from .banded import BandedFactor, BandedPlan
 
 #: Corner offsets ``(dx, dy)`` of a cell, in the order of the bilinear weights below.
 _CORNERS = np.array([[0, 0], [1, 0], [0, 1], [1, 1]])
@@ -134,6 +136,11 @@ class ControlGrid:
         edges = np.concatenate([self.cell_nodes[:, [0, 1]], self.cell_nodes[:, [2, 3]],
                                 self.cell_nodes[:, [0, 2]], self.cell_nodes[:, [1, 3]]])
         self.system = BlockPattern(self.cell_nodes, self.nodes, edges)
+        # the nodes are numbered along the atlas' rows; numbering along its columns is the
+        # narrower band when the skin's atlas is wider than tall
+        nx, ny = nodes % row, nodes // row
+        by_column = np.lexsort((ny, nx))
+        self._band = BandedPlan(self.system.pattern, [(2 * by_column[:, None] + np.arange(2)).ravel()])
         vcell, vfrac = self.locate(self.vertex_texel)
         w = bilinear(vfrac)
         rows = np.repeat(np.arange(n), 4)
@@ -221,21 +228,23 @@ class ControlGrid:
         scale = float(np.mean(node_w[node_w > 0])) if np.any(node_w > 0) else 1.0
         full = data + p.laplacian * (smoothness * scale)
         full[p.diag_slot] += 1e-3 * scale
-        lu = sla.splu(p.matrix(full).tocsc(), permc_spec="MMD_AT_PLUS_A")
-        return LatticeSystem(lu, node_w, p.matrix(data))
+        factor = self._band.factor(full) if self._band.worthwhile else None
+        if factor is None:  # a wide band, or not positive definite: sparse LU
+            factor = sla.splu(p.matrix(full).tocsc(), permc_spec="MMD_AT_PLUS_A")
+        return LatticeSystem(factor, node_w, p.matrix(data))
 
 
 @dataclass(frozen=True)
 class LatticeSystem:
     """One frame's factorised lattice system."""
 
-    lu: sla.SuperLU
+    factor: BandedFactor | sla.SuperLU  # of H + R (banded Cholesky where the band is narrow)
     node_weight: np.ndarray  # (K,) data weight per node (0: no pixel informs it)
     data_matrix: sp.csr_matrix  # H alone, for the noise statistic's probes
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``(H + R)⁻¹ b`` for ``b (2K, C)``."""
-        return self.lu.solve(np.asarray(b, np.float64))
+        return self.factor.solve(np.asarray(b, np.float64))
 
 
 @numba.njit(cache=True, nogil=True)

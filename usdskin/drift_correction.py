@@ -63,21 +63,56 @@ def local_normalize(image: np.ndarray, sigma: float = 6.0) -> np.ndarray:
     return np.clip(0.5 + 0.15 * d / std, 0.0, 1.0).astype(np.float32)
 
 
-def masked_normalize(image: np.ndarray, mask: np.ndarray, sigma: float = 6.0) -> np.ndarray:
+def masked_normalize(image: np.ndarray, mask: np.ndarray, sigma: float = 6.0,
+                     weight: np.ndarray | None = None) -> np.ndarray:
     """``local_normalize`` with statistics taken only where ``mask`` holds.
 
     The warped atlas ends at the skin's border while the plate goes on; normalising each
     over the skin alone keeps that border from looking like an edge to register.
-    Outside the mask the result is mid-grey.
+    Outside the mask the result is mid-grey. ``weight``: :func:`mask_weight` of this
+    ``mask`` and ``sigma``, when the caller normalises several images over one mask.
     """
     m = mask.astype(np.float32)
-    img = np.asarray(image, np.float32) * m
-    den = cv2.GaussianBlur(m, (0, 0), sigma) + 1e-6
-    mean = cv2.GaussianBlur(img, (0, 0), sigma) / den
-    d = (image - mean) * m
-    var = cv2.GaussianBlur(d * d, (0, 0), sigma) / den
+    if weight is None:
+        weight = mask_weight(mask, sigma)
+    img = np.asarray(image, np.float32)
+    mean = _smooth(img * m, sigma) / weight
+    d = (img - mean) * m
+    var = _smooth(d * d, sigma) / weight
     out = 0.5 + 0.15 * d / (np.sqrt(var) + 1e-3)
-    return np.where(mask, np.clip(out, 0.0, 1.0), 0.5).astype(np.float32)
+    np.minimum(np.maximum(out, 0.0, out=out), 1.0, out=out)  # np.clip is ~10x slower here
+    np.copyto(out, 0.5, where=~mask)
+    return out.astype(np.float32, copy=False)
+
+
+def mask_weight(mask: np.ndarray, sigma: float) -> np.ndarray:
+    """The Gaussian share of masked pixels around each pixel: :func:`masked_normalize`'s
+    denominator, the same for every image normalised over ``mask``."""
+    return _smooth(mask.astype(np.float32), sigma) + 1e-6
+
+
+#: From this σ (pixels) on, the local statistics are smoothed at half resolution.
+_HALF_RES_SIGMA = 4.0
+
+
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing of ``x (H, W)`` float32, at half resolution when ``sigma`` is wide.
+
+    The statistics are smooth over ``sigma`` pixels, so at ``sigma >= 4`` they are computed
+    on 2×2 means (zero-padded to even size: every caller smooths masked values and the mask
+    alike, so padding adds nothing to either) with ``sigma / 2`` and bilinearly upsampled:
+    ~5× cheaper; at the registration's ``sigma`` of 8 the normalised images move by under
+    0.003 (their spread is ~0.14).
+    """
+    if sigma < _HALF_RES_SIGMA:
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+    h, w = x.shape
+    if h % 2 or w % 2:
+        x = np.pad(x, ((0, h % 2), (0, w % 2)))
+    half = cv2.resize(x, (x.shape[1] // 2, x.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    half = cv2.GaussianBlur(half, (0, 0), sigma / 2)
+    full = cv2.resize(half, (x.shape[1], x.shape[0]), interpolation=cv2.INTER_LINEAR)
+    return full[:h, :w]
 
 
 def correlation(a: np.ndarray, b: np.ndarray) -> float:

@@ -54,7 +54,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .drift_correction import correlation, masked_normalize
+from .drift_correction import correlation, mask_weight, masked_normalize
 from .flow import FlowBackend
 from .flow.base import PointFlow
 from .tracker import FrameInput, FrameResult, SkinTracker
@@ -100,8 +100,9 @@ def agreement(synth_image: np.ndarray, covered: np.ndarray, plate: np.ndarray,
     r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
     c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
     mask = mask[r0:r1, c0:c1]
-    ref = masked_normalize(synth_image[r0:r1, c0:c1], mask, sigma)[mask]
-    mov = masked_normalize(plate[r0:r1, c0:c1], mask, sigma)[mask]
+    weight = mask_weight(mask, sigma)
+    ref = masked_normalize(synth_image[r0:r1, c0:c1], mask, sigma, weight)[mask]
+    mov = masked_normalize(plate[r0:r1, c0:c1], mask, sigma, weight)[mask]
     return correlation(ref, mov)
 
 

@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .control_grid import BlockPattern, ControlGrid
-from .drift_correction import Synthesized, correlation, masked_normalize
+from .drift_correction import Synthesized, correlation, mask_weight, masked_normalize
 from .raster import mix_corners, mix_vertices
 
 #: The atlas lattice has at least this many cells across the skin's extent on the plate.
@@ -168,7 +168,8 @@ class MeshRegistrar:
         bary_img = synth.raster.barycentric[r0:r1, c0:c1]
         image0 = synth.image[r0:r1, c0:c1]
         plate_crop = plate[r0:r1, c0:c1]
-        mov = masked_normalize(plate_crop, mask, settings.normalize_sigma)
+        weight = mask_weight(mask, settings.normalize_sigma)  # both images are normalised over the mask
+        mov = masked_normalize(plate_crop, mask, settings.normalize_sigma, weight)
         inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         pix = np.flatnonzero(inner.ravel())
         tri = tri_img.ravel()[pix]
@@ -183,7 +184,8 @@ class MeshRegistrar:
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
         grid = self.control_grid(uv0, settings.grid_px)
         if grid is not None:
-            return self._register_on_lattice(grid, image0, mask, mov, pix, tri, beta, jac, uv0, active,
+            ref0 = masked_normalize(image0, mask, settings.normalize_sigma, weight)
+            return self._register_on_lattice(grid, ref0, mask, mov, pix, tri, beta, jac, uv0, active,
                                              settings, levels)
         verts = self.triangles[tri]
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
@@ -201,7 +203,7 @@ class MeshRegistrar:
                 disp = disp.reshape(h, w, 2)
                 image = cv2.remap(image0, grid_x - disp[..., 0], grid_y - disp[..., 1], cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
-            ref = masked_normalize(image, mask, settings.normalize_sigma)
+            ref = masked_normalize(image, mask, settings.normalize_sigma, weight)
             gx = cv2.Sobel(ref, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             r = (ref.ravel()[pix] - mov.ravel()[pix]).astype(np.float64)
@@ -276,7 +278,7 @@ class MeshRegistrar:
         return delta.reshape(n, 2), data_w, gain, traces
 
     def _register_on_lattice(
-        self, grid: ControlGrid, image0: np.ndarray, mask: np.ndarray, mov: np.ndarray, pix: np.ndarray,
+        self, grid: ControlGrid, ref0: np.ndarray, mask: np.ndarray, mov: np.ndarray, pix: np.ndarray,
         tri: np.ndarray, beta: np.ndarray, jac: np.ndarray, uv0: np.ndarray, active: np.ndarray,
         settings: MeshRegistration, levels: tuple[float, float],
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -296,7 +298,6 @@ class MeshRegistrar:
         if pix.size == 0:
             return uv0.copy(), has_data
         pixel_jac = mix_vertices(tri, beta, self.triangles, jac)  # (M, 2, 2): pixels per unit of slide
-        ref0 = masked_normalize(image0, mask, settings.normalize_sigma)
         gx = cv2.Sobel(ref0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
         gy = cv2.Sobel(ref0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
         grad = np.stack([pixel_jac[:, 0, 0] * gx + pixel_jac[:, 1, 0] * gy,
