@@ -108,3 +108,15 @@ def test_masked_normalize_at_half_resolution_stays_close_to_its_definition(shape
                                _masked_normalize_full_resolution(image, mask, 3.0), atol=1e-6)
     # one weight shared by images normalised over one mask changes nothing
     np.testing.assert_array_equal(masked_normalize(image, mask, 8.0, mask_weight(mask, 8.0)), got)
+
+
+def test_synthesized_crops_equal_the_full_size_images():
+    tex = textured(96, 4)
+    pts, tris = grid_mesh(9, 30.0, 80.0)
+    synth = synthesize(pts, np.ones(len(pts)), tris, (pts - 20.0)[tris], tex, (128, 112))
+    assert synth.image.shape == (112, 128) and synth.covered.shape == (112, 128)
+    image, tri, bary = synth.crop(20, 100, 5, 128)
+    np.testing.assert_array_equal(image, synth.image[20:100, 5:128])
+    np.testing.assert_array_equal(tri, synth.raster.triangle[20:100, 5:128])
+    np.testing.assert_array_equal(bary, synth.raster.barycentric[20:100, 5:128])
+    assert synth.covered.sum() < synth.raster.covered.sum()  # eroded inside the warped skin

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from usdskin.raster import interpolate, mix_corners, mix_vertices, rasterize, warp_texture
+from usdskin.raster import interpolate, mix_corners, mix_vertices, rasterize, rasterize_mesh, warp_texture
 
 
 def grid(n, lo, hi):
@@ -68,3 +68,37 @@ def test_mixing_corner_and_vertex_values_is_the_barycentric_sum():
     np.testing.assert_allclose(mix_vertices(tri, beta, tris, values), want, rtol=0, atol=1e-12)
     np.testing.assert_allclose(mix_corners(tri, beta, values[tris]), want, rtol=0, atol=1e-12)
     assert mix_corners(tri, beta, rng.normal(size=(30, 3, 2))).shape == (200, 2)
+
+
+def test_the_raster_covers_its_window_only_and_crops_like_the_full_image():
+    rng = np.random.default_rng(2)
+    pts, tris = grid(7, 20.0, 50.0)
+    pts = pts + rng.uniform(-1.5, 1.5, pts.shape) + [30.0, 0.0]  # x in ~48..82, y in ~18..52
+    depth = rng.uniform(1.0, 2.0, len(pts))
+    r = rasterize_mesh(pts, depth, tris, (120, 90))
+    assert r.shape == (90, 120)
+    assert r.window_triangle.shape[0] < 40 and r.window_triangle.shape[1] < 40  # not the 90 × 120 image
+    # the same pixels as the per-corner form of the same mesh
+    corners = rasterize(pts[tris], depth[tris], (120, 90))
+    np.testing.assert_array_equal(r.triangle, corners.triangle)
+    np.testing.assert_allclose(r.barycentric, corners.barycentric, atol=1e-6)
+    full_tri, full_bary = r.triangle, r.barycentric
+    assert full_tri.shape == (90, 120) and np.all(full_tri[:, :40] == -1)  # nothing outside the window
+    # a crop reaching past the window and the image edge reads as the full image would
+    tri, bary = r.crop(10, 60, 70, 120)
+    np.testing.assert_array_equal(tri, full_tri[10:60, 70:120])
+    np.testing.assert_array_equal(bary, full_bary[10:60, 70:120])
+    # covered pixels in window coordinates are the full image's, moved by the origin
+    _, pix_full = interpolate(r, pts[tris])
+    _, pix_win = interpolate(r, pts[tris], window=True)
+    rows, cols = np.divmod(pix_win, r.window_triangle.shape[1])
+    np.testing.assert_array_equal((rows + r.origin[0]) * 120 + cols + r.origin[1], pix_full)
+
+
+def test_nothing_drawable_gives_an_empty_window():
+    pts, tris = grid(3, 0.0, 16.0)
+    r = rasterize_mesh(pts, np.zeros(len(pts)), tris, (32, 32), enabled=np.zeros(len(tris), bool))
+    assert r.window_triangle.size == 0 and not r.covered.any() and r.covered.shape == (32, 32)
+    assert warp_texture(r, pts[tris], np.ones((16, 16), np.float32)).shape == (32, 32)
+    tri, _ = r.crop(0, 8, 0, 8)
+    assert np.all(tri == -1)

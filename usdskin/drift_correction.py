@@ -19,21 +19,48 @@ removes smooth shading and leaves the skin's detail to register.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
 
 from .flow import FlowBackend
-from .raster import Raster, rasterize, warp_texture
+from .raster import Raster, crop_window, rasterize_mesh, warp_window
 
 
 @dataclass(frozen=True)
 class Synthesized:
-    """``I*_t`` and where it is defined."""
+    """``I*_t`` over the raster's window, and where it is defined.
 
-    image: np.ndarray  # (H, W) float32
-    covered: np.ndarray  # (H, W) bool, eroded: safely inside the warped skin
+    ``image`` and ``covered`` (eroded by ``erode_px``: safely inside the warped skin) are
+    full-size, made on first use; the registration reads only the window (:meth:`crop`).
+    """
+
+    window_image: np.ndarray  # (h, w) float32 over raster.window
     raster: Raster
+    erode_px: int = 2
+
+    @cached_property
+    def image(self) -> np.ndarray:
+        """``(H, W)`` float32, 0 where nothing is covered."""
+        out = np.zeros(self.raster.shape, np.float32)
+        out[self.raster.window] = self.window_image
+        return out
+
+    @cached_property
+    def covered(self) -> np.ndarray:
+        """``(H, W)`` bool."""
+        covered = self.raster.covered
+        if self.erode_px > 0:
+            kernel = np.ones((2 * self.erode_px + 1, 2 * self.erode_px + 1), np.uint8)
+            covered = cv2.erode(covered.astype(np.uint8), kernel).astype(bool)
+        return covered
+
+    def crop(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(image, triangle, barycentric)`` over rows ``r0:r1`` and columns ``c0:c1``,
+        built from the window alone (no full-size image)."""
+        tri, bary = self.raster.crop(r0, r1, c0, c1)
+        return crop_window(self.window_image, self.raster.origin, r0, r1, c0, c1, 0.0), tri, bary
 
 
 def synthesize(
@@ -42,13 +69,8 @@ def synthesize(
     erode_px: int = 2,
 ) -> Synthesized:
     """Warp the atlas to vertex positions ``uv (N, 2)`` (depths ``(N,)``) as ``I*``."""
-    raster = rasterize(uv[triangles], depth[triangles], size, enabled=enabled)
-    image = warp_texture(raster, corner_texel, texture)
-    covered = raster.covered
-    if erode_px > 0:
-        kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
-        covered = cv2.erode(covered.astype(np.uint8), kernel).astype(bool)
-    return Synthesized(image, covered, raster)
+    raster = rasterize_mesh(uv, depth, triangles, size, enabled=enabled)
+    return Synthesized(warp_window(raster, corner_texel, texture), raster, erode_px)
 
 
 def local_normalize(image: np.ndarray, sigma: float = 6.0) -> np.ndarray:

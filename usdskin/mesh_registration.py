@@ -156,17 +156,17 @@ class MeshRegistrar:
         has_data = np.zeros(n, bool)
         self.last_fit = None
         synth = synthesize(uv0)
-        mask_full = synth.raster.covered
-        if not mask_full.any():
+        covered = synth.raster.window_triangle >= 0
+        if not covered.any():
             return uv, has_data
+        # the covered pixels' bounding box, widened by the normalisation's reach
         pad = int(3 * settings.normalize_sigma) + 4
-        rows, cols = np.nonzero(mask_full)
-        r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, mask_full.shape[0])
-        c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, mask_full.shape[1])
-        mask = mask_full[r0:r1, c0:c1]
-        tri_img = synth.raster.triangle[r0:r1, c0:c1]
-        bary_img = synth.raster.barycentric[r0:r1, c0:c1]
-        image0 = synth.image[r0:r1, c0:c1]
+        (wr, wc), (height, width) = synth.raster.origin, synth.raster.shape
+        rows, cols = np.flatnonzero(covered.any(axis=1)), np.flatnonzero(covered.any(axis=0))
+        r0, r1 = max(wr + rows[0] - pad, 0), min(wr + rows[-1] + pad + 1, height)
+        c0, c1 = max(wc + cols[0] - pad, 0), min(wc + cols[-1] + pad + 1, width)
+        image0, tri_img, bary_img = synth.crop(r0, r1, c0, c1)
+        mask = tri_img >= 0
         plate_crop = plate[r0:r1, c0:c1]
         weight = mask_weight(mask, settings.normalize_sigma)  # both images are normalised over the mask
         mov = masked_normalize(plate_crop, mask, settings.normalize_sigma, weight)

@@ -13,6 +13,7 @@ centre ``(c + 0.5, r + 0.5)`` lies inside a triangle.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numba
@@ -21,21 +22,61 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Raster:
-    """Per-pixel result: ``triangle (H, W)`` int32 (-1 = empty), ``barycentric (H, W, 3)`` float32."""
+    """Per-pixel result over the window of an image of ``shape (H, W)`` that the triangles cover.
 
-    triangle: np.ndarray
-    barycentric: np.ndarray
+    ``window_triangle (h, w)`` int32 (-1 = empty) and ``window_barycentric (h, w, 3)``
+    float32 start at pixel ``origin (row, col)``. A skin fills a fraction of its plate, so
+    rasterising into its own window keeps every warp from writing (and every reader from
+    scanning) full-size buffers; ``triangle``, ``barycentric`` and ``covered`` are the
+    full-size images, made on first use, for callers that want them.
+    """
+
+    window_triangle: np.ndarray
+    window_barycentric: np.ndarray
+    origin: tuple[int, int]
+    shape: tuple[int, int]
+
+    @property
+    def window(self) -> tuple[slice, slice]:
+        """The window's rows and columns in the full image."""
+        (r0, c0), (h, w) = self.origin, self.window_triangle.shape
+        return slice(r0, r0 + h), slice(c0, c0 + w)
+
+    @cached_property
+    def triangle(self) -> np.ndarray:
+        return self.crop(0, self.shape[0], 0, self.shape[1])[0]
+
+    @cached_property
+    def barycentric(self) -> np.ndarray:
+        return self.crop(0, self.shape[0], 0, self.shape[1])[1]
 
     @property
     def covered(self) -> np.ndarray:
         return self.triangle >= 0
+
+    def crop(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(triangle, barycentric)`` of rows ``r0:r1`` and columns ``c0:c1`` of the full image."""
+        return (crop_window(self.window_triangle, self.origin, r0, r1, c0, c1, -1),
+                crop_window(self.window_barycentric, self.origin, r0, r1, c0, c1, 0.0))
+
+
+def crop_window(window: np.ndarray, origin: tuple[int, int], r0: int, r1: int, c0: int, c1: int,
+                fill: float) -> np.ndarray:
+    """Rows ``r0:r1``, columns ``c0:c1`` of the full image whose only non-``fill`` part is ``window``."""
+    out = np.full((r1 - r0, c1 - c0) + window.shape[2:], fill, window.dtype)
+    wr0, wc0 = origin
+    ir0, ir1 = max(r0, wr0), min(r1, wr0 + window.shape[0])
+    ic0, ic1 = max(c0, wc0), min(c1, wc0 + window.shape[1])
+    if ir1 > ir0 and ic1 > ic0:
+        out[ir0 - r0:ir1 - r0, ic0 - c0:ic1 - c0] = window[ir0 - wr0:ir1 - wr0, ic0 - wc0:ic1 - wc0]
+    return out
 
 
 def rasterize(
     corner_xy: np.ndarray, corner_depth: np.ndarray, size: tuple[int, int],
     enabled: np.ndarray | None = None,
 ) -> Raster:
-    """Rasterise triangles given per corner.
+    """Rasterise triangles given per corner, into the window they cover.
 
     Parameters
     ----------
@@ -48,35 +89,82 @@ def rasterize(
     enabled : (F,) bool, optional
         Triangles to draw (others are skipped, e.g. back-facing or not visible).
     """
+    xy = np.asarray(corner_xy, np.float64)
+    corners = np.arange(3 * len(xy), dtype=np.int64).reshape(-1, 3)
+    return rasterize_mesh(xy.reshape(-1, 2), np.asarray(corner_depth, np.float64).ravel(), corners, size,
+                          enabled)
+
+
+def rasterize_mesh(
+    xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, size: tuple[int, int],
+    enabled: np.ndarray | None = None,
+) -> Raster:
+    """:func:`rasterize` of a mesh given per vertex: ``xy (N, 2)`` pixels, ``depth (N,)``,
+    ``triangles (F, 3)`` (the kernels read the corners through the triangles: gathering
+    ``(F, 3, 2)`` corners first costs more than the scan on a 100k-triangle skin)."""
     width, height = int(size[0]), int(size[1])
-    xy = np.ascontiguousarray(corner_xy, np.float64)
-    z = np.ascontiguousarray(corner_depth, np.float64)
+    xy = np.ascontiguousarray(xy, np.float64)
+    z = np.ascontiguousarray(depth, np.float64)
+    tris = np.ascontiguousarray(triangles, np.int64)
     # non-finite corners are skipped in the scan itself
-    ok = np.ones(len(xy), bool) if enabled is None else np.ascontiguousarray(enabled, bool)
-    triangle = np.full((height, width), -1, np.int32)
-    bary = np.zeros((height, width, 3), np.float32)
-    _scan(xy, z, ok, triangle, bary, np.full((height, width), np.inf))
-    return Raster(triangle, bary)
+    ok = np.ones(len(tris), bool) if enabled is None else np.ascontiguousarray(enabled, bool)
+    extent = np.empty(4, np.int64)
+    _extent(xy, z, tris, ok, width, height, extent)
+    x0, x1, y0, y1 = (int(v) for v in extent)
+    h, w = max(y1 - y0 + 1, 0), max(x1 - x0 + 1, 0)
+    triangle = np.full((h, w), -1, np.int32)
+    bary = np.zeros((h, w, 3), np.float32)
+    if h and w:
+        _scan(xy, z, tris, ok, triangle, bary, np.full((h, w), np.inf), y0, x0)
+    return Raster(triangle, bary, (y0, x0) if h and w else (0, 0), (height, width))
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan(xy, z, ok, triangle, bary, zbuf):  # pragma: no cover - compiled
+def _drawable(xy, z, tri):  # pragma: no cover - compiled
+    """Whether the triangle of vertices ``tri`` has finite corners, depths and a
+    non-degenerate area; and the area."""
+    a, b, c = tri[0], tri[1], tri[2]
+    area = (xy[b, 0] - xy[a, 0]) * (xy[c, 1] - xy[a, 1]) - (xy[b, 1] - xy[a, 1]) * (xy[c, 0] - xy[a, 0])
+    good = np.isfinite(area) and np.isfinite(z[a] + z[b] + z[c]) and abs(area) > 1e-12
+    return good, area
+
+
+@numba.njit(cache=True, nogil=True)
+def _extent(xy, z, tris, ok, width, height, out):  # pragma: no cover - compiled
+    """``(x0, x1, y0, y1)`` of the pixel centres any drawable triangle's bounding box holds
+    (inclusive, clipped to the image; ``x1 < x0`` when there are none)."""
+    x0, y0, x1, y1 = width, height, -1, -1
+    for t in range(tris.shape[0]):
+        if not ok[t] or not _drawable(xy, z, tris[t])[0]:
+            continue
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        x0 = min(x0, max(int(np.ceil(min(xy[a, 0], xy[b, 0], xy[c, 0]) - 0.5)), 0))
+        x1 = max(x1, min(int(np.floor(max(xy[a, 0], xy[b, 0], xy[c, 0]) - 0.5)), width - 1))
+        y0 = min(y0, max(int(np.ceil(min(xy[a, 1], xy[b, 1], xy[c, 1]) - 0.5)), 0))
+        y1 = max(y1, min(int(np.floor(max(xy[a, 1], xy[b, 1], xy[c, 1]) - 0.5)), height - 1))
+    out[0], out[1], out[2], out[3] = x0, x1, y0, y1
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan(xy, z, tris, ok, triangle, bary, zbuf, oy, ox):  # pragma: no cover - compiled
     """Every enabled triangle over the pixel centres in its bounding box, nearest kept.
 
-    Compiled: a production skin has ~100k triangles of a few pixels each, where
-    per-triangle work in numpy costs more than the pixels themselves. Ties in depth go
-    to the later triangle.
+    The buffers hold the window of the image from pixel ``(oy, ox)``. Compiled: a
+    production skin has ~100k triangles of a few pixels each, where per-triangle work in
+    numpy costs more than the pixels themselves. Ties in depth go to the later triangle.
     """
     height, width = zbuf.shape
-    for t in range(xy.shape[0]):
+    for t in range(tris.shape[0]):
         if not ok[t]:
             continue
-        ax, ay = xy[t, 0, 0], xy[t, 0, 1]
-        bx, by = xy[t, 1, 0], xy[t, 1, 1]
-        cx, cy = xy[t, 2, 0], xy[t, 2, 1]
-        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-        if not (np.isfinite(area) and np.isfinite(z[t, 0] + z[t, 1] + z[t, 2])) or abs(area) <= 1e-12:
+        good, area = _drawable(xy, z, tris[t])
+        if not good:
             continue
+        i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+        ax, ay = xy[i0, 0] - ox, xy[i0, 1] - oy
+        bx, by = xy[i1, 0] - ox, xy[i1, 1] - oy
+        cx, cy = xy[i2, 0] - ox, xy[i2, 1] - oy
+        z0, z1, z2 = z[i0], z[i1], z[i2]
         x0 = max(int(np.ceil(min(ax, bx, cx) - 0.5)), 0)
         x1 = min(int(np.floor(max(ax, bx, cx) - 0.5)), width - 1)
         y0 = max(int(np.ceil(min(ay, by, cy) - 0.5)), 0)
@@ -91,7 +179,7 @@ def _scan(xy, z, ok, triangle, bary, zbuf):  # pragma: no cover - compiled
                 w0 = 1.0 - w1 - w2
                 if w0 < -1e-9 or w1 < -1e-9 or w2 < -1e-9:
                     continue
-                depth = w0 * z[t, 0] + w1 * z[t, 1] + w2 * z[t, 2]
+                depth = w0 * z0 + w1 * z1 + w2 * z2
                 if depth <= zbuf[py, px]:
                     zbuf[py, px] = depth
                     triangle[py, px] = t
@@ -100,14 +188,23 @@ def _scan(xy, z, ok, triangle, bary, zbuf):  # pragma: no cover - compiled
                     bary[py, px, 2] = w2
 
 
-def interpolate(raster: Raster, corner_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def interpolate(raster: Raster, corner_values: np.ndarray, window: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Interpolate per-corner values ``(F, 3, C)`` at the covered pixels.
 
-    Returns ``(values (M, C), flat pixel indices (M,))`` of the ``M`` covered pixels.
+    Returns ``(values (M, C), flat pixel indices (M,))`` of the ``M`` covered pixels, in
+    the full image (``window``: in the raster's window).
     """
-    flat_tri = raster.triangle.ravel()
+    flat_tri = raster.window_triangle.ravel()
     pix = np.flatnonzero(flat_tri >= 0)
-    vals = mix_corners(flat_tri[pix], raster.barycentric.reshape(-1, 3)[pix], corner_values)
+    cv = np.asarray(corner_values, np.float64)
+    flat = np.ascontiguousarray(cv.reshape(cv.shape[0], 3, -1))
+    vals = np.empty((len(pix), flat.shape[2]))
+    _mix_at(pix, flat_tri, raster.window_barycentric.reshape(-1, 3), flat, vals)
+    vals = vals.reshape((len(pix),) + cv.shape[2:])
+    if not window and pix.size:
+        rows, cols = np.divmod(pix, raster.window_triangle.shape[1])
+        pix = (rows + raster.origin[0]) * raster.shape[1] + cols + raster.origin[1]
     return vals, pix
 
 
@@ -150,6 +247,18 @@ def _mix_vertices(tri, beta, triangles, values, out):  # pragma: no cover - comp
 
 
 @numba.njit(cache=True, nogil=True)
+def _mix_at(pix, flat_tri, flat_beta, corner_values, out):  # pragma: no cover - compiled
+    """:func:`_mix` at the pixels ``pix`` of flat raster arrays (no gathered copies)."""
+    for m in range(pix.shape[0]):
+        p = pix[m]
+        t = flat_tri[p]
+        b0, b1, b2 = np.float64(flat_beta[p, 0]), np.float64(flat_beta[p, 1]), np.float64(flat_beta[p, 2])
+        for c in range(out.shape[1]):
+            out[m, c] = (b0 * corner_values[t, 0, c] + b1 * corner_values[t, 1, c]
+                         + b2 * corner_values[t, 2, c])
+
+
+@numba.njit(cache=True, nogil=True)
 def _mix(tri, beta, corner_values, out):  # pragma: no cover - compiled
     for m in range(tri.shape[0]):
         t = tri[m]
@@ -175,9 +284,16 @@ def warp_texture(raster: Raster, corner_texel: np.ndarray, texture: np.ndarray) 
     -------
     (H, W) float32 image; uncovered pixels are 0 (use ``raster.covered``).
     """
-    h, w = raster.triangle.shape
+    out = np.zeros(raster.shape, np.float32)
+    out[raster.window] = warp_window(raster, corner_texel, texture)
+    return out
+
+
+def warp_window(raster: Raster, corner_texel: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """:func:`warp_texture` over the raster's window only: ``(h, w)`` float32."""
+    h, w = raster.window_triangle.shape
     out = np.zeros(h * w, np.float32)
-    vals, pix = interpolate(raster, corner_texel)
+    vals, pix = interpolate(raster, corner_texel, window=True)
     if pix.size:
         out[pix] = sample_image(texture, vals)
     return out.reshape(h, w)
