@@ -24,6 +24,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
@@ -314,67 +315,85 @@ class BodySurface:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Exact float64 hit of rays ``(n, 3)`` on ``tri`` ``(n,)`` (``-1``: none) or near it.
 
-        Returns triangle (``-1`` where none solves), barycentrics and distance (``NaN``
-        and ``inf`` there), and how far outside its triangle each solve is.
+        Each ray is solved on its triangle and, while the solve lies outside it, walked
+        across the edge opposite its most negative barycentric (at most ``_MAX_HOPS``
+        edges, and only while the solve improves). Returns triangle (``-1`` where none
+        solves), barycentrics and distance (``NaN`` and ``inf`` there), and how far
+        outside its triangle each solve is. One compiled loop per ray: the tracker walks
+        every visible skin vertex each frame.
         """
-        tri = tri.copy()
-        s, bary = _moller_trumbore(o, d, self.vertices[self.triangles[tri]])
-        worst = _badness(s, bary)
-        worst[tri < 0] = np.inf
-        todo = np.flatnonzero((worst > _BARY_SLACK) & (tri >= 0))
-        for _ in range(_MAX_HOPS):
-            if len(todo) == 0:
-                break
-            corner = np.argmin(np.where(np.isfinite(bary[todo]), bary[todo], -np.inf), axis=1)
-            nb = self.edge_neighbors[tri[todo], corner]
-            has = nb >= 0
-            todo, nb = todo[has], nb[has]
-            s2, b2 = _moller_trumbore(o[todo], d[todo], self.vertices[self.triangles[nb]])
-            w2 = _badness(s2, b2)
-            better = w2 < worst[todo]
-            idx = todo[better]
-            tri[idx], s[idx], bary[idx], worst[idx] = nb[better], s2[better], b2[better], w2[better]
-            todo = idx[w2[better] > _BARY_SLACK]
-        bad = ~np.isfinite(worst)
-        tri[bad] = -1
-        s[bad] = np.inf
-        bary[bad] = np.nan
-        return tri, bary, np.maximum(s, 0.0), worst
+        n = len(tri)
+        out_tri = np.asarray(tri, np.int64).copy()
+        bary = np.empty((n, 3))
+        s = np.empty(n)
+        worst = np.empty(n)
+        _walk(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64), self.vertices,
+              self.triangles, self.edge_neighbors, _BARY_SLACK, _MAX_HOPS, out_tri, bary, s, worst)
+        return out_tri, bary, s, worst
 
 
-def _moller_trumbore(
-    o: np.ndarray, d: np.ndarray, corners: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Ray parameter ``(n,)`` and barycentrics ``(n, 3)`` of rays on triangles ``(n, 3, 3)``.
-
-    Non-finite where the ray is parallel to the triangle's plane.
-    """
-    v0 = corners[:, 0]
-    e1 = (corners[:, 1] - v0).T
-    e2 = (corners[:, 2] - v0).T
-    dt = d.T
-    sv = (o - v0).T
-    p = _cross3(dt, e2)
-    q = _cross3(sv, e1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / (e1[0] * p[0] + e1[1] * p[1] + e1[2] * p[2])
-        b1 = (sv[0] * p[0] + sv[1] * p[1] + sv[2] * p[2]) * inv
-        b2 = (dt[0] * q[0] + dt[1] * q[1] + dt[2] * q[2]) * inv
-        s = (e2[0] * q[0] + e2[1] * q[1] + e2[2] * q[2]) * inv
-    return s, np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve_on(o, d, vertices, corners, out):  # pragma: no cover - compiled
+    """Möller–Trumbore of one ray on the triangle of vertex indices ``corners``: writes the
+    barycentrics to ``out (3,)`` and returns the ray parameter (non-finite when parallel)."""
+    v0, v1, v2 = vertices[corners[0]], vertices[corners[1]], vertices[corners[2]]
+    e1x, e1y, e1z = v1[0] - v0[0], v1[1] - v0[1], v1[2] - v0[2]
+    e2x, e2y, e2z = v2[0] - v0[0], v2[1] - v0[1], v2[2] - v0[2]
+    sx, sy, sz = o[0] - v0[0], o[1] - v0[1], o[2] - v0[2]
+    px, py, pz = d[1] * e2z - d[2] * e2y, d[2] * e2x - d[0] * e2z, d[0] * e2y - d[1] * e2x
+    qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+    inv = 1.0 / (e1x * px + e1y * py + e1z * pz)
+    b1 = (sx * px + sy * py + sz * pz) * inv
+    b2 = (d[0] * qx + d[1] * qy + d[2] * qz) * inv
+    out[0], out[1], out[2] = 1.0 - b1 - b2, b1, b2
+    return (e2x * qx + e2y * qy + e2z * qz) * inv
 
 
-def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cross product of component-major vectors ``(3, n)``."""
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _badness(s: np.ndarray, bary: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _outside(s, bary):  # pragma: no cover - compiled
     """How far a solve is outside its triangle (``<= 0`` inside); ``inf`` if non-finite."""
-    lo = np.minimum(np.minimum(bary[:, 0], bary[:, 1]), bary[:, 2])  # NaN propagates
-    w = np.maximum(-lo, 0.0)
-    w[~(np.isfinite(s) & np.isfinite(lo))] = np.inf
-    return w
+    lo = min(min(bary[0], bary[1]), bary[2])
+    if not (np.isfinite(s) and np.isfinite(lo)):
+        return np.inf
+    return max(-lo, 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _walk(o, d, vertices, triangles, neighbors, slack, max_hops, tri, bary, s,
+          worst):  # pragma: no cover - compiled
+    """:meth:`BodySurface._refine` per ray (``tri`` is updated in place)."""
+    b2 = np.empty(3)
+    for i in range(tri.shape[0]):
+        t = tri[i]
+        if t < 0:
+            s[i], worst[i] = np.inf, np.inf
+            bary[i, 0] = bary[i, 1] = bary[i, 2] = np.nan
+            continue
+        s[i] = _solve_on(o[i], d[i], vertices, triangles[t], bary[i])
+        worst[i] = _outside(s[i], bary[i])
+        for _ in range(max_hops):
+            if not worst[i] > slack:
+                break
+            corner = 0  # the most negative barycentric (a non-finite one first)
+            low = bary[i, 0] if np.isfinite(bary[i, 0]) else -np.inf
+            for k in range(1, 3):
+                v = bary[i, k] if np.isfinite(bary[i, k]) else -np.inf
+                if v < low:
+                    corner, low = k, v
+            nb = neighbors[t, corner]
+            if nb < 0:
+                break
+            s2 = _solve_on(o[i], d[i], vertices, triangles[nb], b2)
+            w2 = _outside(s2, b2)
+            if not w2 < worst[i]:
+                break
+            t, s[i], worst[i] = nb, s2, w2
+            bary[i, 0], bary[i, 1], bary[i, 2] = b2[0], b2[1], b2[2]
+        if not np.isfinite(worst[i]):
+            t, s[i] = -1, np.inf
+            bary[i, 0] = bary[i, 1] = bary[i, 2] = np.nan
+        tri[i] = t
+        s[i] = max(s[i], 0.0)
 
 
 def _edge_neighbors(triangles: np.ndarray) -> np.ndarray:
