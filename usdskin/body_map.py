@@ -306,12 +306,7 @@ def image_samples(
     camera: PinholeCamera, surface: BodySurface, tolerance: float = OCCLUSION_TOLERANCE
 ) -> ImageSamples:
     """The visible vertices' ``ũ_t`` and 3D points, triangulated, once per frame and camera."""
-    key = (
-        "body_map.image_samples", np.asarray(camera.camera_to_world, np.float64).tobytes(),
-        camera.focal_length, camera.horizontal_aperture, camera.vertical_aperture,
-        camera.horizontal_aperture_offset, camera.vertical_aperture_offset,
-        camera.width, camera.height, tolerance,
-    )
+    key = ("body_map.image_samples", camera.key, tolerance)
 
     def build() -> ImageSamples:
         idx = visible_vertices(camera, surface, tolerance)

@@ -32,9 +32,9 @@ from embreex.mesh_construction import TriangleMesh
 from .errors import ShotError
 
 #: Barycentric slack beyond which a refined hit is moved to the neighbouring triangle.
-_BARY_SLACK = 1e-12
+BARY_SLACK = 1e-12
 #: How many edge hops the refinement may take away from embree's triangle.
-_MAX_HOPS = 8
+MAX_HOPS = 8
 #: How far (in float32 ulps of the scene's size) the crack-guard ray runs beside each ray.
 _ASIDE_ULPS = 256.0
 #: Per-surface memo entries kept (e.g. one per camera that looked at this frame).
@@ -74,7 +74,7 @@ class RayHits:
 
 
 class BodySurface:
-    """One frame of the body: a triangle mesh with its BVH, built once.
+    """One frame of the body: a triangle mesh with its BVH, built on the first ray cast.
 
     Parameters
     ----------
@@ -115,18 +115,28 @@ class BodySurface:
         # float32 is relative: trace about the mesh's centre, not the world origin.
         self._shift = 0.5 * (v.min(axis=0) + v.max(axis=0))
         self._extent = float(np.abs(v - self._shift).max()) or 1.0
-        self._scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(
-            scene=self._scene,
-            vertices=np.ascontiguousarray(v - self._shift, dtype=np.float32),
-            indices=np.ascontiguousarray(f, dtype=np.int32),
-        )
-        # Embree commits lazily on the first query; do it now so build cost stays here.
-        self._scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+        self._bvh: rtcore_scene.EmbreeScene | None = None
         self._face_normals: np.ndarray | None = None
         self._vertex_normals: np.ndarray | None = None
         self._neighbors: np.ndarray | None = None
         self._memo: dict[Hashable, Any] = {}
+
+    @property
+    def _scene(self) -> rtcore_scene.EmbreeScene:
+        """Embree's BVH of the surface, built on the first query that needs it: the tracker
+        answers most of its queries from the body as the camera sees it
+        (:mod:`usdskin.body_view`), and a frame that never casts skips the build."""
+        if self._bvh is None:
+            scene = rtcore_scene.EmbreeScene()
+            TriangleMesh(
+                scene=scene,
+                vertices=np.ascontiguousarray(self.vertices - self._shift, dtype=np.float32),
+                indices=np.ascontiguousarray(self.triangles, dtype=np.int32),
+            )
+            # Embree commits lazily on the first query; do it here so the build is timed here.
+            scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+            self._bvh = scene
+        return self._bvh
 
     # ------------------------------------------------------------------ geometry
 
@@ -236,10 +246,10 @@ class BodySurface:
                 for off in (0.0, _ASIDE_ULPS * 2.0**-24)
             ]
             t1, b1, s1, w1 = self._refine(og, dg, first[0])
-            ok1 = (t1 >= 0) & (w1 <= _BARY_SLACK)
+            ok1 = (t1 >= 0) & (w1 <= BARY_SLACK)
             other = np.flatnonzero((first[1] != first[0]) & (first[1] != t1))
             t2, b2, s2, w2 = self._refine(og[other], dg[other], first[1][other])
-            take = ((t2 >= 0) & (w2 <= _BARY_SLACK)) & (~ok1[other] | (s2 < s1[other]))
+            take = ((t2 >= 0) & (w2 <= BARY_SLACK)) & (~ok1[other] | (s2 < s1[other]))
             sel = other[take]
             t1[sel], b1[sel], s1[sel] = t2[take], b2[take], s2[take]
             tri[good], bary[good], dist[good] = t1, b1, s1
@@ -274,15 +284,18 @@ class BodySurface:
             out[good] = np.asarray(hit) >= 0
         return out
 
-    def raycast_near(self, origins: np.ndarray, directions: np.ndarray, start: np.ndarray) -> RayHits:
+    def raycast_near(self, origins: np.ndarray, directions: np.ndarray, start: np.ndarray,
+                     cast: Callable[[np.ndarray], RayHits] | None = None) -> RayHits:
         """The hit of each ray on the surface near triangle ``start (N,)``, else its first hit.
 
         Tracking moves a point a pixel or two a frame, so its ray nearly always meets its
         last triangle or one a few edges away: walking there over the mesh (the same exact
         float64 solve :meth:`raycast` refines with) replaces a BVH traversal. Rays the walk
-        does not land (``start`` ``-1``, a border, a jump across the body) are cast. The
-        walk finds the vertex's own surface, not an occluder in front of it: occlusion is
-        for the caller's visibility test.
+        does not land (``start`` ``-1``, a border, a jump across the body) are cast:
+        ``cast(rows)`` gives the first hits of those rows (default: :meth:`raycast`; the
+        tracker answers them from :mod:`usdskin.body_view`). The walk finds the vertex's
+        own surface, not an occluder in front of it: occlusion is for the caller's
+        visibility test.
         """
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
@@ -292,11 +305,11 @@ class BodySurface:
         good = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (start >= 0)
         tri = np.where(good, start, -1)
         t, bary, dist, worst = self._refine(o, np.where(good[:, None], d, 0.0), tri)
-        landed = good & (t >= 0) & (worst <= _BARY_SLACK)
+        landed = good & (t >= 0) & (worst <= BARY_SLACK)
         rest = np.flatnonzero(~landed)
         if len(rest):
-            cast = self.raycast(o[rest], d[rest])
-            t[rest], bary[rest], dist[rest] = cast.triangle, cast.barycentric, cast.distance
+            hits = cast(rest) if cast is not None else self.raycast(o[rest], d[rest])
+            t[rest], bary[rest], dist[rest] = hits.triangle, hits.barycentric, hits.distance
         t[~np.isfinite(dist)] = -1
         pts = np.full((len(o), 3), np.nan)
         hit = t >= 0
@@ -316,7 +329,7 @@ class BodySurface:
         """Exact float64 hit of rays ``(n, 3)`` on ``tri`` ``(n,)`` (``-1``: none) or near it.
 
         Each ray is solved on its triangle and, while the solve lies outside it, walked
-        across the edge opposite its most negative barycentric (at most ``_MAX_HOPS``
+        across the edge opposite its most negative barycentric (at most ``MAX_HOPS``
         edges, and only while the solve improves). Returns triangle (``-1`` where none
         solves), barycentrics and distance (``NaN`` and ``inf`` there), and how far
         outside its triangle each solve is. One compiled loop per ray: the tracker walks
@@ -328,7 +341,7 @@ class BodySurface:
         s = np.empty(n)
         worst = np.empty(n)
         _walk(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64), self.vertices,
-              self.triangles, self.edge_neighbors, _BARY_SLACK, _MAX_HOPS, out_tri, bary, s, worst)
+              self.triangles, self.edge_neighbors, BARY_SLACK, MAX_HOPS, out_tri, bary, s, worst)
         return out_tri, bary, s, worst
 
 
@@ -359,38 +372,56 @@ def _outside(s, bary):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def walk_to_ray(o, d, t, vertices, triangles, neighbors, slack, max_hops, bary,
+                strict=True):  # pragma: no cover - compiled
+    """For compiled callers: the ray ``o + s d`` solved on triangle ``t`` and walked across
+    the edge opposite its most negative barycentric (at most ``max_hops`` edges): while
+    that improves the solve (``strict``), or until it lands whatever the solves on the way
+    (``strict=False``, for a walk that may have to go round a fold). Writes the barycentrics
+    of the best solve to ``bary (3,)``; returns ``(triangle, s, outside, border)``: how far
+    outside its triangle the solve is (``<= slack``: landed; ``inf``: no finite solve) and
+    whether the walk stopped at the mesh's border.
+    """
+    b2 = np.empty(3)
+    s = _solve_on(o, d, vertices, triangles[t], bary)
+    worst = _outside(s, bary)
+    at, w_at = t, worst  # where the walk is (``strict``: always the best so far)
+    b_at = bary.copy()
+    for _ in range(max_hops):
+        if not w_at > slack:
+            break
+        corner = 0  # the most negative barycentric (a non-finite one first)
+        low = b_at[0] if np.isfinite(b_at[0]) else -np.inf
+        for k in range(1, 3):
+            v = b_at[k] if np.isfinite(b_at[k]) else -np.inf
+            if v < low:
+                corner, low = k, v
+        nb = neighbors[at, corner]
+        if nb < 0:
+            return t, s, worst, True
+        s2 = _solve_on(o, d, vertices, triangles[nb], b2)
+        w2 = _outside(s2, b2)
+        if w2 < worst:
+            t, s, worst = nb, s2, w2
+            bary[0], bary[1], bary[2] = b2[0], b2[1], b2[2]
+        elif strict:
+            break
+        at, w_at = nb, w2
+        b_at[0], b_at[1], b_at[2] = b2[0], b2[1], b2[2]
+    return t, s, worst, False
+
+
+@numba.njit(cache=True, nogil=True)
 def _walk(o, d, vertices, triangles, neighbors, slack, max_hops, tri, bary, s,
           worst):  # pragma: no cover - compiled
     """:meth:`BodySurface._refine` per ray (``tri`` is updated in place)."""
-    b2 = np.empty(3)
     for i in range(tri.shape[0]):
         t = tri[i]
-        if t < 0:
-            s[i], worst[i] = np.inf, np.inf
-            bary[i, 0] = bary[i, 1] = bary[i, 2] = np.nan
-            continue
-        s[i] = _solve_on(o[i], d[i], vertices, triangles[t], bary[i])
-        worst[i] = _outside(s[i], bary[i])
-        for _ in range(max_hops):
-            if not worst[i] > slack:
-                break
-            corner = 0  # the most negative barycentric (a non-finite one first)
-            low = bary[i, 0] if np.isfinite(bary[i, 0]) else -np.inf
-            for k in range(1, 3):
-                v = bary[i, k] if np.isfinite(bary[i, k]) else -np.inf
-                if v < low:
-                    corner, low = k, v
-            nb = neighbors[t, corner]
-            if nb < 0:
-                break
-            s2 = _solve_on(o[i], d[i], vertices, triangles[nb], b2)
-            w2 = _outside(s2, b2)
-            if not w2 < worst[i]:
-                break
-            t, s[i], worst[i] = nb, s2, w2
-            bary[i, 0], bary[i, 1], bary[i, 2] = b2[0], b2[1], b2[2]
-        if not np.isfinite(worst[i]):
-            t, s[i] = -1, np.inf
+        if t >= 0:
+            t, s[i], worst[i], _ = walk_to_ray(o[i], d[i], t, vertices, triangles, neighbors, slack, max_hops,
+                                               bary[i])
+        if t < 0 or not np.isfinite(worst[i]):
+            t, s[i], worst[i] = -1, np.inf, np.inf
             bary[i, 0] = bary[i, 1] = bary[i, 2] = np.nan
         tri[i] = t
         s[i] = max(s[i], 0.0)

@@ -33,6 +33,13 @@ class PinholeCamera:
     height: int
 
     @property
+    def key(self) -> tuple:
+        """A hashable identity of this camera (pose, lens and plate size), for per-frame memos."""
+        return (np.asarray(self.camera_to_world, np.float64).tobytes(), self.focal_length,
+                self.horizontal_aperture, self.vertical_aperture, self.horizontal_aperture_offset,
+                self.vertical_aperture_offset, self.width, self.height)
+
+    @property
     def world_to_camera(self) -> np.ndarray:
         return np.linalg.inv(self.camera_to_world)
 

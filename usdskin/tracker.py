@@ -23,6 +23,7 @@ import numpy as np
 
 from .body_map import lift
 from .body_surface import BodySurface
+from .body_view import body_view
 from .camera import PinholeCamera, world_jacobian
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
@@ -224,7 +225,10 @@ class SkinTracker:
             idx = np.flatnonzero(visible)
             with times("body map"):
                 # each point's own surface, walked to from its last triangle (a cast where that fails)
-                ray = body.raycast_near(*cam.rays(uv_t[idx]), self._anchor_tri[idx])
+                uv_lift = uv_t[idx]
+                view = body_view(body, cam)
+                ray = body.raycast_near(*cam.rays(uv_lift), self._anchor_tri[idx],
+                                        cast=lambda rows: view.first_hits(uv_lift[rows]))
                 near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.hit
                 if self.config.body_map == "raycast":
                     m, mvalid = ray.points, ray.hit
@@ -312,7 +316,7 @@ class SkinTracker:
         vis = (depth > 0) & cam.in_frame(uv, PLATE_MARGIN_PX) & facing
         if vis.any():
             idx = np.flatnonzero(vis)
-            vis[idx] = ~body.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
+            vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE)
         return vis
 
     @staticmethod
