@@ -30,6 +30,7 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 from .errors import ShotError
+from .raster import mix_vertices
 
 #: Barycentric slack beyond which a refined hit is moved to the neighbouring triangle.
 BARY_SLACK = 1e-12
@@ -184,10 +185,11 @@ class BodySurface:
         bary = np.asarray(barycentric, dtype=np.float64).reshape(-1, 3)
         if len(tri) != len(bary):
             raise ValueError(f"{len(tri)} triangles but {len(bary)} barycentric rows")
-        out = np.full((len(tri), 3), np.nan)
         ok = tri >= 0
-        corners = self.vertices[self.triangles[tri[ok]]]  # (n, 3 corners, 3)
-        out[ok] = np.einsum("nk,nkd->nd", bary[ok], corners)
+        if ok.all():  # the tracker's case, every frame: no masked copies
+            return mix_vertices(tri, bary, self.triangles, self.vertices)
+        out = np.full((len(tri), 3), np.nan)
+        out[ok] = mix_vertices(tri[ok], bary[ok], self.triangles, self.vertices)
         return out
 
     def memo(self, key: Hashable, build: Callable[[], Any]) -> Any:
@@ -311,9 +313,8 @@ class BodySurface:
             hits = cast(rest) if cast is not None else self.raycast(o[rest], d[rest])
             t[rest], bary[rest], dist[rest] = hits.triangle, hits.barycentric, hits.distance
         t[~np.isfinite(dist)] = -1
-        pts = np.full((len(o), 3), np.nan)
         hit = t >= 0
-        pts[hit] = o[hit] + dist[hit, None] * d[hit]
+        pts = o + np.where(hit, dist, np.nan)[:, None] * d  # NaN rows for the misses
         return RayHits(triangle=t, barycentric=np.where(hit[:, None], bary, np.nan), points=pts,
                        distance=np.where(hit, dist, np.inf))
 
