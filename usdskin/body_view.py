@@ -21,7 +21,7 @@ A frame whose body reaches behind the camera is answered by embree alone.
 
 Measured on the benchmark shot, hand-grasping and ``public_forearm``: the same
 visibility for every vertex and frame as embree, points equal to float32 rounding, and
-the BVH built in 2 of those 90 frames (one undecided vertex each).
+no BVH built in any of those 90 frames.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ class BodyView:
         tri_front = in_front[body.triangles].all(axis=1)
         #: every triangle is in front of the camera, so the z-buffer holds the first hits
         self.complete = bool(tri_front.all())
-        self.raster = rasterize_mesh(uv, depth, body.triangles, (camera.width, camera.height), tri_front)
+        self.raster = rasterize_mesh(uv, depth, body.triangles, (camera.width, camera.height), tri_front,
+                                     barycentric=False)
         #: how many queries were left to embree (undecided here)
         self.fallbacks = 0
 
@@ -128,6 +129,17 @@ def _candidates(window_tri, oy, ox, width, height, u, v, out):  # pragma: no cov
 
 
 @numba.njit(cache=True, nogil=True)
+def _nearest_corner(center, d, vertices, corners):  # pragma: no cover - compiled
+    """The smallest ray parameter ``(v - center)·d`` over a triangle's corners: a lower
+    bound of where the ray ``center + s d`` (unit ``d``) can cross the triangle."""
+    lo = np.inf
+    for k in range(3):
+        v = vertices[corners[k]]
+        lo = min(lo, (v[0] - center[0]) * d[0] + (v[1] - center[1]) * d[1] + (v[2] - center[2]) * d[2])
+    return lo
+
+
+@numba.njit(cache=True, nogil=True)
 def _occlusion(center, targets, uv, window_tri, oy, ox, width, height, vertices, triangles, neighbors,
                tolerance, state):  # pragma: no cover - compiled
     """Per target: ``_HIT`` when a surface crosses the segment from ``center`` before
@@ -152,6 +164,10 @@ def _occlusion(center, targets, uv, window_tri, oy, ox, width, height, vertices,
         reach = length * (1.0 - tolerance)
         result = _CLEAR
         for k in range(n):
+            # a triangle none of whose corners comes nearer along the ray than `reach` cannot
+            # cross it before: the target's own surface, nearly always
+            if _nearest_corner(center, d, vertices, triangles[cand[k]]) >= reach:
+                continue
             t, s, worst, border = walk_to_ray(center, d, cand[k], vertices, triangles, neighbors, BARY_SLACK,
                                               MAX_HOPS, bary, False)
             if worst <= BARY_SLACK:
@@ -178,20 +194,23 @@ def _first_hits(center, dirs, uv, window_tri, oy, ox, width, height, vertices, t
             state[i] = _CLEAR
             continue
         best = np.inf
-        unsure = False
+        unsure = np.inf  # the nearest a surface the walk could not settle may come
         for k in range(n):
+            bound = _nearest_corner(center, dirs[i], vertices, triangles[cand[k]])
+            if bound >= best:
+                continue  # cannot hold a nearer hit
             t, s, worst, border = walk_to_ray(center, dirs[i], cand[k], vertices, triangles, neighbors,
                                               BARY_SLACK, MAX_HOPS, b, False)
             if worst <= BARY_SLACK:
                 if s < 0.0:
-                    unsure = True
+                    unsure = min(unsure, bound)
                 elif s < best:
                     best = s
                     tri[i] = t
                     bary[i, 0], bary[i, 1], bary[i, 2] = b[0], b[1], b[2]
             elif not border:
-                unsure = True  # that surface may hold a nearer hit the walk did not reach
-        if unsure or not np.isfinite(best):
+                unsure = min(unsure, bound)  # that surface may hold a nearer hit the walk missed
+        if unsure < best or not np.isfinite(best):
             tri[i] = -1
             continue
         state[i] = _HIT

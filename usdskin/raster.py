@@ -97,11 +97,13 @@ def rasterize(
 
 def rasterize_mesh(
     xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, size: tuple[int, int],
-    enabled: np.ndarray | None = None,
+    enabled: np.ndarray | None = None, barycentric: bool = True,
 ) -> Raster:
     """:func:`rasterize` of a mesh given per vertex: ``xy (N, 2)`` pixels, ``depth (N,)``,
     ``triangles (F, 3)`` (the kernels read the corners through the triangles: gathering
-    ``(F, 3, 2)`` corners first costs more than the scan on a 100k-triangle skin)."""
+    ``(F, 3, 2)`` corners first costs more than the scan on a 100k-triangle skin).
+    ``barycentric=False``: only the triangles are kept (the raster's barycentrics are
+    then zero), for callers that need no more."""
     width, height = int(size[0]), int(size[1])
     xy = np.ascontiguousarray(xy, np.float64)
     z = np.ascontiguousarray(depth, np.float64)
@@ -113,9 +115,11 @@ def rasterize_mesh(
     x0, x1, y0, y1 = (int(v) for v in extent)
     h, w = max(y1 - y0 + 1, 0), max(x1 - x0 + 1, 0)
     triangle = np.full((h, w), -1, np.int32)
-    bary = np.zeros((h, w, 3), np.float32)
+    bary = np.zeros((h, w, 3) if barycentric else (1, 1, 3), np.float32)
     if h and w:
-        _scan(xy, z, tris, ok, triangle, bary, np.full((h, w), np.inf), y0, x0)
+        _scan(xy, z, tris, ok, triangle, bary, np.full((h, w), np.inf), y0, x0, barycentric)
+    if not barycentric:
+        bary = np.broadcast_to(np.zeros(3, np.float32), (h, w, 3))
     return Raster(triangle, bary, (y0, x0) if h and w else (0, 0), (height, width))
 
 
@@ -146,7 +150,7 @@ def _extent(xy, z, tris, ok, width, height, out):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan(xy, z, tris, ok, triangle, bary, zbuf, oy, ox):  # pragma: no cover - compiled
+def _scan(xy, z, tris, ok, triangle, bary, zbuf, oy, ox, write_bary):  # pragma: no cover - compiled
     """Every enabled triangle over the pixel centres in its bounding box, nearest kept.
 
     The buffers hold the window of the image from pixel ``(oy, ox)``. Compiled: a
@@ -183,9 +187,10 @@ def _scan(xy, z, tris, ok, triangle, bary, zbuf, oy, ox):  # pragma: no cover - 
                 if depth <= zbuf[py, px]:
                     zbuf[py, px] = depth
                     triangle[py, px] = t
-                    bary[py, px, 0] = w0
-                    bary[py, px, 1] = w1
-                    bary[py, px, 2] = w2
+                    if write_bary:
+                        bary[py, px, 0] = w0
+                        bary[py, px, 1] = w1
+                        bary[py, px, 2] = w2
 
 
 def interpolate(raster: Raster, corner_values: np.ndarray, window: bool = False
