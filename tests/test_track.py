@@ -76,3 +76,28 @@ def test_every_selectable_method_tracks(finger, tmp_path, overrides, bound):
     assert all(np.isfinite(r.mm_rmse) for r in rows)
     if bound is not None:
         assert rows[-1].px_rmse < bound * rows[-1].baseline_px_rmse
+
+
+def test_compiled_visibility_and_lift_checks_match_their_definitions():
+    from usdskin.tracker import _facing, _same_distance
+
+    rng = np.random.default_rng(5)
+    center = np.array([0.3, -1.0, 8.0])
+    pts = rng.normal(size=(500, 3))
+    normals = rng.normal(size=(40, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    tri = rng.integers(0, 40, 500)
+    got = np.empty(500, bool)
+    _facing(center, pts, normals, tri, 0.05, got)
+    to_cam = center - pts
+    want = np.einsum("ij,ij->i", normals[tri], to_cam) > 0.05 * np.linalg.norm(to_cam, axis=1)
+    np.testing.assert_array_equal(got, want)
+    assert 0.2 < got.mean() < 0.8
+    hit = pts + rng.normal(scale=0.05, size=pts.shape)
+    hit[:5] = np.nan
+    got = np.empty(500, bool)
+    _same_distance(center, hit, pts, 0.02, got)
+    d_hit, d_anchor = np.linalg.norm(hit - center, axis=1), np.linalg.norm(pts - center, axis=1)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(got, np.abs(d_hit - d_anchor) <= d_anchor * 0.02)
+    assert not got[:5].any() and got.any() and not got.all()

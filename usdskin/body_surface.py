@@ -299,15 +299,14 @@ class BodySurface:
         own surface, not an occluder in front of it: occlusion is for the caller's
         visibility test.
         """
-        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        start = np.asarray(start, np.int64).reshape(-1)
-        good = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (start >= 0)
-        tri = np.where(good, start, -1)
-        t, bary, dist, worst = self._refine(o, np.where(good[:, None], d, 0.0), tri)
-        landed = good & (t >= 0) & (worst <= BARY_SLACK)
+        o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64).reshape(-1, 3))
+        d = np.array(directions, dtype=np.float64).reshape(-1, 3)  # normalised in place below
+        start = np.ascontiguousarray(np.asarray(start, np.int64).reshape(-1))
+        n = len(start)
+        t, bary, dist = np.empty(n, np.int64), np.empty((n, 3)), np.empty(n)
+        landed = np.empty(n, bool)
+        _walk_near(o, d, start, self.vertices, self.triangles, self.edge_neighbors, BARY_SLACK, MAX_HOPS,
+                   t, bary, dist, landed)
         rest = np.flatnonzero(~landed)
         if len(rest):
             hits = cast(rest) if cast is not None else self.raycast(o[rest], d[rest])
@@ -347,9 +346,9 @@ class BodySurface:
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _solve_on(o, d, vertices, corners, out):  # pragma: no cover - compiled
-    """Möller–Trumbore of one ray on the triangle of vertex indices ``corners``: writes the
-    barycentrics to ``out (3,)`` and returns the ray parameter (non-finite when parallel)."""
+def _solve_on(o, d, vertices, corners):  # pragma: no cover - compiled
+    """Möller–Trumbore of one ray on the triangle of vertex indices ``corners``: returns the
+    ray parameter (non-finite when parallel) and the three barycentrics."""
     v0, v1, v2 = vertices[corners[0]], vertices[corners[1]], vertices[corners[2]]
     e1x, e1y, e1z = v1[0] - v0[0], v1[1] - v0[1], v1[2] - v0[2]
     e2x, e2y, e2z = v2[0] - v0[0], v2[1] - v0[1], v2[2] - v0[2]
@@ -359,17 +358,29 @@ def _solve_on(o, d, vertices, corners, out):  # pragma: no cover - compiled
     inv = 1.0 / (e1x * px + e1y * py + e1z * pz)
     b1 = (sx * px + sy * py + sz * pz) * inv
     b2 = (d[0] * qx + d[1] * qy + d[2] * qz) * inv
-    out[0], out[1], out[2] = 1.0 - b1 - b2, b1, b2
-    return (e2x * qx + e2y * qy + e2z * qz) * inv
+    return (e2x * qx + e2y * qy + e2z * qz) * inv, 1.0 - b1 - b2, b1, b2
 
 
 @numba.njit(cache=True, nogil=True)
-def _outside(s, bary):  # pragma: no cover - compiled
+def _outside(s, b0, b1, b2):  # pragma: no cover - compiled
     """How far a solve is outside its triangle (``<= 0`` inside); ``inf`` if non-finite."""
-    lo = min(min(bary[0], bary[1]), bary[2])
+    lo = min(min(b0, b1), b2)
     if not (np.isfinite(s) and np.isfinite(lo)):
         return np.inf
     return max(-lo, 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _lowest(b0, b1, b2):  # pragma: no cover - compiled
+    """The corner of the most negative barycentric (a non-finite one first)."""
+    corner, low = 0, b0 if np.isfinite(b0) else -np.inf
+    v = b1 if np.isfinite(b1) else -np.inf
+    if v < low:
+        corner, low = 1, v
+    v = b2 if np.isfinite(b2) else -np.inf
+    if v < low:
+        corner = 2
+    return corner
 
 
 @numba.njit(cache=True, nogil=True)
@@ -381,35 +392,53 @@ def walk_to_ray(o, d, t, vertices, triangles, neighbors, slack, max_hops, bary,
     (``strict=False``, for a walk that may have to go round a fold). Writes the barycentrics
     of the best solve to ``bary (3,)``; returns ``(triangle, s, outside, border)``: how far
     outside its triangle the solve is (``<= slack``: landed; ``inf``: no finite solve) and
-    whether the walk stopped at the mesh's border.
+    whether the walk stopped at the mesh's border. Scalars only: it runs per ray, and a
+    small array allocated per call cost as much as the solves.
     """
-    b2 = np.empty(3)
-    s = _solve_on(o, d, vertices, triangles[t], bary)
-    worst = _outside(s, bary)
-    at, w_at = t, worst  # where the walk is (``strict``: always the best so far)
-    b_at = bary.copy()
+    s, b0, b1, b2 = _solve_on(o, d, vertices, triangles[t])
+    worst = _outside(s, b0, b1, b2)
+    at, w_at, a0, a1, a2 = t, worst, b0, b1, b2  # where the walk is (``strict``: the best so far)
+    border = False
     for _ in range(max_hops):
         if not w_at > slack:
             break
-        corner = 0  # the most negative barycentric (a non-finite one first)
-        low = b_at[0] if np.isfinite(b_at[0]) else -np.inf
-        for k in range(1, 3):
-            v = b_at[k] if np.isfinite(b_at[k]) else -np.inf
-            if v < low:
-                corner, low = k, v
-        nb = neighbors[at, corner]
+        nb = neighbors[at, _lowest(a0, a1, a2)]
         if nb < 0:
-            return t, s, worst, True
-        s2 = _solve_on(o, d, vertices, triangles[nb], b2)
-        w2 = _outside(s2, b2)
+            border = True
+            break
+        s2, c0, c1, c2 = _solve_on(o, d, vertices, triangles[nb])
+        w2 = _outside(s2, c0, c1, c2)
         if w2 < worst:
-            t, s, worst = nb, s2, w2
-            bary[0], bary[1], bary[2] = b2[0], b2[1], b2[2]
+            t, s, worst, b0, b1, b2 = nb, s2, w2, c0, c1, c2
         elif strict:
             break
-        at, w_at = nb, w2
-        b_at[0], b_at[1], b_at[2] = b2[0], b2[1], b2[2]
-    return t, s, worst, False
+        at, w_at, a0, a1, a2 = nb, w2, c0, c1, c2
+    bary[0], bary[1], bary[2] = b0, b1, b2
+    return t, s, worst, border
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _walk_near(o, d, start, vertices, triangles, neighbors, slack, max_hops, tri, bary, dist,
+               landed):  # pragma: no cover - compiled
+    """:meth:`BodySurface.raycast_near`'s walk: per ray, ``d`` normalised in place, then the
+    walk from ``start`` (rays with a non-finite origin or direction, or no start, do not
+    walk); ``landed`` marks the rays whose walk ended inside a triangle."""
+    for i in range(start.shape[0]):
+        norm = np.sqrt(d[i, 0] * d[i, 0] + d[i, 1] * d[i, 1] + d[i, 2] * d[i, 2])
+        good = start[i] >= 0
+        for c in range(3):
+            d[i, c] = d[i, c] / norm
+            good = good and np.isfinite(o[i, c]) and np.isfinite(d[i, c])
+        landed[i] = False
+        tri[i], dist[i] = -1, np.inf
+        bary[i, 0] = bary[i, 1] = bary[i, 2] = np.nan
+        if not good:
+            continue
+        t, s, worst, _ = walk_to_ray(o[i], d[i], start[i], vertices, triangles, neighbors, slack, max_hops,
+                                     bary[i])
+        if worst <= slack:
+            landed[i] = True
+            tri[i], dist[i] = t, max(s, 0.0)
 
 
 @numba.njit(cache=True, nogil=True)

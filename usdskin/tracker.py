@@ -307,12 +307,11 @@ class SkinTracker:
         """Vertices whose body-surface point is on the plate, facing the camera and unoccluded.
 
         ``projected``: ``cam.project`` of the body-surface points, when the caller has it."""
-        pts = self._anchor_points(body, anchor_pts)
+        pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
         uv, depth = projected if projected is not None else cam.project(pts)
-        to_cam = cam.center - pts
-        dist = np.linalg.norm(to_cam, axis=1)
-        normals = body.face_normals[self._anchor_tri]
-        facing = np.einsum("ij,ij->i", normals, to_cam) > MIN_VIEW_COSINE * dist
+        facing = np.empty(len(pts), bool)
+        _facing(cam.center, pts, body.face_normals, np.ascontiguousarray(self._anchor_tri, np.int64),
+                MIN_VIEW_COSINE, facing)
         vis = (depth > 0) & cam.in_frame(uv, PLATE_MARGIN_PX) & facing
         if vis.any():
             idx = np.flatnonzero(vis)
@@ -322,10 +321,10 @@ class SkinTracker:
     @staticmethod
     def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray) -> np.ndarray:
         """A lifted point must be the vertex's own surface, not an occluder or a far side."""
-        d_hit = np.linalg.norm(hit_pts - cam.center, axis=1)
-        d_anchor = np.linalg.norm(anchor_pts - cam.center, axis=1)
-        with np.errstate(invalid="ignore"):
-            return np.abs(d_hit - d_anchor) <= d_anchor * OCCLUSION_TOLERANCE * 2.0
+        out = np.empty(len(hit_pts), bool)
+        _same_distance(cam.center, np.ascontiguousarray(hit_pts, np.float64),
+                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0, out)
+        return out
 
     @staticmethod
     def _anchor_rest(body: BodySurface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -442,3 +441,25 @@ def _tangent_jacobian(w2c, su, sv, pts, normals, out):  # pragma: no cover - com
         for r in range(2):
             out[i, r, 0] = j[r, 0] * ax + j[r, 1] * ay + j[r, 2] * az
             out[i, r, 1] = j[r, 0] * bx + j[r, 1] * by + j[r, 2] * bz
+
+
+@numba.njit(cache=True, nogil=True)
+def _facing(center, pts, face_normals, tri, min_cos, out):  # pragma: no cover - compiled
+    """Per point: whether its body triangle's normal faces the camera at a cosine above
+    ``min_cos`` (``n · (c - p) > min_cos |c - p|``); one pass instead of four (N, 3) temporaries."""
+    for i in range(pts.shape[0]):
+        tx, ty, tz = center[0] - pts[i, 0], center[1] - pts[i, 1], center[2] - pts[i, 2]
+        dist = np.sqrt(tx * tx + ty * ty + tz * tz)
+        n = face_normals[tri[i]]
+        out[i] = n[0] * tx + n[1] * ty + n[2] * tz > min_cos * dist
+
+
+@numba.njit(cache=True, nogil=True)
+def _same_distance(center, hit_pts, anchor_pts, tolerance, out):  # pragma: no cover - compiled
+    """Per point: ``| |hit - c| - |anchor - c| | <= tolerance |anchor - c|`` (false for NaN)."""
+    for i in range(hit_pts.shape[0]):
+        hx, hy, hz = hit_pts[i, 0] - center[0], hit_pts[i, 1] - center[1], hit_pts[i, 2] - center[2]
+        ax, ay, az = anchor_pts[i, 0] - center[0], anchor_pts[i, 1] - center[1], anchor_pts[i, 2] - center[2]
+        d_hit = np.sqrt(hx * hx + hy * hy + hz * hz)
+        d_anchor = np.sqrt(ax * ax + ay * ay + az * az)
+        out[i] = abs(d_hit - d_anchor) <= d_anchor * tolerance
