@@ -255,7 +255,16 @@ def main_entry() -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    sys.exit(main())
+    code = main()
+    if code == EXIT_INTERRUPTED:
+        # An interrupt can land inside a native library (numba loading a compiled kernel on its
+        # first call), whose half-built objects then complain from their finalisers at
+        # interpreter exit, after the one-line message. The run's own clean-up has already run
+        # as the interrupt unwound, so leave without finalisers.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 # ------------------------------------------------------------------- commands

@@ -125,9 +125,10 @@ def level_problems(plate: np.ndarray, texture_mean: float, plate_mean: float, pi
     the plate over the ``pixels`` the skin covers (as the registration's :class:`Fit` has them)."""
     p = np.asarray(plate, np.float32)
     sample = p[::4, ::4]  # levels of a 1-in-16 sample are plenty for black / blown out
-    if float(np.percentile(sample, 99)) < BLACK_LEVEL:
+    low, high = (float(v) for v in np.percentile(sample, [1, 99]))  # one partition for both
+    if high < BLACK_LEVEL:
         return ["plate is black"]
-    if float(np.percentile(sample, 1)) > WHITE_LEVEL:
+    if low > WHITE_LEVEL:
         return ["plate is blown out"]
     if pixels < MIN_PIXELS:
         return ["no skin on the plate"]
