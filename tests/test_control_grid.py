@@ -176,3 +176,25 @@ def test_the_registration_reports_how_well_it_fits():
     other = textured(SIZE, seed=9)  # another skin altogether
     reg.register(warp, other, pts, np.ones(len(pts), bool), MeshRegistration(grid_px=8.0))
     assert reg.last_fit.agreement < 0.3
+
+
+def test_a_skin_band_thinner_than_the_old_erosion_still_registers():
+    """Skin seen edge-on is a band a few pixels wide on the plate; on the lattice its border
+    pixels take part (an erosion of 2 px, as per-vertex unknowns keep, would leave none)."""
+    tex = textured(SIZE, 3)
+    xs, ys = np.meshgrid(np.linspace(20.0, 140.0, 61), np.linspace(78.0, 81.0, 4))
+    pts = np.stack([xs, ys], -1).reshape(-1, 2)
+    i = np.arange(pts.shape[0]).reshape(4, 61)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+    tris = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    plate = shifted(tex, (1.2, 0.0)).astype(np.float32)
+
+    def warp(u):
+        return synthesize(u, np.ones(len(u)), tris, pts[tris], tex, (SIZE, SIZE))
+
+    reg = MeshRegistrar(tris, len(pts), pts[tris])
+    uv, has_data = reg.register(warp, plate, pts, np.ones(len(pts), bool), MeshRegistration(grid_px=8.0))
+    assert reg.grid is not None
+    middle = (pts[:, 0] > 40) & (pts[:, 0] < 120)
+    assert has_data[middle].all()
+    assert abs(float(np.median((uv - pts)[middle, 0])) - 1.2) < 0.2

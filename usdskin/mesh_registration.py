@@ -46,6 +46,8 @@ _PROBES = 8
 #: Relative residual at which the conjugate-gradient solves stop.
 _CG_TOL = 1e-3
 _CG_MAXITER = 500
+#: Per-vertex unknowns use the pixels 2 px or more inside the skin's mask.
+_ERODE = np.ones((5, 5), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -170,7 +172,14 @@ class MeshRegistrar:
         plate_crop = plate[r0:r1, c0:c1]
         weight = mask_weight(mask, settings.normalize_sigma)  # both images are normalised over the mask
         mov = masked_normalize(plate_crop, mask, settings.normalize_sigma, weight)
-        inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        grid = self.control_grid(uv0, settings.grid_px)
+        # On the lattice every covered pixel takes part, the skin's border too: the border band
+        # is all the plate shows of skin turning away from the camera, and the lattice's cells
+        # pool it with the pixels inside (docs/accuracy.md, "The skin's border"). Per-vertex
+        # unknowns keep the mask eroded by 2 px: a border vertex can have nothing but border
+        # pixels, whose gradients straddle the mask's edge, and without the erosion such
+        # vertices run away (public_forearm 0.34 -> 3.6 px).
+        inner = mask if grid is not None else cv2.erode(mask.astype(np.uint8), _ERODE).astype(bool)
         pix = np.flatnonzero(inner.ravel())
         tri = tri_img.ravel()[pix]
         t = self.triangles
@@ -182,7 +191,6 @@ class MeshRegistrar:
         levels = (float(np.mean(image0.ravel()[pix])), float(np.mean(plate_crop.ravel()[pix])))
         h, w = mask.shape
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
-        grid = self.control_grid(uv0, settings.grid_px)
         if grid is not None:
             ref0 = masked_normalize(image0, mask, settings.normalize_sigma, weight)
             return self._register_on_lattice(grid, ref0, mask, mov, pix, tri, beta, jac, uv0, active,
