@@ -10,7 +10,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUMERICAL_CORE = [
     "usdskin.camera", "usdskin.mesh", "usdskin.raster", "usdskin.reconstruct", "usdskin.body_surface",
-    "usdskin.body_view", "usdskin.banded", "usdskin.control_grid",
+    "usdskin.body_view", "usdskin.banded", "usdskin.control_grid", "usdskin.slide_momentum",
     "usdskin.body_map", "usdskin.drift_correction", "usdskin.mesh_registration", "usdskin.tracker",
     "usdskin.flow", "usdskin.plates", "usdskin.texture", "usdskin.image_io", "usdskin.config",
     "usdskin.frame_quality", "usdskin.checkpoint", "usdskin.timing",

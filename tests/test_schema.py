@@ -51,6 +51,7 @@ FALLBACKS = {
     "skinTracking:gridSpacing": 10.0,
     "skinTracking:refineEdge": 4.0,
     "skinTracking:flowScale": 1.0,
+    "skinTracking:slideMomentum": 0.0,
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
@@ -358,7 +359,7 @@ def test_schema_fallbacks_are_the_tracking_config_defaults():
              "correctionIterations": "correction_iterations", "prediction": "prediction",
              "correction": "correction", "smoothness": "smoothness", "significance": "significance",
              "gridSpacing": "grid_spacing",
-             "refineEdge": "refine_edge", "flowScale": "flow_scale",
+             "refineEdge": "refine_edge", "flowScale": "flow_scale", "slideMomentum": "slide_momentum",
              "landmarks:radius": "landmarks_radius"}
     for attr, field in pairs.items():
         assert props[f"skinTracking:{attr}"].fallback == pytest.approx(getattr(cfg, field)), attr

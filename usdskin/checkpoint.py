@@ -28,9 +28,10 @@ own space, exactly as authored), ``visible (K, N)`` bool, ``confidence (K,)`` fl
 ``stats (K, 3)`` float64 (mean and max correction in pixels, fraction of vertices
 tracked) and ``flags (K,)`` int8 (0 a good frame, 1 flagged, 2 flagged and fell back to
 the body). A state holds the arrays of :meth:`usdskin.tracker.SkinTracker.export_state`
-(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``), one row per vertex the tracker
-works on (the reference's first, then those of :mod:`usdskin.refine`); the previous
-plate is read again from disk.
+(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``, and with ``skinTracking:slideMomentum``
+on the prior's ``momentum_points``, ``momentum_slide``, ``momentum_motion`` and
+``momentum_known``), one row per vertex the tracker works on (the reference's first, then
+those of :mod:`usdskin.refine`); the previous plate is read again from disk.
 
 The fingerprint is the shot's path and the SHA-256 of every layer file the stage uses,
 the output path and ``--no-sublayer``, and for every request its prim, resolved
@@ -57,6 +58,7 @@ import numpy as np
 
 from ._version import __version__
 from .errors import UsageError
+from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
 
 log = logging.getLogger("usdskin")
 
@@ -66,6 +68,8 @@ MANIFEST = "manifest.json"
 #: Default of ``--checkpoint-every``.
 DEFAULT_EVERY = 25
 _STATE_KEYS = ("uv", "visible", "anchor_tri", "anchor_bary")
+#: Saved when the run has them (``slideMomentum`` on; the fingerprint holds the setting).
+_OPTIONAL_STATE_KEYS = MOMENTUM_KEYS
 _CHUNK_KEYS = ("frames", "points", "visible", "confidence", "stats", "flags")
 _SMALL_KEYS = ("frames", "confidence", "stats", "flags")
 
@@ -264,13 +268,13 @@ class Checkpoint:
             st = entry.get("state")
             if not isinstance(st, dict):
                 self._damaged(f"{p.prim}: no tracker state to continue from")
-            p.state = self._npz(st, _STATE_KEYS)
+            p.state = self._npz(st, _STATE_KEYS, _OPTIONAL_STATE_KEYS)
             p.prev_plate_frame = int(st["prev_plate_frame"])
             p.reference = float(st["reference"])
             if p.prev_plate_frame not in p.frames[:done]:
                 self._damaged(f"{p.prim}: previous plate frame {p.prev_plate_frame} was not tracked")
 
-    def _npz(self, ref: dict, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    def _npz(self, ref: dict, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
         name = str(ref.get("file", ""))
         path = os.path.join(self.folder, os.path.basename(name))
         if not os.path.isfile(path):
@@ -280,6 +284,7 @@ class Checkpoint:
         try:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: np.array(data[k]) for k in keys}
+                arrays.update({k: np.array(data[k]) for k in optional if k in data.files})
         except (OSError, ValueError, KeyError) as exc:
             self._damaged(f"{name} unreadable: {exc}")
         return arrays
@@ -339,7 +344,8 @@ class Checkpoint:
             if p.state is not None and 0 < p.done < len(p.frames):
                 name = f"r{i}-state-{p.frames[p.done - 1]}.npz"
                 written.append(name)
-                digest = self._write_npz(name, {k: p.state[k] for k in _STATE_KEYS})
+                saved = _STATE_KEYS + tuple(k for k in _OPTIONAL_STATE_KEYS if k in p.state)
+                digest = self._write_npz(name, {k: p.state[k] for k in saved})
                 entry["state"] = {"file": name, "sha256": digest, "prev_plate_frame": p.prev_plate_frame,
                                   "reference": float(p.reference)}
             if p.done:

@@ -59,6 +59,9 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
                    help="split skin triangles internally to at most PX on the plate (0: off)")
     p.add_argument("--flow-scale", type=float, metavar="S",
                    help="run the flows and the registration at this fraction of the plate's resolution")
+    p.add_argument("--slide-momentum", type=float, metavar="G",
+                   help="motion prior: continue this fraction (0-1) of each vertex's last slide as the "
+                        "body moves on (0: off; 0.7 for fast-sliding skin, docs/accuracy.md)")
     p.add_argument("--grid-spacing", type=float, metavar="PX",
                    help="plate pixels between the registration's lattice nodes on dense meshes "
                         "(0: one per vertex)")
@@ -285,6 +288,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
         flow_scale=args.flow_scale,
         landmarks_model=args.landmarks_model,
         landmarks_radius=args.landmarks_radius,
+        slide_momentum=args.slide_momentum,
         drift_correction=False if args.no_drift_correction else None,
     )
     overrides = dict(PRESETS[args.preset])
@@ -384,6 +388,7 @@ _SETTING_FLAGS = (
     ("significance", "--significance"), ("preset", "--preset"), ("refine_edge", "--refine-edge"),
     ("flow_scale", "--flow-scale"), ("grid_spacing", "--grid-spacing"),
     ("landmarks_model", "--landmarks-model"), ("landmarks_radius", "--landmarks-radius"),
+    ("slide_momentum", "--slide-momentum"),
 )
 
 

@@ -87,6 +87,12 @@ class TrackingConfig:
     landmarks_radius:
         Radius (px of the first plate, along the skin mesh's edges) within which the
         vertices around the bound ones blend towards the margins; ``> 0``.
+    slide_momentum:
+        Gain in ``[0, 1]`` of a motion prior on the slide (:mod:`usdskin.slide_momentum`):
+        each vertex is predicted to continue this fraction of its last frame's slide, as
+        far as the body moves on as it did; ``0``: off (the default). Only used when
+        ``prediction`` is ``body``. It helps skin that slides fast and turns away from the
+        camera, and costs accuracy on noisy plates (docs/accuracy.md measures 0.7).
     """
 
     flow: str = "dis"
@@ -105,6 +111,7 @@ class TrackingConfig:
     flow_scale: float = 1.0
     landmarks_model: str | None = None
     landmarks_radius: float = 12.0
+    slide_momentum: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
@@ -131,6 +138,8 @@ class TrackingConfig:
         if not (0.0 < self.landmarks_radius < float("inf")):
             raise UsageError(f"landmarks radius must be a finite number of px > 0, "
                              f"got {self.landmarks_radius}")
+        if not (0.0 <= self.slide_momentum <= 1.0):
+            raise UsageError(f"slide momentum must be in [0, 1], got {self.slide_momentum}")
         if self.correction_iterations < 1:
             raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
         if self.frame_range is not None:

@@ -255,6 +255,7 @@ class SkinLayerWriter:
         attr("gridSpacing", t.Float, float(config.grid_spacing))
         attr("refineEdge", t.Float, float(config.refine_edge))
         attr("flowScale", t.Float, float(config.flow_scale))
+        attr("slideMomentum", t.Float, float(config.slide_momentum))
         attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
         if prov.landmark_vertices is not None and config.landmarks_model is not None:
             attr("landmarks:vertexIndices", t.IntArray,

@@ -206,6 +206,7 @@ class ShotReader:
             ("grid_spacing", "gridSpacing", float),
             ("refine_edge", "refineEdge", float),
             ("flow_scale", "flowScale", float),
+            ("slide_momentum", "slideMomentum", float),
             ("landmarks_radius", "landmarks:radius", float),
         ):
             v = get(name)
