@@ -198,3 +198,8 @@ def test_a_skin_band_thinner_than_the_old_erosion_still_registers():
     middle = (pts[:, 0] > 40) & (pts[:, 0] < 120)
     assert has_data[middle].all()
     assert abs(float(np.median((uv - pts)[middle, 0])) - 1.2) < 0.2
+    # without the border (the tracker's choice at a reduced flow resolution) nothing is left of it
+    again = MeshRegistrar(tris, len(pts), pts[tris])
+    uv, has_data = again.register(warp, plate, pts, np.ones(len(pts), bool),
+                                  MeshRegistration(grid_px=8.0, border=False))
+    assert not has_data.any() and np.array_equal(uv, pts)

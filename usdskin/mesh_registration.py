@@ -63,6 +63,9 @@ class MeshRegistration:
         noise would give by this many standard deviations (0: always apply, every pass).
     grid_px: node spacing in plate pixels of the atlas lattice (:mod:`usdskin.control_grid`)
         that carries the unknowns when the mesh is denser than that; 0: one per vertex.
+    border: on the lattice, the pixels along the skin's outline take part too (per-vertex
+        unknowns never use them). The tracker turns it off at a reduced flow resolution, where
+        an outline pixel mixes several plate pixels of skin and background.
     """
 
     smoothness: float = 20.0
@@ -70,6 +73,7 @@ class MeshRegistration:
     passes: int = 10
     normalize_sigma: float = 8.0
     grid_px: float = 0.0
+    border: bool = True
 
 
 @dataclass(frozen=True)
@@ -178,8 +182,11 @@ class MeshRegistrar:
         # pool it with the pixels inside (docs/accuracy.md, "The skin's border"). Per-vertex
         # unknowns keep the mask eroded by 2 px: a border vertex can have nothing but border
         # pixels, whose gradients straddle the mask's edge, and without the erosion such
-        # vertices run away (public_forearm 0.34 -> 3.6 px).
-        inner = mask if grid is not None else cv2.erode(mask.astype(np.uint8), _ERODE).astype(bool)
+        # vertices run away (public_forearm 0.34 -> 3.6 px). So does a reduced resolution
+        # (settings.border off), where the border costs more than it gives (2K at half size
+        # 0.78 -> 0.86 px).
+        use_border = grid is not None and settings.border
+        inner = mask if use_border else cv2.erode(mask.astype(np.uint8), _ERODE).astype(bool)
         pix = np.flatnonzero(inner.ravel())
         tri = tri_img.ravel()[pix]
         t = self.triangles

@@ -199,7 +199,8 @@ class SkinTracker:
         correction = np.zeros(len(uv_t))
         if self.config.drift_correction and visible.any() and self.config.correction == "mesh":
             settings = MeshRegistration(smoothness=self.config.smoothness, grid_px=self.config.grid_spacing,
-                                        significance=self.config.significance)
+                                        significance=self.config.significance,
+                                        border=self.config.flow_scale == 1.0)
             # at a reduced resolution the plate, camera and atlas are scaled alike (flow_scale)
             rcam, rplate, texture, px_scale = self._at_flow_scale(cam, plate)
             jac = self._tangent_jacobian(rcam, body, anchor_pts)
