@@ -21,16 +21,22 @@ class Progress:
         self.start = time.perf_counter()
         self._last = 0.0
         self.done = 0
+        #: the first update's time and count: the rate is measured from there (the first
+        #: frame, the rest pose, costs nothing, so counting it from ``start`` reads nonsense)
+        self._first: tuple[float, int] | None = None
 
     def update(self, done: int, note: str = "") -> None:
         self.done = done
         if not self.enabled:
             return
         now = time.perf_counter()
-        elapsed = now - self.start
-        rate = done / elapsed if elapsed > 0 else 0.0
+        if self._first is None:
+            self._first = (now, done)
+        t0, d0 = self._first
+        rate = (done - d0) / (now - t0) if now > t0 and done > d0 else float("nan")
         eta = (self.total - done) / rate if rate > 0 else float("nan")
-        text = f"{self.label} {done}/{self.total} frames  {rate:5.2f} fps  ETA {_fmt(eta)}"
+        fps = "  --" if rate != rate else f"{rate:5.2f}"
+        text = f"{self.label} {done}/{self.total} frames  {fps} fps  ETA {_fmt(eta)}"
         if note:
             text += f"  {note}"
         if self.tty:
