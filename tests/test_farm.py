@@ -222,11 +222,11 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
 def test_farm_commands_carry_every_tracking_flag(tmp_path: Path) -> None:
     """Settings given to ``usdskin farm`` reach the job's track and assemble commands, so a
     worker tracks with them (a preset, the refinement, the lattice, the flow scale, the
-    significance), and the default preset adds nothing."""
+    significance, the slide momentum), and the default preset adds nothing."""
     import yaml
 
     argv = ["--preset", "fast", "--refine-edge", "2", "--grid-spacing", "12", "--flow-scale", "0.5",
-            "--significance", "2", "--smoothness", "5"]
+            "--significance", "2", "--smoothness", "5", "--slide-momentum", "0.7"]
     job = tmp_path / "job"
     r = run_script("farm", SHOT, "-o", job, "--chunk", 8, *argv)
     assert r.code == 0, r.err
