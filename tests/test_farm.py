@@ -287,6 +287,23 @@ def test_motion_vectors_are_the_flow_and_are_read_back(tmp_path: Path) -> None:
     assert np.array_equal(cached.compute(a, b), live) and cached.misses == 2
 
 
+def test_motion_vectors_at_a_reduced_flow_scale_are_what_the_tracker_computes(tmp_path: Path) -> None:
+    """At ``--flow-scale 0.5`` the farm's Vectors step computes the half-resolution flow the
+    tracker would, and a cache of the full-resolution flow is not taken for it."""
+    from usdskin.pipeline import shot_vectors
+
+    half = {"prediction": "flow", "frame_range": (1001, 1004), "flow_scale": 0.5}
+    cache = str(tmp_path / "vectors")
+    assert shot_vectors(SHOT, cache, overrides=half) == (4, 0)
+    live, cached = str(tmp_path / "live.usda"), str(tmp_path / "cached.usda")
+    track_shot(SHOT, live, overrides=half)
+    track_shot(SHOT, cached, overrides=half, vectors=cache)
+    assert Path(live).read_bytes() == Path(cached).read_bytes()
+    full = {**half, "flow_scale": 1.0}
+    assert shot_vectors(SHOT, cache, overrides=full) == (4, 0)  # another field: computed again
+    assert shot_vectors(SHOT, cache, overrides=half) == (4, 0)  # and back
+
+
 def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -> None:
     from usdskin.flow.cache import vectors_path
     from usdskin.image_io import read_channels, write_channels

@@ -39,7 +39,7 @@ from .clips import (
 )
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
-from .flow import get_backend
+from .flow import FlowBackend, get_backend
 from .flow.cache import CachedFlow, compute_vectors
 from .flow.reduced import ReducedResolution
 from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
@@ -242,9 +242,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
         log.debug("%s: tracking %d vertices (%d split levels) for the %d of the reference",
                  req.prim_path, len(fine.points), fine.levels, fine.original)
     skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, cameras[first].project(fine.points)[0])
-    backend = get_backend(cfg.flow)
-    if cfg.flow_scale < 1.0:
-        backend = ReducedResolution(backend, cfg.flow_scale)
+    backend = _flow_backend(cfg)
     cache = None
     if vectors is not None and cfg.prediction == "flow" and backend.dense:
         cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)))
@@ -480,10 +478,10 @@ def shot_vectors(
     reader = ShotReader(shot)
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     done = reused = 0
-    seen: set[tuple[str, str]] = set()
+    seen: set[tuple[str, str, float]] = set()
     for req in requests:
-        backend = get_backend(req.config.flow)
-        key = (req.plates.path(req.frames[0]), req.config.flow)
+        backend = _flow_backend(req.config)  # what the tracker will ask for, at its flow scale
+        key = (req.plates.path(req.frames[0]), req.config.flow, req.config.flow_scale)
         if key in seen or not backend.dense:
             continue
         seen.add(key)
@@ -493,6 +491,12 @@ def shot_vectors(
                                lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted)
         done, reused = done + d, reused + r
     return done, reused
+
+
+def _flow_backend(cfg: TrackingConfig) -> FlowBackend:
+    """The run's flow backend, at its flow scale."""
+    backend = get_backend(cfg.flow)
+    return ReducedResolution(backend, cfg.flow_scale) if cfg.flow_scale < 1.0 else backend
 
 
 def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:

@@ -29,7 +29,9 @@ class ReducedResolution(FlowBackend):
         self.uses_initial = inner.uses_initial
 
     def params(self) -> dict[str, object]:
-        return self.inner.params()
+        """The inner backend's parameters and the scale: a cached field (:mod:`usdskin.flow.cache`)
+        computed at another resolution is another field."""
+        return {**self.inner.params(), "flowScale": self.scale}
 
     def _size(self, shape: tuple[int, ...]) -> tuple[int, int]:
         return max(8, round(shape[1] * self.scale)), max(8, round(shape[0] * self.scale))
