@@ -39,10 +39,10 @@ def _after_one_frame(gain: float, tracked: np.ndarray = ALL) -> tuple[SlideMomen
     prior = SlideMomentum(TRIS, SKIN, gain)
     prior.reset(SKIN)
     anchor = SKIN + MOVE
-    motion = prior.body_motion(anchor)
     assert prior.predict(CAM, BODY, anchor, ON_BODY, ALL) is None  # nothing known yet
     points = anchor + SLIDE
-    prior.observe(points, anchor, motion, tracked)
+    prior.observe(points, anchor, tracked)
+    np.testing.assert_allclose(prior.motion, np.broadcast_to(MOVE, SKIN.shape))
     return prior, points
 
 

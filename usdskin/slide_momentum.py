@@ -95,10 +95,6 @@ class SlideMomentum:
         self.motion = np.array(state["momentum_motion"], np.float64) if known else None
 
     # ------------------------------------------------------------------ frames
-    def body_motion(self, anchor_pts: np.ndarray) -> np.ndarray | None:
-        """``m_t``: where the body carried each vertex's point since the last frame."""
-        return None if self.points is None else anchor_pts - self.points
-
     def predict(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray,
                 anchor_tri: np.ndarray, observed: np.ndarray) -> np.ndarray | None:
         """World points ``x*_t (N, 3)`` (the module's formula), or ``None`` when there is
@@ -123,16 +119,16 @@ class SlideMomentum:
         step = self.spread(ratio[:, None] * self.slide, weight)
         return anchor_pts + self.gain * step
 
-    def observe(self, points: np.ndarray, predicted_from: np.ndarray, motion: np.ndarray | None,
-                tracked: np.ndarray) -> None:
+    def observe(self, points: np.ndarray, predicted_from: np.ndarray, tracked: np.ndarray) -> None:
         """Remember frame ``t``: the vertices ``points (N, 3)``, the body-surface points
-        ``predicted_from (N, 3)`` they started the frame at, the body's motion ``m_t``
-        (:meth:`body_motion`) and the vertices ``tracked (N,)`` on this plate."""
+        ``predicted_from (N, 3)`` they started the frame at (``B_t(a_{t-1})``, so the body's
+        motion ``m_t`` is theirs minus the last frame's points) and the vertices ``tracked
+        (N,)`` on this plate."""
         if not self.enabled:
             return
         pts = np.asarray(points, np.float64)
         self.slide = np.where(tracked[:, None], pts - predicted_from, 0.0)
-        self.motion = motion if motion is not None else np.zeros_like(pts)
+        self.motion = predicted_from - self.points if self.points is not None else np.zeros_like(pts)
         self.points = pts.copy()
 
     def spread(self, values: np.ndarray, weight: np.ndarray) -> np.ndarray:

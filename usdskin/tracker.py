@@ -178,10 +178,8 @@ class SkinTracker:
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
         uv_star = anchor_uv.copy()
-        motion = None
         if self.momentum.enabled:  # the slide continues as the body moves on (slide_momentum.py)
             with times("body map"):
-                motion = self.momentum.body_motion(anchor_pts)
                 pred = self.momentum.predict(cam, body, anchor_pts, self._anchor_tri, self._visible)
                 if pred is not None:
                     pred_uv, _ = cam.project(pred)
@@ -265,7 +263,7 @@ class SkinTracker:
             visible[idx] = True
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
-        self.momentum.observe(points, anchor_pts, motion, visible)
+        self.momentum.observe(points, anchor_pts, visible)
         correction = np.where(visible, correction, 0.0)
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
