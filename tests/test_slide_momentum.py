@@ -123,3 +123,28 @@ def test_tracking_with_the_prior_records_it_and_resumes_to_the_same_bytes(tmp_pa
         track_shot(shot.shot, out, overrides=on, checkpoint_every=4, on_frame=stop_at)
     track_shot(shot.shot, out, overrides=on, resume=True)
     assert Path(out).read_bytes() == Path(full).read_bytes()
+
+
+def test_the_shot_can_ask_for_the_prior(tmp_path) -> None:
+    """``skinTracking:slideMomentum`` authored on the request prim is used and recorded, as the
+    command-line flag is; the flag still wins over it."""
+    from usdskin.shot_reader import find_requests
+
+    shot = make_shot(tmp_path / "shot", scene="finger", width=96, height=72, frames=4, seed=2,
+                     supersample=1, body_resolution=(16, 24))
+    stage = Usd.Stage.Open(shot.shot)
+    request = find_requests(stage, shot.shot)[0]
+    request.GetAttribute("skinTracking:slideMomentum").Set(0.4)
+    stage.GetRootLayer().Save()
+
+    def recorded(path: str) -> list[float]:
+        out = Usd.Stage.Open(path)
+        return [p.GetAttribute("skinTracking:slideMomentum").Get() for p in out.Traverse()
+                if p.GetName().endswith("_tracked")]
+
+    asked, flagged = str(tmp_path / "asked.usda"), str(tmp_path / "flagged.usda")
+    track_shot(shot.shot, asked, checkpoint_every=0)
+    track_shot(shot.shot, flagged, overrides=dict(slide_momentum=0.0), checkpoint_every=0)
+    assert recorded(asked) == [pytest.approx(0.4)]
+    assert recorded(flagged) == [0.0]
+
