@@ -136,9 +136,10 @@ class SlideMomentum:
         per vertex, :data:`SPREAD_PASSES` times (a vertex whose neighbourhood weighs
         nothing gets zero)."""
         a = self._neighbours()
+        total = (a @ weight + 1e-300)[:, None]  # the same every pass
         out = values
         for _ in range(SPREAD_PASSES):
-            out = (a @ (weight[:, None] * out)) / (a @ weight + 1e-300)[:, None]
+            out = (a @ (weight[:, None] * out)) / total
         return out
 
     def _neighbours(self) -> sp.csr_matrix:
