@@ -112,7 +112,7 @@ def test_plate_aspect_mismatch_is_an_error(tmp_path):
 def test_compiled_jacobians_match_the_camera():
     """The compiled per-point Jacobian (Eq. 5's Gauss-Newton, the tangent Jacobians of the
     registration) is ``PinholeCamera.jacobian``, and the tangent Jacobian is it times the
-    tangent frame ``e1 = n × x̂`` (``n × ŷ`` for normals near x̂), ``e2 = n × e1``."""
+    tangent frame ``e1`` = the axis projected on the tangent plane, ``e2 = n × e1``."""
     from usdskin.camera import world_jacobian
     from usdskin.tracker import _tangent_jacobian
 
@@ -129,13 +129,43 @@ def test_compiled_jacobians_match_the_camera():
         px, py, z = world_jacobian(w2c, su, sv, p[0], p[1], p[2], jac)
         np.testing.assert_allclose(jac, want[i], rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose([su * px / z + cu, sv * py / z + cv, z], [*uv[i], depth[i]], rtol=1e-12)
+    axis = np.array([0.6, 0.0, 0.8])
     n = rng.normal(size=(60, 3))
-    n[0] = [0.99, 0.1, 0.0]
+    n[0] = axis  # parallel to the axis: the fallback frame n × x̂
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = np.cross(n, helper)
+    e1 = axis - (n @ axis)[:, None] * n
+    e1[0] = np.cross(n[0], [1.0, 0.0, 0.0])
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     frames = np.stack([e1, np.cross(n, e1)], axis=2)
     out = np.empty((60, 2, 2))
-    _tangent_jacobian(w2c, su, sv, pts, n, out)
+    _tangent_jacobian(w2c, su, sv, pts, n, axis, out)
     np.testing.assert_allclose(out, want @ frames, rtol=1e-12, atol=1e-9)
+
+
+def test_tangent_frames_turn_smoothly_over_the_skin():
+    """Neighbouring normals get nearly the same tangent frame (the lattice shares slides
+    between them): along a path of normals that crosses |n_x| = 0.9, where the frame used
+    before switched from n × x̂ to n × ŷ (a 90° turn between neighbours), and over a cap of
+    normals around the view, the frame turns by about as much as the normal does."""
+    from usdskin.tracker import _tangent_jacobian, tangent_axis
+
+    cam = PinholeCamera(look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0)), 50.0, 36.0, 36.0, 0.0, 0.0, 512, 512)
+    w2c = np.ascontiguousarray(cam.world_to_camera)
+    su, sv = cam.pixel_scale()[:2]
+    angle = np.linspace(0.3, 1.3, 400)  # normals turning from facing the camera towards +x
+    n = np.stack([np.sin(angle), 0.2 * np.ones_like(angle), np.cos(angle)], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    cap = np.random.default_rng(3).normal(size=(300, 3)) * [0.5, 0.5, 0.0] + [0.0, 0.0, 1.0]
+    normals = np.concatenate([n, cap / np.linalg.norm(cap, axis=1, keepdims=True)])
+    pts = np.zeros((len(normals), 3))
+    out = np.empty((len(normals), 2, 2))
+    _tangent_jacobian(w2c, su, sv, pts, normals, tangent_axis(normals), out)
+    # at the origin, seen head-on, d(u, v)/d(world) is diag(su, -sv) / depth on x and y: the
+    # frames' image is their x, y components up to that scale
+    e1 = out[: len(n), :, 0] * [1.0, -1.0]
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    step = np.degrees(np.arccos(np.clip(np.sum(e1[1:] * e1[:-1], axis=1), -1.0, 1.0)))
+    assert step.max() < 1.0  # the normals turn by 0.15° a step
+    # the axis is the direction least aligned with the normals
+    axis = tangent_axis(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    np.testing.assert_allclose(np.abs(axis), [1.0, 0.0, 0.0], atol=1e-12)

@@ -60,6 +60,27 @@ def test_still_shot_stays_put(tmp_path):
     assert max(r.px_rmse for r in rows) < 0.25
 
 
+def test_skin_slides_where_the_normals_turn_sideways(tmp_path):
+    """The eye-region scene, small: the lid skin at the socket's side, whose normals point
+    far to the side (|n_x| near 0.9), slides with the rest. With the tangent frame used
+    before session 6 (n × x̂ switching to n × ŷ at |n_x| = 0.9) the vertices there kept
+    114 % of their slide as error at the fullest frame; measured 32 % now."""
+    from usdskin.evaluation import Truth, evaluate
+
+    shot = make_shot(str(tmp_path / "eye"), preset="eye-region", width=512, height=320, frames=12,
+                     renderer="raycast", texture_source="procedural", supersample=1, seed=1)
+    track_shot(shot.shot, str(tmp_path / "eye.usda"))
+    truth = Truth.load(shot.truth)
+    ev = evaluate(str(tmp_path / "eye.usda"), shot.truth, truth=truth)
+    k = int(np.argmax([np.linalg.norm(truth.uv[i] - truth.uv[0], axis=1).mean() for i in ev.indices]))
+    uv, _ = truth.cameras[ev.indices[k]].project(ev.points[k])
+    error = np.linalg.norm(uv - truth.uv[ev.indices[k]], axis=1)
+    slide = np.linalg.norm(truth.uv[ev.indices[k]] - truth.uv[0], axis=1)
+    sliding = truth.visible[ev.indices[k]] & (slide > 2.0)
+    assert sliding.sum() > 500
+    assert np.max(error[sliding] / slide[sliding]) < 0.6
+
+
 @pytest.mark.parametrize(
     ("overrides", "bound"),
     [({"body_map": "natural"}, 0.5), ({"body_map": "linear"}, 0.5),

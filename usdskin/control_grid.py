@@ -13,7 +13,7 @@ the field at its own atlas position; a vertex at its corner's atlas position. On
 lattice cells the skin's atlas uses get nodes, so separate UV islands far apart in the
 atlas stay uncoupled. The unknowns are the slide in the body's tangent plane (as for the
 per-vertex solve), interpolated between neighbouring vertices' tangent frames, which
-vary smoothly over skin a cell wide.
+turn smoothly over the skin (:func:`usdskin.tracker.tangent_axis` says how and why).
 
 The normal equations are summed per lattice cell, scattered into a sparse pattern fixed
 once, and factorised directly (a few thousand unknowns, in a band: :mod:`usdskin.banded`): no iterative solve.

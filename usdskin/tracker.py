@@ -201,7 +201,7 @@ class SkinTracker:
                                         border=self.config.flow_scale == 1.0)
             # at a reduced resolution the plate, camera and atlas are scaled alike (flow_scale)
             rcam, rplate, texture, px_scale = self._at_flow_scale(cam, plate)
-            jac = self._tangent_jacobian(rcam, body, anchor_pts)
+            jac = self._tangent_jacobian(rcam, body, anchor_pts, visible)
 
             def warp(u: np.ndarray):
                 with times("warp"):
@@ -306,14 +306,18 @@ class SkinTracker:
                            enabled=enabled)
         return synth
 
-    def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface,
-                          anchor_pts: np.ndarray | None = None) -> np.ndarray:
-        """``(N, 2, 2)``: pixels per scene unit of slide along two tangent directions of the body."""
+    def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
+                          visible: np.ndarray | None = None) -> np.ndarray:
+        """``(N, 2, 2)``: pixels per scene unit of slide along two tangent directions of the body.
+
+        The frames come from one axis for the frame (:func:`tangent_axis` of the ``visible``
+        vertices' normals), projected on each vertex's tangent plane."""
         pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
         normals = np.ascontiguousarray(body.face_normals[self._anchor_tri], np.float64)
         out = np.empty((len(pts), 2, 2))
-        _tangent_jacobian(np.ascontiguousarray(cam.world_to_camera, np.float64), *cam.pixel_scale()[:2],
-                          pts, normals, out)
+        seen = normals if visible is None or not visible.any() else normals[visible]
+        w2c = np.ascontiguousarray(cam.world_to_camera, np.float64)
+        _tangent_jacobian(w2c, *cam.pixel_scale()[:2], pts, normals, tangent_axis(seen), out)
         return out
 
     def _visibility(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
@@ -442,21 +446,49 @@ def body_coordinates(
     return tri.astype(np.int64), bary, dist[np.arange(len(points)), best]
 
 
-@numba.njit(cache=True, nogil=True)
-def _tangent_jacobian(w2c, su, sv, pts, normals, out):  # pragma: no cover - compiled
-    """Per point: a tangent frame ``(e1, e2)`` of its body normal (``e1 = n × x̂``, or ``n × ŷ``
-    where ``n`` is near ``x̂``; ``e2 = n × e1``) and ``d(u, v)/d(world) · [e1 e2]``.
+def tangent_axis(normals: np.ndarray) -> np.ndarray:
+    """The direction that :func:`_tangent_jacobian` projects on every tangent plane: the one
+    least aligned with ``normals (N, 3)`` (the eigenvector of ``Σ n nᵀ``'s smallest eigenvalue).
 
-    One compiled pass instead of a dozen (N, 3) temporaries a frame.
+    Why one axis, and why this one: the registration's lattice shares each node's slide
+    between the vertices around it and its smoothness compares neighbours' slides, both in
+    the vertices' own tangent frames, so the frames must turn as little as possible over the
+    skin. A projected fixed axis turns smoothly except near the normals parallel to it,
+    where it spins; this axis keeps those normals rare (on a limb, it is the limb's axis,
+    along which the frame does not turn at all). The frame used before, ``n × x̂`` switching
+    to ``n × ŷ`` where ``|n_x|`` passed 0.9, turned by 90° between neighbours at the switch:
+    the skin of the eye-region scene's socket, whose normals cross it, could not slide
+    (docs/accuracy.md, "Tangent frames").
+    """
+    normals = np.asarray(normals, np.float64).reshape(-1, 3)
+    if len(normals) == 0:
+        return np.array([1.0, 0.0, 0.0])
+    _, vectors = np.linalg.eigh(normals.T @ normals)
+    return np.ascontiguousarray(vectors[:, 0])
+
+
+@numba.njit(cache=True, nogil=True)
+def _tangent_jacobian(w2c, su, sv, pts, normals, axis, out):  # pragma: no cover - compiled
+    """Per point: the tangent frame ``e1`` = ``axis`` projected on the plane of its body normal
+    ``n`` (``a - (a·n) n``, normalised), ``e2 = n × e1``, and ``d(u, v)/d(world) · [e1 e2]``.
+
+    Where ``n`` is parallel to ``axis`` any frame will do (``n × x̂``, or ``n × ŷ`` for ``n``
+    near ``x̂``); :func:`tangent_axis` makes that the rarest normal of the frame. One compiled
+    pass instead of a dozen (N, 3) temporaries a frame.
     """
     j = np.empty((2, 3))
+    rx, ry, rz = axis[0], axis[1], axis[2]
     for i in range(pts.shape[0]):
         nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
-        if abs(nx) < 0.9:  # n × (1, 0, 0)
-            ax, ay, az = 0.0, nz, -ny
-        else:  # n × (0, 1, 0)
-            ax, ay, az = -nz, 0.0, nx
+        dot = rx * nx + ry * ny + rz * nz
+        ax, ay, az = rx - dot * nx, ry - dot * ny, rz - dot * nz
         norm = np.sqrt(ax * ax + ay * ay + az * az)
+        if norm < 1e-9:  # n along the axis
+            if abs(nx) < 0.9:  # n × (1, 0, 0)
+                ax, ay, az = 0.0, nz, -ny
+            else:  # n × (0, 1, 0)
+                ax, ay, az = -nz, 0.0, nx
+            norm = np.sqrt(ax * ax + ay * ay + az * az)
         ax, ay, az = ax / norm, ay / norm, az / norm
         bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
         world_jacobian(w2c, su, sv, pts[i, 0], pts[i, 1], pts[i, 2], j)
