@@ -58,7 +58,11 @@ class MeshRegistration:
     passes: at most this many Gauss-Newton passes per frame (the first rasterises, the others
         remap); each pass is kept only if it passes the significance test, and the first that
         does not ends the frame, so noisy plates stop early and fast slides keep converging.
-    normalize_sigma: σ in pixels of the local normalisation window.
+    normalize_sigma: σ in pixels of the local normalisation window. The plate is lit and the
+        atlas is not: the smaller the window, the more of the shading's gradient across the
+        skin it removes, down to where it starts to flatten the texture itself. 4 px beat 5 and
+        8 px (the value until session 6) on every scene, and 3-16 px on public_forearm
+        (docs/accuracy.md, "The normalisation window").
     significance: a pass is applied only if its cost reduction exceeds what fitting pure
         noise would give by this many standard deviations (0: always apply, every pass).
     grid_px: node spacing in plate pixels of the atlas lattice (:mod:`usdskin.control_grid`)
@@ -71,7 +75,7 @@ class MeshRegistration:
     smoothness: float = 20.0
     significance: float = 1.0
     passes: int = 10
-    normalize_sigma: float = 8.0
+    normalize_sigma: float = 4.0
     grid_px: float = 0.0
     border: bool = True
 
