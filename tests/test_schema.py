@@ -46,7 +46,7 @@ FALLBACKS = {
     "skinTracking:correctionIterations": 2,
     "skinTracking:prediction": "body",
     "skinTracking:correction": "mesh",
-    "skinTracking:smoothness": 20.0,
+    "skinTracking:smoothness": 15.0,
     "skinTracking:significance": 1.0,
     "skinTracking:gridSpacing": 10.0,
     "skinTracking:refineEdge": 4.0,

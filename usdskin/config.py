@@ -61,7 +61,8 @@ class TrackingConfig:
         ``mesh``: ``w_c`` by registering the atlas to the plate directly on the skin mesh
         (:mod:`usdskin.mesh_registration`).
     smoothness:
-        Mesh registration's α, relative to the data weight per unknown (``>= 0``).
+        Mesh registration's α, relative to the data weight per unknown (``>= 0``; 15, measured
+        against 5-50 in docs/accuracy.md).
     significance:
         The mesh registration keeps a Gauss-Newton pass only when it lowers the cost by more
         than fitting pure noise would, plus this many standard deviations of that (``>= 0``;
@@ -104,7 +105,7 @@ class TrackingConfig:
     correction_iterations: int = 2
     prediction: str = "body"
     correction: str = "mesh"
-    smoothness: float = 20.0
+    smoothness: float = 15.0
     significance: float = 1.0
     grid_spacing: float = 10.0
     refine_edge: float = 4.0

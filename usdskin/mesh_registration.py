@@ -72,7 +72,7 @@ class MeshRegistration:
         an outline pixel mixes several plate pixels of skin and background.
     """
 
-    smoothness: float = 20.0
+    smoothness: float = 15.0
     significance: float = 1.0
     passes: int = 10
     normalize_sigma: float = 4.0
