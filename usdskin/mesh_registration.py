@@ -60,9 +60,10 @@ class MeshRegistration:
         does not ends the frame, so noisy plates stop early and fast slides keep converging.
     normalize_sigma: σ in pixels of the local normalisation window. The plate is lit and the
         atlas is not: the smaller the window, the more of the shading's gradient across the
-        skin it removes, down to where it starts to flatten the texture itself. 4 px beat 5 and
-        8 px (the value until session 6) on every scene, and 3-16 px on public_forearm
-        (docs/accuracy.md, "The normalisation window").
+        skin it removes, down to where it starts to flatten the texture itself. 4 px gave a lower
+        mean error than 5 and 8 px (the value until session 6) on every scene, and was level
+        with 3 px and better than 5-16 px on public_forearm (docs/accuracy.md, "The local
+        normalisation window").
     significance: a pass is applied only if its cost reduction exceeds what fitting pure
         noise would give by this many standard deviations (0: always apply, every pass).
     grid_px: node spacing in plate pixels of the atlas lattice (:mod:`usdskin.control_grid`)

@@ -458,7 +458,7 @@ def tangent_axis(normals: np.ndarray) -> np.ndarray:
     along which the frame does not turn at all). The frame used before, ``n × x̂`` switching
     to ``n × ŷ`` where ``|n_x|`` passed 0.9, turned by 90° between neighbours at the switch:
     the skin of the eye-region scene's socket, whose normals cross it, could not slide
-    (docs/accuracy.md, "Tangent frames").
+    (docs/accuracy.md, "Tangent frames from one axis per frame").
     """
     normals = np.asarray(normals, np.float64).reshape(-1, 3)
     if len(normals) == 0:
