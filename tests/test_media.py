@@ -109,3 +109,47 @@ def test_display_grey_is_the_srgb_curve_then_luma_per_pixel():
         np.testing.assert_allclose(to_display_grey(px, True), np.clip(srgb_encode(rgb) @ luma, 0, 1),
                                    rtol=0, atol=1e-6)
         np.testing.assert_allclose(to_display_grey(px, False), np.clip(rgb @ luma, 0, 1), rtol=0, atol=1e-6)
+
+
+def _write_exr(path, pixels, fmt, channel_formats=None, colorspace=None):
+    import OpenImageIO as oiio
+
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if channel_formats:
+        spec.channelformats = channel_formats
+    if colorspace:
+        spec.attribute("oiio:ColorSpace", colorspace)
+    out = oiio.ImageOutput.create(path)
+    assert out.open(path, spec)
+    assert out.write_image(pixels)
+    out.close()
+
+
+def test_half_plates_read_to_the_same_grey_bit_for_bit(tmp_path):
+    """read_grey's half path (a table of every half value's encoding) gives exactly what
+    read_image then to_display_grey give, for every one of the 65,536 half values (NaN,
+    ±inf, negatives, subnormals, > 1) in each channel, linear or display-encoded, 1 to 4
+    channels; a file with a float channel takes the float path."""
+    import OpenImageIO as oiio
+
+    from usdskin.image_io import to_display_grey
+
+    every = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).reshape(256, 256)
+    rng = np.random.default_rng(4)
+    rgba = np.stack([every, every.T, every[::-1], rng.permutation(every.ravel()).reshape(256, 256)], axis=2)
+    cases = [("rgb.exr", rgba[..., :3], oiio.HALF, None, None),
+             ("grey.exr", rgba[..., :1], oiio.HALF, None, None),
+             ("rgba.exr", rgba, oiio.HALF, None, None),
+             ("srgb.exr", rgba[..., :3], oiio.HALF, None, "sRGB"),
+             ("mixed.exr", rgba[..., :3].astype(np.float32), oiio.HALF,
+              [oiio.HALF, oiio.FLOAT, oiio.HALF], None)]
+    for name, px, fmt, chans, cs in cases:
+        path = str(tmp_path / name)
+        _write_exr(path, np.ascontiguousarray(px), fmt, chans, cs)
+        pixels, linear = read_image(path)
+        assert linear == (cs is None)
+        want = to_display_grey(pixels, linear)
+        got = read_grey(path)
+        assert got.dtype == np.float32 and got.shape == (256, 256)
+        np.testing.assert_array_equal(got, want, err_msg=name)

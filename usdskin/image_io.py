@@ -43,6 +43,20 @@ def read_image(path: str, what: str = "image") -> tuple[np.ndarray, bool]:
 
     Missing, unreadable, truncated or corrupt files raise :class:`MediaError` naming the file.
     """
+    pixels, linear = _read(path, what, keep_half=False)
+    return _finite(pixels), linear
+
+
+def _finite(pixels: np.ndarray) -> np.ndarray:
+    """NaN as 0, +inf as 1, -inf as 0 (a renderer's stray sample must not poison the flow)."""
+    if np.all(np.isfinite(pixels)):
+        return pixels
+    return np.nan_to_num(pixels, nan=0.0, posinf=1.0, neginf=0.0)
+
+
+def _read(path: str, what: str, keep_half: bool) -> tuple[np.ndarray, bool]:
+    """``(H, W, C)`` pixels as float32, or as float16 when ``keep_half`` and every channel of
+    the file is half (no conversion, and OpenImageIO's own half-to-float pass saved)."""
     if not os.path.isfile(path):
         raise MediaError(f"{what} not found: {path}")
     inp = oiio.ImageInput.open(path)
@@ -50,16 +64,16 @@ def read_image(path: str, what: str = "image") -> tuple[np.ndarray, bool]:
         raise MediaError(f"{what} unreadable: {path}: {_last_error()}")
     try:
         spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        half = keep_half and spec.format == oiio.HALF and all(
+            f == oiio.HALF for f in (spec.channelformats or ()))
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.HALF if half else oiio.FLOAT)
         if pixels is None or inp.has_error:
             raise MediaError(f"{what} truncated or corrupt: {path}: {_last_error(inp)}")
         linear = _is_linear(inp.format_name(), spec)
     finally:
         inp.close()
-    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
-    if not np.all(np.isfinite(pixels)):
-        pixels = np.nan_to_num(pixels, nan=0.0, posinf=1.0, neginf=0.0)
-    return pixels, linear
+    dtype = np.float16 if half else np.float32
+    return np.asarray(pixels, dtype).reshape(spec.height, spec.width, spec.nchannels), linear
 
 
 def image_size(path: str, what: str = "image") -> tuple[int, int]:
@@ -90,29 +104,74 @@ def to_display_grey(pixels: np.ndarray, linear: bool) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
+def _encode(x, linear):  # pragma: no cover - compiled
+    """One channel of :func:`to_display_grey`, before the luma weight."""
+    if linear:
+        x = min(max(x, np.float32(0.0)), np.float32(1.0))
+        if x <= np.float32(0.0031308):
+            x = np.float32(12.92) * x
+        else:
+            x = np.float32(1.055) * x ** np.float32(1.0 / 2.4) - np.float32(0.055)
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
 def _display_grey(pixels, linear, luma, out):  # pragma: no cover - compiled
     """:func:`to_display_grey` per pixel; a one-channel image is grey in all three."""
     h, w, c = pixels.shape
-    inv = np.float32(1.0 / 2.4)
     for i in range(h):
         for j in range(w):
             acc = np.float32(0.0)
             for k in range(3):
-                x = pixels[i, j, k if c >= 3 else 0]
-                if linear:
-                    x = min(max(x, np.float32(0.0)), np.float32(1.0))
-                    if x <= np.float32(0.0031308):
-                        x = np.float32(12.92) * x
-                    else:
-                        x = np.float32(1.055) * x ** inv - np.float32(0.055)
-                acc += x * luma[k]
+                acc += _encode(pixels[i, j, k if c >= 3 else 0], linear) * luma[k]
             out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
 
 
+@numba.njit(cache=True, nogil=True)
+def _half_grey(bits, table, luma, out):  # pragma: no cover - compiled
+    """:func:`_display_grey` for half pixels, each channel's encoding looked up by its bits."""
+    h, w, c = bits.shape
+    for i in range(h):
+        for j in range(w):
+            acc = np.float32(0.0)
+            for k in range(3):
+                acc += table[bits[i, j, k if c >= 3 else 0]] * luma[k]
+            out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
+
+
+@numba.njit(cache=True)
+def _encode_all(values, linear, out):  # pragma: no cover - compiled
+    for i in range(values.size):
+        out[i] = _encode(values[i], linear)
+
+
+_HALF_TABLES: dict[bool, np.ndarray] = {}
+
+
+def _half_table(linear: bool) -> np.ndarray:
+    """Every half value's channel encoding (65,536 float32), as :func:`read_image` and
+    :func:`_display_grey` would give it: NaN as 0, ±inf as 1 and 0."""
+    if linear not in _HALF_TABLES:
+        values = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
+        values = np.nan_to_num(values, nan=0.0, posinf=1.0, neginf=0.0)
+        table = np.empty(values.size, np.float32)
+        _encode_all(values, bool(linear), table)
+        _HALF_TABLES[linear] = table
+    return _HALF_TABLES[linear]
+
+
 def read_grey(path: str, what: str = "image") -> np.ndarray:
-    """``read_image`` then ``to_display_grey``."""
-    pixels, linear = read_image(path, what)
-    return to_display_grey(pixels, linear)
+    """``read_image`` then ``to_display_grey``, bit for bit.
+
+    A half-float file (the usual EXR plate) is read as it is stored and each channel encoded
+    through a table of all 65,536 half values: the per-pixel power and OpenImageIO's
+    conversion to float were most of the plate decode's time (docs/speed.md)."""
+    pixels, linear = _read(path, what, keep_half=True)
+    if pixels.dtype != np.float16:
+        return to_display_grey(_finite(pixels), linear)
+    out = np.empty(pixels.shape[:2], np.float32)
+    _half_grey(pixels.view(np.uint16), _half_table(linear), _LUMA, out)
+    return out
 
 
 def write_image(path: str, pixels: np.ndarray) -> None:
