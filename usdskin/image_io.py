@@ -43,7 +43,7 @@ def read_image(path: str, what: str = "image") -> tuple[np.ndarray, bool]:
 
     Missing, unreadable, truncated or corrupt files raise :class:`MediaError` naming the file.
     """
-    pixels, linear = _read(path, what, keep_half=False)
+    pixels, linear, _ = _read(path, what)
     return _finite(pixels), linear
 
 
@@ -54,9 +54,12 @@ def _finite(pixels: np.ndarray) -> np.ndarray:
     return np.nan_to_num(pixels, nan=0.0, posinf=1.0, neginf=0.0)
 
 
-def _read(path: str, what: str, keep_half: bool) -> tuple[np.ndarray, bool]:
-    """``(H, W, C)`` pixels as float32, or as float16 when ``keep_half`` and every channel of
-    the file is half (no conversion, and OpenImageIO's own half-to-float pass saved)."""
+def _read(path: str, what: str) -> tuple[np.ndarray, bool, bool]:
+    """``(pixels (H, W, C) float32, is_scene_linear, every channel stored as half)``.
+
+    Always read to float: OpenImageIO's Python binding lets go of Python's lock while it
+    reads to float, but not while it reads to half (measured: a read-ahead thread reading
+    1024² half plates to half held the tracking thread to 56 % of its pace, to float 93 %)."""
     if not os.path.isfile(path):
         raise MediaError(f"{what} not found: {path}")
     inp = oiio.ImageInput.open(path)
@@ -64,16 +67,14 @@ def _read(path: str, what: str, keep_half: bool) -> tuple[np.ndarray, bool]:
         raise MediaError(f"{what} unreadable: {path}: {_last_error()}")
     try:
         spec = inp.spec()
-        half = keep_half and spec.format == oiio.HALF and all(
-            f == oiio.HALF for f in (spec.channelformats or ()))
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.HALF if half else oiio.FLOAT)
+        half = spec.format == oiio.HALF and all(f == oiio.HALF for f in (spec.channelformats or ()))
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
         if pixels is None or inp.has_error:
             raise MediaError(f"{what} truncated or corrupt: {path}: {_last_error(inp)}")
         linear = _is_linear(inp.format_name(), spec)
     finally:
         inp.close()
-    dtype = np.float16 if half else np.float32
-    return np.asarray(pixels, dtype).reshape(spec.height, spec.width, spec.nchannels), linear
+    return np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels), linear, half
 
 
 def image_size(path: str, what: str = "image") -> tuple[int, int]:
@@ -127,15 +128,35 @@ def _display_grey(pixels, linear, luma, out):  # pragma: no cover - compiled
             out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _half_bits(b):  # pragma: no cover - compiled
+    """The half-float bits of the float32 whose bits are ``b`` (uint32), which must be a half
+    value exactly, as a half file read to float is: ±inf and subnormals exact, NaN a NaN."""
+    sign = (b >> np.uint32(16)) & np.uint32(0x8000)
+    exp = np.int64((b >> np.uint32(23)) & np.uint32(0xFF))
+    mant = b & np.uint32(0x7FFFFF)
+    if exp == 255:  # inf, or NaN (its payload came from the half's own mantissa)
+        m = mant >> np.uint32(13)
+        if mant != 0 and m == 0:
+            m = np.uint32(1)
+        return np.uint16(sign | np.uint32(0x7C00) | m)
+    if exp < 103:  # zero (a half has nothing smaller than 2^-24)
+        return np.uint16(sign)
+    if exp > 112:  # a normal half: rebias the exponent 127 -> 15
+        return np.uint16(sign | np.uint32((exp - 112) << 10) | (mant >> np.uint32(13)))
+    return np.uint16(sign | ((mant | np.uint32(0x800000)) >> np.uint32(126 - exp)))  # subnormal
+
+
 @numba.njit(cache=True, nogil=True)
 def _half_grey(bits, table, luma, out):  # pragma: no cover - compiled
-    """:func:`_display_grey` for half pixels, each channel's encoding looked up by its bits."""
+    """:func:`_display_grey` of pixels that are half values (``bits``: the float32 pixels
+    viewed as uint32), each channel's encoding looked up by its half bits."""
     h, w, c = bits.shape
     for i in range(h):
         for j in range(w):
             acc = np.float32(0.0)
             for k in range(3):
-                acc += table[bits[i, j, k if c >= 3 else 0]] * luma[k]
+                acc += table[_half_bits(bits[i, j, k if c >= 3 else 0])] * luma[k]
             out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
 
 
@@ -163,14 +184,14 @@ def _half_table(linear: bool) -> np.ndarray:
 def read_grey(path: str, what: str = "image") -> np.ndarray:
     """``read_image`` then ``to_display_grey``, bit for bit.
 
-    A half-float file (the usual EXR plate) is read as it is stored and each channel encoded
-    through a table of all 65,536 half values: the per-pixel power and OpenImageIO's
-    conversion to float were most of the plate decode's time (docs/speed.md)."""
-    pixels, linear = _read(path, what, keep_half=True)
-    if pixels.dtype != np.float16:
+    A half-float file (the usual EXR plate) has its channels encoded through a table of all
+    65,536 half values, indexed by each pixel's half bits: the per-pixel power was more than
+    half of the plate decode's time (docs/speed.md)."""
+    pixels, linear, half = _read(path, what)
+    if not half:
         return to_display_grey(_finite(pixels), linear)
     out = np.empty(pixels.shape[:2], np.float32)
-    _half_grey(pixels.view(np.uint16), _half_table(linear), _LUMA, out)
+    _half_grey(pixels.view(np.uint32), _half_table(linear), _LUMA, out)
     return out
 
 
