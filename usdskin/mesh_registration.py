@@ -60,10 +60,10 @@ class MeshRegistration:
         does not ends the frame, so noisy plates stop early and fast slides keep converging.
     normalize_sigma: σ in pixels of the local normalisation window. The plate is lit and the
         atlas is not: the smaller the window, the more of the shading's gradient across the
-        skin it removes, down to where it starts to flatten the texture itself. 4 px gave a lower
-        mean error than 5 and 8 px (the value until session 6) on every scene, and was level
-        with 3 px and better than 5-16 px on public_forearm (docs/accuracy.md, "The local
-        normalisation window").
+        skin it removes, but the narrower the registration's reach, as it flattens the texture's
+        coarser features too. 5 px (8 px until session 6): 4 px is a little better on the
+        1K and smaller shots, but at 2K with a few pixels of slide a frame its reach falls short
+        (docs/accuracy.md, "The local normalisation window").
     significance: a pass is applied only if its cost reduction exceeds what fitting pure
         noise would give by this many standard deviations (0: always apply, every pass).
     grid_px: node spacing in plate pixels of the atlas lattice (:mod:`usdskin.control_grid`)
@@ -76,7 +76,7 @@ class MeshRegistration:
     smoothness: float = 15.0
     significance: float = 1.0
     passes: int = 10
-    normalize_sigma: float = 4.0
+    normalize_sigma: float = 5.0
     grid_px: float = 0.0
     border: bool = True
 
