@@ -174,7 +174,7 @@ def _half_table(linear: bool) -> np.ndarray:
     :func:`_display_grey` would give it: NaN as 0, ±inf as 1 and 0."""
     if linear not in _HALF_TABLES:
         values = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
-        values = np.nan_to_num(values, nan=0.0, posinf=1.0, neginf=0.0)
+        values = _finite(values)
         table = np.empty(values.size, np.float32)
         _encode_all(values, bool(linear), table)
         _HALF_TABLES[linear] = table
