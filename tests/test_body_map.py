@@ -441,3 +441,32 @@ def test_unknown_method_is_a_usage_error(plane):
 def test_bad_meshes_are_shot_errors(verts, faces, match):
     with pytest.raises(ShotError, match=f"/Body at 1001: .*{match}"):
         BodySurface(verts, faces, name="/Body at 1001")
+
+
+def test_a_moved_body_is_the_body_built_again():
+    """``moved`` (every frame after the first) gives what a new surface of the same mesh
+    gives: the same normals and edge neighbours, the neighbours shared, not rebuilt."""
+    verts, faces = icosphere(1.0, (0.0, 0.0, 0.0), 2)
+    first = BodySurface(verts, faces, name="/Body at 1001")
+    bent = verts * np.array([1.3, 0.8, 1.0]) + np.array([0.2, -0.1, 0.4])
+    moved, built = first.moved(bent, "/Body at 1002"), BodySurface(bent, faces, name="/Body at 1002")
+    assert moved.edge_neighbors is first.edge_neighbors
+    np.testing.assert_array_equal(moved.edge_neighbors, built.edge_neighbors)
+    np.testing.assert_array_equal(moved.face_normals, built.face_normals)
+    np.testing.assert_array_equal(moved.vertices, built.vertices)
+    cross = np.cross(bent[faces[:, 1]] - bent[faces[:, 0]], bent[faces[:, 2]] - bent[faces[:, 0]])
+    np.testing.assert_allclose(moved.face_normals, cross / np.linalg.norm(cross, axis=1, keepdims=True),
+                               rtol=0, atol=1e-15)
+    origins, dirs = np.zeros((1, 3)) + [0.0, 0.0, 5.0], np.array([[0.0, 0.0, -1.0]])
+    np.testing.assert_allclose(moved.raycast(origins, dirs).points, built.raycast(origins, dirs).points)
+    assert moved.name == "/Body at 1002" and first.moved(bent).name == "/Body at 1001"
+    with pytest.raises(ShotError, match="/Body at 1003: points must have shape"):
+        first.moved(bent[:-1], "/Body at 1003")
+    with pytest.raises(ShotError, match="/Body at 1004: 1 points are not finite"):
+        first.moved(np.where(np.arange(len(bent))[:, None] == 3, np.nan, bent), "/Body at 1004")
+
+
+def test_a_degenerate_triangle_has_a_zero_normal():
+    verts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.0, 0.0]])
+    surface = BodySurface(verts, np.array([[0, 1, 2], [0, 1, 3]]))
+    np.testing.assert_array_equal(surface.face_normals, [[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])

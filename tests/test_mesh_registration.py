@@ -5,7 +5,7 @@ import pytest
 from test_drift_correction import grid_mesh, shifted, textured
 
 from usdskin.drift_correction import synthesize
-from usdskin.mesh_registration import MeshRegistrar, MeshRegistration
+from usdskin.mesh_registration import MeshRegistrar, MeshRegistration, add_slide
 
 SIZE = 160
 
@@ -72,3 +72,25 @@ def test_tangent_jacobian_maps_slide_to_pixels():
     uv, _ = reg.register(warp, plate, pts, np.ones(len(pts), bool), MeshRegistration(), jac)
     d = (uv - pts)[_inner(pts)]
     assert np.sqrt(np.mean(np.sum((d - [1.0, 0.5]) ** 2, axis=1))) < 0.1
+
+
+def test_a_slide_moves_the_active_vertices_by_their_jacobian():
+    """``add_slide``: ``uv += J · slide`` where the vertex is active and the step finite;
+    every other vertex keeps its position."""
+    rng = np.random.default_rng(3)
+    uv = rng.uniform(0, 100, size=(50, 2))
+    jac = rng.normal(size=(50, 2, 2))
+    slide = rng.normal(size=(50, 2))
+    slide[4] = np.nan
+    jac[9, 1, 0] = np.inf
+    active = rng.random(50) > 0.3
+    active[[4, 9]] = True
+    want = uv.copy()
+    step = np.einsum("nij,nj->ni", jac, slide)
+    move = active & np.isfinite(step).all(axis=1)
+    want[move] += step[move]
+    got = uv.copy()
+    add_slide(got, jac, slide, active)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got[~move], uv[~move])
+    assert move.sum() > 20 and not move[4] and not move[9]

@@ -2,7 +2,15 @@
 
 import numpy as np
 
-from usdskin.raster import interpolate, mix_corners, mix_vertices, rasterize, rasterize_mesh, warp_texture
+from usdskin.raster import (
+    facing_triangles,
+    interpolate,
+    mix_corners,
+    mix_vertices,
+    rasterize,
+    rasterize_mesh,
+    warp_texture,
+)
 
 
 def grid(n, lo, hi):
@@ -102,3 +110,21 @@ def test_nothing_drawable_gives_an_empty_window():
     assert warp_texture(r, pts[tris], np.ones((16, 16), np.float32)).shape == (32, 32)
     tri, _ = r.crop(0, 8, 0, 8)
     assert np.all(tri == -1)
+
+
+def test_facing_triangles_are_the_visible_ones_wound_clockwise_on_the_image():
+    """Only triangles with three visible vertices that wind clockwise in y-down pixels (a
+    y-up world's front face) may paint; a non-finite corner never does."""
+    rng = np.random.default_rng(11)
+    xy = rng.uniform(0, 50, size=(60, 2))
+    xy[7] = np.nan
+    tris = rng.integers(0, 60, size=(400, 3))
+    ok = rng.random(60) > 0.2
+    a, b, c = xy[tris[:, 0]], xy[tris[:, 1]], xy[tris[:, 2]]
+    with np.errstate(invalid="ignore"):
+        signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    want = ok[tris].all(axis=1) & (signed < 0)
+    got = facing_triangles(xy, tris, ok)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < got.sum() < len(tris)
+    assert not got[(tris == 7).any(axis=1)].any()

@@ -108,18 +108,43 @@ class BodySurface:
         if f.min() < 0 or f.max() >= len(v):
             raise ShotError(f"{name}: a face index is outside 0..{len(v) - 1}")
         f = f.astype(np.int64)
-        v.flags.writeable = False
         f.flags.writeable = False
+        self.triangles = f
+        self._neighbors: np.ndarray | None = None
+        self._set_vertices(v, name)
+
+    def moved(self, vertices: np.ndarray, name: str | None = None) -> BodySurface:
+        """This surface with its vertices at ``vertices (Nb, 3)``: another frame of the body.
+
+        The triangles are not checked again and the topology (:attr:`edge_neighbors`) is
+        shared instead of rebuilt: a performance-capture body keeps its topology over the
+        shot, and rebuilding it cost ~1 ms a frame. Raises ``ShotError`` when the vertices
+        are not finite or not as many as this surface's.
+        """
+        v = np.array(vertices, dtype=np.float64)
+        name = self.name if name is None else name
+        if v.shape != self.vertices.shape:
+            raise ShotError(f"{name}: points must have shape {self.vertices.shape}, got {v.shape}")
+        if not np.isfinite(v).all():
+            bad = int((~np.isfinite(v)).any(axis=1).sum())
+            raise ShotError(f"{name}: {bad} points are not finite")
+        out = BodySurface.__new__(BodySurface)
+        out.triangles, out._neighbors = self.triangles, self.edge_neighbors
+        out._set_vertices(v, name)
+        return out
+
+    def _set_vertices(self, v: np.ndarray, name: str) -> None:
+        """The per-frame state: vertices (checked by the caller) and empty caches."""
+        v.flags.writeable = False
         self.name = name
         self.vertices = v
-        self.triangles = f
         # float32 is relative: trace about the mesh's centre, not the world origin.
-        self._shift = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        cols = np.ascontiguousarray(v.T)  # numpy's axis-0 min of (N, 3) is ~20x slower
+        self._shift = 0.5 * (cols.min(axis=1) + cols.max(axis=1))
         self._extent = float(np.abs(v - self._shift).max()) or 1.0
         self._bvh: rtcore_scene.EmbreeScene | None = None
         self._face_normals: np.ndarray | None = None
         self._vertex_normals: np.ndarray | None = None
-        self._neighbors: np.ndarray | None = None
         self._memo: dict[Hashable, Any] = {}
 
     @property
@@ -145,9 +170,8 @@ class BodySurface:
     def face_normals(self) -> np.ndarray:
         """Unit outward normals ``(Fb, 3)``; zero for a degenerate (zero-area) triangle."""
         if self._face_normals is None:
-            n = self._face_cross()
-            length = np.linalg.norm(n, axis=1, keepdims=True)
-            n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+            n = np.empty((len(self.triangles), 3))
+            _unit_normals(self.vertices, self.triangles, n)
             n.flags.writeable = False
             self._face_normals = n
         return self._face_normals
@@ -455,6 +479,23 @@ def _walk(o, d, vertices, triangles, neighbors, slack, max_hops, tri, bary, s,
             bary[i, 0] = bary[i, 1] = bary[i, 2] = np.nan
         tri[i] = t
         s[i] = max(s[i], 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _unit_normals(vertices, triangles, out):  # pragma: no cover - compiled
+    """Per triangle: ``(b - a) × (c - a)``, normalised (zero where its length is zero).
+    One compiled pass: numpy's gather, cross and norm took ~2.5 ms a frame on a 28k-triangle
+    body."""
+    for t in range(triangles.shape[0]):
+        a, b, c = vertices[triangles[t, 0]], vertices[triangles[t, 1]], vertices[triangles[t, 2]]
+        ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+        wx, wy, wz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+        nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if length > 0:
+            out[t, 0], out[t, 1], out[t, 2] = nx / length, ny / length, nz / length
+        else:
+            out[t, 0] = out[t, 1] = out[t, 2] = 0.0
 
 
 def _edge_neighbors(triangles: np.ndarray) -> np.ndarray:

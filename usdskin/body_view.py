@@ -53,12 +53,15 @@ class BodyView:
         #: how many queries were left to embree (undecided here)
         self.fallbacks = 0
 
-    def occluded(self, targets: np.ndarray, tolerance: float) -> np.ndarray:
-        """:meth:`BodySurface.occluded` from the camera centre, ``(N,)`` bool."""
+    def occluded(self, targets: np.ndarray, tolerance: float, uv: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`BodySurface.occluded` from the camera centre, ``(N,)`` bool.
+
+        ``uv (N, 2)``: the targets' pixels (``camera.project``), when the caller has them."""
         t = np.ascontiguousarray(np.asarray(targets, np.float64).reshape(-1, 3))
         state = np.full(len(t), _UNDECIDED, np.int8)
         if self.complete and len(t):
-            uv, _ = self.camera.project(t)
+            if uv is None:
+                uv, _ = self.camera.project(t)
             _occlusion(self.camera.center, t, np.ascontiguousarray(uv), *self._kernel_args(), tolerance,
                        state)
         out = state == _HIT

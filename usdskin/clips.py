@@ -60,7 +60,8 @@ def frame_values(sample: FrameSample) -> dict[str, object]:
     local = np.asarray(sample.points, np.float32)
     if not np.all(np.isfinite(local)):
         raise RuntimeError(f"non-finite points at frame {sample.frame}")  # never written
-    lo, hi = local.min(axis=0), local.max(axis=0)
+    cols = np.ascontiguousarray(local.T)  # numpy's axis-0 min of (N, 3) is ~20x slower
+    lo, hi = cols.min(axis=1), cols.max(axis=1)
     values: dict[str, object] = {
         "points": Vt.Vec3fArray.FromNumpy(local),
         "extent": Vt.Vec3fArray.FromNumpy(np.stack([lo, hi]).astype(np.float32)),

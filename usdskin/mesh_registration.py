@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 import scipy.sparse as sp
 
@@ -237,9 +238,7 @@ class MeshRegistrar:
                 if gain <= noise_mean + settings.significance * noise_std:
                     self.last_fit = _fit(ref.ravel()[pix], r, levels)
                     return uv, has_data  # what is left to fit is noise
-            delta = np.einsum("nij,nj->ni", jac, slide)
-            move = active & np.all(np.isfinite(delta), axis=1)
-            uv[move] += delta[move]
+            add_slide(uv, jac, slide, active)
         self.last_fit = _fit(ref.ravel()[pix], r, levels)  # as of the last pass's start
         return uv, has_data
 
@@ -350,10 +349,30 @@ class MeshRegistrar:
             r, _ = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
         self.last_fit = _fit(template, r, levels)
         uv = uv0.copy()
-        delta = np.einsum("nij,nj->ni", jac, grid.to_vertices @ total)
-        move = active & np.all(np.isfinite(delta), axis=1)
-        uv[move] += delta[move]
+        add_slide(uv, jac, grid.to_vertices @ total, active)
         return uv, has_data
+
+
+def add_slide(uv: np.ndarray, jac: np.ndarray, slide: np.ndarray, active: np.ndarray) -> None:
+    """``uv += jac · slide`` in place, at the ``active`` vertices whose step is finite.
+
+    ``uv (N, 2)`` pixels, ``jac (N, 2, 2)`` pixels per unit of slide, ``slide (N, 2)``.
+    One compiled pass: the ``einsum``, the finiteness test and the masked add took ~3 ms a
+    call on a 48k-vertex skin."""
+    _add_slide(uv, np.ascontiguousarray(jac, np.float64), np.ascontiguousarray(slide, np.float64),
+               np.ascontiguousarray(active, bool))
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_slide(uv, jac, slide, active):  # pragma: no cover - compiled
+    for i in range(uv.shape[0]):
+        if not active[i]:
+            continue
+        du = jac[i, 0, 0] * slide[i, 0] + jac[i, 0, 1] * slide[i, 1]
+        dv = jac[i, 1, 0] * slide[i, 0] + jac[i, 1, 1] * slide[i, 1]
+        if np.isfinite(du) and np.isfinite(dv):
+            uv[i, 0] += du
+            uv[i, 1] += dv
 
 
 def _fit(template: np.ndarray, residual: np.ndarray, levels: tuple[float, float]) -> Fit:

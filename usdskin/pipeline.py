@@ -273,8 +273,7 @@ def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: Stage
         if run.vectors is not None:
             run.vectors.bind(f, plate)
         with times("body map"):
-            body = run.body0 if f == req.frames[0] else BodySurface(reader.body_points(req, f),
-                                                                       req.body_triangles)
+            body = run.body0 if f == req.frames[0] else run.body0.moved(reader.body_points(req, f))
         fin = FrameInput(f, run.cameras[f], body, plate)
         g = run.guard.start(fin) if start and k == 0 else run.guard.step(fin)
         # the tracker works on the refined skin; the reference's vertices come first

@@ -123,6 +123,30 @@ def rasterize_mesh(
     return Raster(triangle, bary, (y0, x0) if h and w else (0, 0), (height, width))
 
 
+def facing_triangles(xy: np.ndarray, triangles: np.ndarray, vertex_ok: np.ndarray) -> np.ndarray:
+    """``(F,)`` bool: triangles whose three vertices are ``vertex_ok`` and which wind
+    clockwise in y-down pixels ``xy (N, 2)`` (a y-up world's counter-clockwise front face).
+
+    A triangle seen from behind, or folded over in the image, must not paint. One
+    compiled pass: gathering the ``(F, 3, 2)`` corners in numpy took 6 ms a warp on a
+    100k-triangle skin, a third of the warp."""
+    out = np.empty(len(triangles), bool)
+    _facing_triangles(np.ascontiguousarray(xy, np.float64), np.ascontiguousarray(triangles, np.int64),
+                      np.ascontiguousarray(vertex_ok, bool), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _facing_triangles(xy, tris, ok, out):  # pragma: no cover - compiled
+    for t in range(tris.shape[0]):
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        if not (ok[a] and ok[b] and ok[c]):
+            out[t] = False
+            continue
+        signed = (xy[b, 0] - xy[a, 0]) * (xy[c, 1] - xy[a, 1]) - (xy[b, 1] - xy[a, 1]) * (xy[c, 0] - xy[a, 0])
+        out[t] = signed < 0
+
+
 @numba.njit(cache=True, nogil=True)
 def _drawable(xy, z, tri):  # pragma: no cover - compiled
     """Whether the triangle of vertices ``tri`` has finite corners, depths and a

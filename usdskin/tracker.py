@@ -29,6 +29,7 @@ from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
+from .raster import facing_triangles
 from .reconstruct import solve_eq5
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
 from .slide_momentum import SlideMomentum
@@ -249,18 +250,12 @@ class SkinTracker:
                     other = lift(self.config.body_map, cam, body, uv_t[idx])
                     m, mvalid = other.points, other.valid
             ok = near & mvalid
-            idx, m = idx[ok], m[ok]
+            lifted = idx[ok]
             with times("eq5"):
-                x = solve_eq5(cam, uv_t[idx], m, self.config.lambda_, solver=self.eq5_solver)
-            finite = np.all(np.isfinite(x), axis=1)
-            idx, x = idx[finite], x[finite]
-            points[idx] = x
-            uv_out[idx] = uv_t[idx]
-            sel = np.flatnonzero(ok)[finite]
-            self._anchor_tri[idx] = ray.triangle[sel]
-            self._anchor_bary[idx] = ray.barycentric[sel]
+                x = solve_eq5(cam, uv_t[lifted], m[ok], self.config.lambda_, solver=self.eq5_solver)
             visible = np.zeros_like(visible)
-            visible[idx] = True
+            _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
+                         points, uv_out, self._anchor_tri, self._anchor_bary, visible)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
         self.momentum.observe(points, anchor_pts, visible)
@@ -296,11 +291,7 @@ class SkinTracker:
         if depth is None:  # the z-buffer's depth: the vertices' body-surface points
             _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
-        enabled = visible[tris[:, 0]] & visible[tris[:, 1]] & visible[tris[:, 2]]
-        # a triangle seen from behind, or folded over in the image, must not paint
-        a, b, c = uv[tris[:, 0]], uv[tris[:, 1]], uv[tris[:, 2]]
-        signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-        enabled &= signed < 0  # CCW in a y-up world reads clockwise in y-down pixels
+        enabled = facing_triangles(uv, tris, visible)  # seen from behind or folded over: no paint
         atlas = self.texture if texture is None else texture
         synth = synthesize(uv, depth, tris, self.skin.corner_texel, atlas, (cam.width, cam.height),
                            enabled=enabled)
@@ -333,7 +324,7 @@ class SkinTracker:
         vis = (depth > 0) & cam.in_frame(uv, PLATE_MARGIN_PX) & facing
         if vis.any():
             idx = np.flatnonzero(vis)
-            vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE)
+            vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE, uv[idx])
         return vis
 
     @staticmethod
@@ -495,6 +486,26 @@ def _tangent_jacobian(w2c, su, sv, pts, normals, axis, out):  # pragma: no cover
         for r in range(2):
             out[i, r, 0] = j[r, 0] * ax + j[r, 1] * ay + j[r, 2] * az
             out[i, r, 1] = j[r, 0] * bx + j[r, 1] * by + j[r, 2] * bz
+
+
+@numba.njit(cache=True, nogil=True)
+def _keep_lifted(vertex, row, x, uv, tri, bary, points, uv_out, anchor_tri, anchor_bary,
+                 visible):  # pragma: no cover - compiled
+    """Per lifted vertex ``vertex[k]``, whose Eq. 5 point ``x[k]`` is finite: its point, its
+    pixel ``uv``, the body coordinates of ray ``row[k]`` as its new anchor, and ``visible``.
+
+    One pass instead of a dozen fancy-indexed copies of ``(N, 3)`` arrays (~5 ms a frame
+    on a 48k-vertex skin, as much as Eq. 5 itself)."""
+    for k in range(vertex.shape[0]):
+        if not (np.isfinite(x[k, 0]) and np.isfinite(x[k, 1]) and np.isfinite(x[k, 2])):
+            continue
+        i, r = vertex[k], row[k]
+        for c in range(3):
+            points[i, c] = x[k, c]
+            anchor_bary[i, c] = bary[r, c]
+        uv_out[i, 0], uv_out[i, 1] = uv[i, 0], uv[i, 1]
+        anchor_tri[i] = tri[r]
+        visible[i] = True
 
 
 @numba.njit(cache=True, nogil=True)
