@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numba
@@ -114,12 +115,18 @@ class MeshRegistrar:
         self.triangles = np.asarray(triangles, np.int64)
         self.n = n
         self.corner_texel = corner_texel
-        t = self.triangles
-        self.vertex_system = BlockPattern(t, n, np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]))
         self.grid: ControlGrid | None = None
         self._grid_decided = False
         #: the :class:`Fit` of the last :meth:`register` call (``None``: nothing was registered)
         self.last_fit: Fit | None = None
+
+    @cached_property
+    def vertex_system(self) -> BlockPattern:
+        """The per-vertex unknowns' sparse pattern, built on first use: a dense skin is solved
+        on its lattice and never needs it (on a 29k-vertex skin it took 0.4 s of every
+        task's start-up)."""
+        t = self.triangles
+        return BlockPattern(t, self.n, np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]))
 
     def control_grid(self, uv: np.ndarray, grid_px: float) -> ControlGrid | None:
         """The lattice to solve on, or ``None`` for per-vertex unknowns (decided once)."""
