@@ -14,6 +14,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -138,3 +139,27 @@ def test_sigterm_mid_run_keeps_a_complete_checkpoint(copy: str) -> None:
         if name.endswith(".npz"):
             with np.load(os.path.join(checkpoint_folder(out), name), allow_pickle=False) as z:
                 assert z.files
+
+
+def test_an_interrupt_inside_numbas_loader_waits_until_it_has_returned() -> None:
+    """SIGINT landing in numba's cache loader (llvmlite's ctypes callbacks swallow exceptions,
+    and LLVM then crashed the run with a segmentation fault) is sent again once it returns."""
+    from usdskin import cli
+
+    loader = os.path.join(os.sep, "site-packages", "numba", "core", "caching.py")
+    namespace: dict = {}
+    exec(compile("def load(handler, frame_of):\n    handler(2, frame_of())\n    return 'loaded'\n",
+                 loader, "exec"), namespace)
+    previous = signal.signal(signal.SIGINT, cli.interrupt)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            cli.interrupt(signal.SIGINT, sys._getframe())  # anywhere else: at once
+        assert not cli.in_native_loader(sys._getframe())
+        assert namespace["load"](cli.interrupt, sys._getframe) == "loaded"  # not raised in there
+        start = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):  # but delivered again, out here
+            while time.monotonic() - start < 5.0:
+                time.sleep(0.001)
+        assert time.monotonic() - start < 2.0
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -251,13 +251,45 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERNAL
 
 
+#: Where an interrupt must wait: numba loads a compiled kernel from its cache on the kernel's
+#: first call, through llvmlite's ctypes callbacks. An exception raised inside such a callback
+#: is swallowed by ctypes ("Exception ignored on calling ctypes callback function") and LLVM
+#: carries on with a half-built object: the run then died of a segmentation fault (exit -11)
+#: instead of ending with the one-line message, in 2 of 8 runs of tests/test_signals.py.
+_NATIVE_LOADERS = (f"{os.sep}numba{os.sep}", f"{os.sep}llvmlite{os.sep}")
+
+#: Seconds between tries to deliver an interrupt that had to wait.
+INTERRUPT_RETRY_S = 0.02
+
+
+def in_native_loader(frame) -> bool:
+    """Whether the Python frame ``frame`` (or one of its callers) is numba's or llvmlite's."""
+    while frame is not None:
+        if any(part in frame.f_code.co_filename for part in _NATIVE_LOADERS):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def interrupt(signum: int, frame) -> None:
+    """SIGINT and SIGTERM handler: end the run like Ctrl-C (``KeyboardInterrupt``), except inside
+    numba's loader, where the signal is sent again in :data:`INTERRUPT_RETRY_S` seconds (and
+    again, until the loader has returned)."""
+    if in_native_loader(frame):
+        import threading
+
+        retry = threading.Timer(INTERRUPT_RETRY_S, os.kill, (os.getpid(), signum))
+        retry.daemon = True
+        retry.start()
+        return
+    raise KeyboardInterrupt
+
+
 def main_entry() -> None:
-    """Console-script entry: SIGTERM ends the run like Ctrl-C, cleaning up temporary files."""
-
-    def _term(signum, frame):  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _term)
+    """Console-script entry: SIGINT and SIGTERM end the run like Ctrl-C, cleaning up temporary
+    files (:func:`interrupt`)."""
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
     code = main()
     if code == EXIT_INTERRUPTED:
         # An interrupt can land inside a native library (numba loading a compiled kernel on its
