@@ -20,10 +20,11 @@ import pytest
 from conftest import run_script
 from pxr import Sdf, Usd
 
+from usdskin.assemble import assemble_shot
 from usdskin.clips import read_clip_info
 from usdskin.evaluation import evaluate
 from usdskin.farm import build_template, chunks, validate, work_names
-from usdskin.pipeline import assemble_shot, track_chunk, track_shot
+from usdskin.pipeline import track_chunk, track_shot
 from usdskin.timing import StageTimes
 
 ROOT = Path(__file__).resolve().parents[1]

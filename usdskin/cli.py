@@ -400,7 +400,8 @@ def _cmd_vectors(args: argparse.Namespace) -> int:
 
 
 def _cmd_assemble(args: argparse.Namespace) -> int:
-    from .pipeline import DEFAULT_LEAD_IN, assemble_shot
+    from .assemble import assemble_shot
+    from .run_record import DEFAULT_LEAD_IN
 
     summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
                             overrides=_overrides(args),
@@ -441,7 +442,7 @@ def _settings_argv(args: argparse.Namespace) -> list[str]:
 
 def _cmd_farm(args: argparse.Namespace) -> int:
     from .farm import DEFAULT_CHUNK, FarmShot, build_template, work_names, write_bundle
-    from .pipeline import DEFAULT_LEAD_IN, shot_frame_range
+    from .run_record import DEFAULT_LEAD_IN, shot_frame_range
 
     chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
     lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in

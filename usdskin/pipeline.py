@@ -4,13 +4,11 @@ reconstruction -> layer out. Only this module connects the stages."""
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,27 +19,20 @@ from .checkpoint import (
     FrameRecord,
     RequestProgress,
     file_stat,
-    plain,
-    sha256_file,
 )
 from .clips import (
-    ClipInfo,
     ClipStream,
     ClipWriter,
     FrameSample,
     auto_clip_frames,
-    blend_chunks,
     clip_folder,
     clip_name,
     manifest_path,
     read_clip_info,
-    write_manifest,
 )
 from .config import TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
-from .flow import FlowBackend, get_backend
 from .flow.cache import CachedFlow, compute_vectors
-from .flow.reduced import ReducedResolution
 from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
 from .layer_writer import (
     Provenance,
@@ -53,6 +44,18 @@ from .layer_writer import (
 )
 from .plates import PlateSequence
 from .refine import refine_skin
+from .run_record import (
+    DEFAULT_LEAD_IN,
+    RequestSummary,
+    TrackSummary,
+    chunk_frames,
+    fingerprint,
+    flow_backend,
+    output_prim,
+    provenance,
+    read_requests,
+    run_fingerprint,
+)
 from .schema import ensure_schema_registered
 from .shot_reader import Request, ShotReader, find_requests
 from .texture import Texture, bake_texture, load_texture
@@ -64,37 +67,6 @@ log = logging.getLogger("usdskin")
 #: The reference skin must lie on the body at the first frame (contract); farther than
 #: this fraction of the skin's size and the shot is probably misregistered.
 ON_BODY_TOLERANCE = 0.01
-
-
-@dataclass
-class RequestSummary:
-    prim: str
-    output_prim: str
-    frames: int
-    seconds: float
-    mean_correction_px: float
-    max_correction_px: float
-    visible_fraction: float
-    corrections: list[float] = field(default_factory=list)
-    #: per-frame confidence in [0, 1] (``skinTracking:confidence``)
-    confidence: list[float] = field(default_factory=list)
-    #: frames reported with a warning, and those of them that fell back to the body
-    flagged: list[int] = field(default_factory=list)
-    fell_back: list[int] = field(default_factory=list)
-
-
-@dataclass
-class TrackSummary:
-    output: str
-    requests: list[RequestSummary]
-
-    @property
-    def frames(self) -> int:
-        return sum(r.frames for r in self.requests)
-
-    @property
-    def seconds(self) -> float:
-        return sum(r.seconds for r in self.requests)
 
 
 FrameCallback = Callable[[str, int, int, FrameResult], None]
@@ -139,7 +111,7 @@ def track_shot(
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     # the fingerprint hashes every layer file: only when a checkpoint may be written or read
     needed = resume or checkpoint_every > 0
-    ckpt = Checkpoint(out, _fingerprint(reader, requests, out, sublayer, eq5_solver) if needed else {},
+    ckpt = Checkpoint(out, fingerprint(reader, requests, out, sublayer, eq5_solver) if needed else {},
                       checkpoint_every)
     progress = [RequestProgress(r.prim_path, r.frames, [r.plates.path(f) for f in r.frames])
                 for r in requests]
@@ -172,28 +144,6 @@ def track_shot(
     return TrackSummary(out, summaries)
 
 
-def _fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer: bool, eq5: str) -> dict:
-    """What a checkpoint must match to be resumed (see :mod:`usdskin.checkpoint`)."""
-    reqs = {}
-    for r in requests:
-        tex = r.texture_asset.absolute if r.texture_asset is not None else None
-        reqs[r.prim_path] = {
-            "settings": dataclasses.asdict(r.config),
-            "flow parameters": get_backend(r.config.flow).params(),
-            "frames": [r.frames[0], r.frames[-1]],
-            "points": len(r.skin.points_local),
-            "texture": [tex, file_stat(tex) if tex else None],
-        }
-    return {
-        "shot": os.path.abspath(reader.path),
-        "shot layers": {p: sha256_file(p) for p in reader.layer_files()},
-        "output": os.path.abspath(out),
-        "sublayer": bool(sublayer),
-        "eq5 solver": eq5,
-        "requests": reqs,
-    }
-
-
 @dataclass
 class _Run:
     """One request set up for tracking: everything the frame loop needs."""
@@ -208,18 +158,6 @@ class _Run:
     #: the reference's vertex count: the first rows of the (refined) tracked skin
     original: int
     vectors: CachedFlow | None = None
-
-
-def _output_prim(req: Request) -> str:
-    parent = req.prim_path.rsplit("/", 1)
-    return f"{parent[0]}/{parent[1]}_tracked"
-
-
-def _provenance(req: Request) -> Provenance:
-    # a landmarks model is used whenever one is given (see _landmark_constraint)
-    bound = req.landmark_vertices if req.config.landmarks_model is not None else None
-    return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound)
 
 
 def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str,
@@ -242,7 +180,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
         log.debug("%s: tracking %d vertices (%d split levels) for the %d of the reference",
                  req.prim_path, len(fine.points), fine.levels, fine.original)
     skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, cameras[first].project(fine.points)[0])
-    backend = _flow_backend(cfg)
+    backend = flow_backend(cfg)
     cache = None
     if vectors is not None and cfg.prediction == "flow" and backend.dense:
         cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)))
@@ -257,7 +195,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     tracker.constraint = _landmark_constraint(reader, req, cameras[first], fine.points, fine.triangles, size,
                                               body0)
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
-    return _Run(req, tracker, guard, cameras, body0, _output_prim(req), _provenance(req), fine.original,
+    return _Run(req, tracker, guard, cameras, body0, output_prim(req), provenance(req), fine.original,
                 cache)
 
 
@@ -437,16 +375,7 @@ def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) ->
     )
 
 
-# ------------------------------------------------------------------ farm chunks
-#: Frames tracked before a farm chunk's first frame, from the body, so that the registration
-#: against the atlas has converged when the chunk's own frames begin; they are blended with
-#: the previous chunk's last frames by :func:`assemble_shot`. Each frame's registration finds
-#: only part of a slide accumulated since the first frame: on the finger example the farm
-#: result's 2D RMSE is 8.1 px off the single-process run's with no lead-in, 2.2 px with 2,
-#: 0.12 px with 4 and 0.002 px with 8 (docs/farm.md).
-DEFAULT_LEAD_IN = 8
-
-
+# ------------------------------------------------------------------ farm tasks
 @dataclass
 class ChunkSummary:
     prim: str
@@ -456,62 +385,27 @@ class ChunkSummary:
     reused: bool
 
 
-def shot_frame_range(shot: str, *, prims: list[str] | None = None,
-                     overrides: dict[str, object] | None = None) -> tuple[int, int]:
-    """First and last frame that any request of ``shot`` tracks (what a farm job splits)."""
-    ensure_schema_registered()
-    TrackingConfig().replace(**(overrides or {}))
-    reader = ShotReader(shot)
-    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
-    return min(r.frames[0] for r in requests), max(r.frames[-1] for r in requests)
-
-
 def shot_vectors(
     shot: str, folder: str, chunk: tuple[int, int] | None = None, *,
     prims: list[str] | None = None, overrides: dict[str, object] | None = None,
 ) -> tuple[int, int]:
     """Fill the motion-vector cache ``folder`` for frames ``chunk`` (default: all) of every
     request's flow backend; returns ``(computed, reused)`` entries. A farm task."""
-    ensure_schema_registered()
-    TrackingConfig().replace(**(overrides or {}))
-    reader = ShotReader(shot)
-    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
+    _, requests = read_requests(shot, prims, overrides)
     done = reused = 0
     seen: set[tuple[str, str, float]] = set()
     for req in requests:
-        backend = _flow_backend(req.config)  # what the tracker will ask for, at its flow scale
+        backend = flow_backend(req.config)  # what the tracker will ask for, at its flow scale
         key = (req.plates.path(req.frames[0]), req.config.flow, req.config.flow_scale)
         if key in seen or not backend.dense:
             continue
         seen.add(key)
         req.plates.check()
-        wanted = req.frames if chunk is None else _chunk_frames(req, chunk)
+        wanted = req.frames if chunk is None else chunk_frames(req, chunk)
         d, r = compute_vectors(backend, req.frames, req.plates.read,
                                lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted)
         done, reused = done + d, reused + r
     return done, reused
-
-
-def _flow_backend(cfg: TrackingConfig) -> FlowBackend:
-    """The run's flow backend, at its flow scale."""
-    backend = get_backend(cfg.flow)
-    return ReducedResolution(backend, cfg.flow_scale) if cfg.flow_scale < 1.0 else backend
-
-
-def _run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:
-    """A digest of everything a farm chunk's samples depend on, but not the chunk itself:
-    every chunk and the assemble step of one run compute the same one."""
-    fp = _fingerprint(reader, [req], "", True, eq5_solver)
-    fp.pop("output")
-    fp.pop("sublayer")
-    fp["lead in"] = int(lead_in)
-    fp["plates"] = [file_stat(req.plates.path(f)) for f in req.frames]
-    return hashlib.sha256(json.dumps(plain(fp), sort_keys=True).encode()).hexdigest()
-
-
-def _chunk_frames(req: Request, chunk: tuple[int, int]) -> list[int]:
-    a, b = chunk
-    return [f for f in req.frames if a <= f <= b]
 
 
 def track_chunk(
@@ -527,7 +421,7 @@ def track_chunk(
     vectors: str | None = None,
 ) -> list[ChunkSummary]:
     """Track frames ``chunk`` (inclusive) of every request into one clip layer each in
-    ``clip_dir``, for :func:`assemble_shot` to stitch; a farm task.
+    ``clip_dir``, for :func:`usdskin.assemble.assemble_shot` to stitch; a farm task.
 
     A chunk that starts after the request's first frame starts from the rest pose carried
     by the body (the default tracker's state between frames is only each vertex's
@@ -536,24 +430,21 @@ def track_chunk(
     already in ``clip_dir`` for the same chunk and run fingerprint is reused, so a retried
     task costs nothing; a killed task leaves no clip (it is written by rename).
     """
-    ensure_schema_registered()
-    TrackingConfig().replace(**(overrides or {}))
     if isinstance(lead_in, bool) or not isinstance(lead_in, int) or lead_in < 0:
         raise UsageError(f"--lead-in must be an integer >= 0, got {lead_in}")
-    reader = ShotReader(shot)
+    reader, requests = read_requests(shot, prims, overrides)
     if not os.path.isdir(clip_dir):
         os.makedirs(clip_dir, exist_ok=True)
     times = times if times is not None else StageTimes()
-    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     out: list[ChunkSummary] = []
-    if not any(_chunk_frames(r, chunk) for r in requests):
+    if not any(chunk_frames(r, chunk) for r in requests):
         raise UsageError(f"--chunk {chunk[0]}:{chunk[1]} holds none of the frames of {shot}")
     for req in requests:
-        own = _chunk_frames(req, chunk)
+        own = chunk_frames(req, chunk)
         if not own:  # a request with a shorter range than the shot's
             continue
-        out_prim = _output_prim(req)
-        fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
+        out_prim = output_prim(req)
+        fp = run_fingerprint(reader, req, eq5_solver, lead_in)
         path = os.path.join(os.path.abspath(clip_dir), clip_name(out_prim, own[0], own[-1]))
         info = read_clip_info(path)
         if info is not None and (info.fingerprint, info.first, info.last) == (fp, own[0], own[-1]):
@@ -575,76 +466,3 @@ def track_chunk(
         clip.save()
         out.append(ChunkSummary(req.prim_path, path, len(own), time.perf_counter() - start, False))
     return out
-
-
-def assemble_shot(
-    shot: str,
-    clip_dir: str,
-    out: str | None = None,
-    *,
-    prims: list[str] | None = None,
-    overrides: dict[str, object] | None = None,
-    lead_in: int = DEFAULT_LEAD_IN,
-    sublayer: bool = True,
-    eq5_solver: str = "gauss-newton",
-) -> TrackSummary:
-    """Stitch the chunk clips of :func:`track_chunk` into the skin layer ``out``.
-
-    The chunks must tile each request's frames exactly and carry this run's fingerprint
-    (same shot, settings and plates), else nothing is written. Where chunk ``k`` tracked
-    lead-in frames, those frames are the linear blend of chunk ``k-1`` (weight falling to
-    0) and chunk ``k`` (rising), written as a blend clip: the points have no step at a
-    chunk boundary larger than ``1 / (lead_in + 1)`` of the two chunks' disagreement.
-    """
-    ensure_schema_registered()
-    TrackingConfig().replace(**(overrides or {}))
-    reader = ShotReader(shot)
-    out = out or default_output_path(shot)
-    check_output_path(out, shot)
-    requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
-    clip_dir = os.path.abspath(clip_dir)
-    writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
-    summaries = []
-    for req in requests:
-        start = time.perf_counter()
-        out_prim = _output_prim(req)
-        fp = _run_fingerprint(reader, req, eq5_solver, lead_in)
-        chunks = _find_chunks(clip_dir, req, out_prim, fp)
-        handle = writer.define(req.prim_path, out_prim, _provenance(req), {})
-        clips = blend_chunks(chunks, clip_dir, out_prim, fp)
-        writer.stitch_clips(handle, clips, req.frames[-1],
-                            write_manifest(manifest_path(clip_dir, out_prim), out_prim))
-        summaries.append(RequestSummary(req.prim_path, out_prim, len(req.frames), time.perf_counter() - start,
-                                        0.0, 0.0, 0.0))
-    writer.commit()
-    return TrackSummary(out, summaries)
-
-
-def _find_chunks(clip_dir: str, req: Request, out_prim: str, fp: str) -> list[ClipInfo]:
-    """This run's chunk clips of ``out_prim``, in frame order; they must tile its frames
-    (of two clips starting at the same frame, the newer is taken)."""
-    starting: dict[int, ClipInfo] = {}
-    stale = 0
-    names = sorted(os.listdir(clip_dir)) if os.path.isdir(clip_dir) else []
-    for name in names:
-        if not name.endswith(".usdc") or ".frames." not in name:
-            continue
-        info = read_clip_info(os.path.join(clip_dir, name))
-        if info is None or info.prim != out_prim:
-            continue
-        if info.fingerprint != fp:
-            stale += 1
-            continue
-        old = starting.get(info.first)
-        if old is None or os.path.getmtime(info.path) >= os.path.getmtime(old.path):
-            starting[info.first] = info
-    chunks: list[ClipInfo] = []
-    expect = req.frames[0]
-    while expect in starting and starting[expect].last <= req.frames[-1]:
-        chunks.append(starting[expect])
-        if chunks[-1].last == req.frames[-1]:
-            return chunks
-        expect = chunks[-1].last + 1
-    why = f" ({stale} clips there were made by another run: other settings, shot or plates)" if stale else ""
-    raise UsageError(f"{clip_dir}: no clip of {out_prim} from frame {expect} on for this run{why}; "
-                     f"run its `usdskin track --chunk` task first")
