@@ -292,10 +292,10 @@ def main_entry() -> None:
     signal.signal(signal.SIGTERM, interrupt)
     code = main()
     if code == EXIT_INTERRUPTED:
-        # An interrupt can land inside a native library (numba loading a compiled kernel on its
-        # first call), whose half-built objects then complain from their finalisers at
-        # interpreter exit, after the one-line message. The run's own clean-up has already run
-        # as the interrupt unwound, so leave without finalisers.
+        # Native libraries interrupted mid-call (interrupt() keeps the signal out of numba's
+        # loader, but not out of every library) can leave half-built objects that complain from
+        # their finalisers at interpreter exit, after the one-line message. The run's own
+        # clean-up has already run as the interrupt unwound, so leave without finalisers.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
