@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from test_body_map import icosphere, look_at, make_camera, plane_patch, random_pixels
 
 from usdskin.body_surface import BodySurface
@@ -101,3 +102,30 @@ def test_off_plate_and_non_finite_targets_fall_back():
     got = body_view(body, cam).occluded(targets, TOL)
     np.testing.assert_array_equal(got, body.occluded(cam.center, targets, TOL))
     assert got[0] and got[2]
+
+
+def test_a_frame_s_body_and_its_view_are_freed_as_soon_as_they_are_dropped():
+    """The body's memo holds its view; the view must not hold the body back, or every frame's
+    body, BVH and rasters wait for Python's full collections (a long shot's memory grew by
+    ~20 % before they came)."""
+    import gc
+    import weakref
+
+    verts, faces = _two_bodies()
+    cam = make_camera()
+    gc.disable()
+    try:
+        body = BodySurface(verts, faces)
+        view = body_view(body, cam)
+        view.occluded(_surface_points(body, 100, 6), TOL)
+        body.raycast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # its BVH too
+        gone_body, gone_view = weakref.ref(body), weakref.ref(view)
+        del body, view
+        assert gone_body() is None and gone_view() is None  # by reference counting alone
+        body = BodySurface(verts, faces)
+        view = body_view(body, cam)
+        del body
+        with pytest.raises(RuntimeError, match="gone"):
+            view.occluded(np.zeros((1, 3)), TOL)  # a view kept past its body says so
+    finally:
+        gc.enable()

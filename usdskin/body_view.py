@@ -26,6 +26,8 @@ no BVH built in any of those 90 frames.
 
 from __future__ import annotations
 
+import weakref
+
 import numba
 import numpy as np
 
@@ -41,7 +43,10 @@ class BodyView:
     """``body`` rasterised for ``camera``; build it with :func:`body_view` (once per frame)."""
 
     def __init__(self, body: BodySurface, camera: PinholeCamera) -> None:
-        self.body = body
+        # The body's memo holds this view, so a strong reference back would make a cycle: each
+        # frame's body, its BVH and its rasters would then wait for Python's full collections,
+        # and a long shot's memory grew by ~20 % before they came (docs/farm.md).
+        self._body = weakref.ref(body)
         self.camera = camera
         uv, depth = camera.project(body.vertices)
         in_front = depth > 0
@@ -52,6 +57,14 @@ class BodyView:
                                      barycentric=False)
         #: how many queries were left to embree (undecided here)
         self.fallbacks = 0
+
+    @property
+    def body(self) -> BodySurface:
+        """The surface this view is of (held weakly: its memo holds the view)."""
+        body = self._body()
+        if body is None:
+            raise RuntimeError("the body this view was made of is gone")
+        return body
 
     def occluded(self, targets: np.ndarray, tolerance: float, uv: np.ndarray | None = None) -> np.ndarray:
         """:meth:`BodySurface.occluded` from the camera centre, ``(N,)`` bool.
