@@ -122,3 +122,27 @@ def test_compiled_visibility_and_lift_checks_match_their_definitions():
     with np.errstate(invalid="ignore"):
         np.testing.assert_array_equal(got, np.abs(d_hit - d_anchor) <= d_anchor * 0.02)
     assert not got[:5].any() and got.any() and not got.all()
+
+
+def test_each_frame_s_body_is_freed_when_the_frame_ends(finger, tmp_path):
+    """Nothing a frame builds (its body, BVH, views, rasters) may outlive it through a reference
+    cycle: with Python's cycle collector off, a run holds only the first frame's body and the
+    current one. A cycle between the body and its view from the camera held every frame's until a
+    full collection, and a 1,000-frame run peaked ~20 % above a 100-frame one (docs/farm.md)."""
+    import gc
+
+    from usdskin.body_surface import BodySurface
+
+    alive: list[int] = []
+
+    def on_frame(prim, k, total, res):
+        if k == total:
+            alive.append(sum(isinstance(o, BodySurface) for o in gc.get_objects()))
+
+    gc.collect()
+    gc.disable()
+    try:
+        track_shot(finger.shot, str(tmp_path / "out.usda"), on_frame=on_frame)
+    finally:
+        gc.enable()
+    assert alive and alive[0] <= 2, alive
