@@ -133,16 +133,20 @@ def test_each_frame_s_body_is_freed_when_the_frame_ends(finger, tmp_path):
 
     from usdskin.body_surface import BodySurface
 
+    def bodies() -> int:  # of this process: other tests' fixtures may hold some
+        return sum(isinstance(o, BodySurface) for o in gc.get_objects())
+
     alive: list[int] = []
 
     def on_frame(prim, k, total, res):
         if k == total:
-            alive.append(sum(isinstance(o, BodySurface) for o in gc.get_objects()))
+            alive.append(bodies())
 
     gc.collect()
     gc.disable()
     try:
+        before = bodies()
         track_shot(finger.shot, str(tmp_path / "out.usda"), on_frame=on_frame)
     finally:
         gc.enable()
-    assert alive and alive[0] <= 2, alive
+    assert alive and alive[0] - before <= 2, (before, alive)
