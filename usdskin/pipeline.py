@@ -43,6 +43,7 @@ from .layer_writer import (
     local_points,
 )
 from .plates import PlateSequence
+from .raster import facing_triangles
 from .refine import refine_skin
 from .run_record import (
     DEFAULT_LEAD_IN,
@@ -365,13 +366,11 @@ def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) ->
         return load_texture(req.texture_asset.absolute)
     tris = req.skin.triangulation.triangles
     uv, depth = camera.project(rest)
-    corner_uv = uv[tris]
-    a, b, c = corner_uv[:, 0], corner_uv[:, 1], corner_uv[:, 2]
-    signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    front = facing_triangles(uv, tris, np.ones(len(uv), bool))  # the tracker's own paint test
     side = min(4096, max(camera.width, camera.height))
     log.info("%s: no texture given; baking a %dx%d atlas from the first plate", req.prim_path, side, side)
     return bake_texture(
-        req.skin.corner_st, corner_uv, depth[tris], first_plate, (side, side), enabled=signed < 0
+        req.skin.corner_st, uv[tris], depth[tris], first_plate, (side, side), enabled=front
     )
 
 
