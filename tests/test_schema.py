@@ -50,7 +50,7 @@ FALLBACKS = {
     "skinTracking:significance": 1.0,
     "skinTracking:gridSpacing": 10.0,
     "skinTracking:refineEdge": 4.0,
-    "skinTracking:flowScale": 1.0,
+    "skinTracking:flowScale": 0.0,
     "skinTracking:slideMomentum": 0.0,
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,

@@ -34,6 +34,17 @@ def _frames(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"frames must be A:B (e.g. 1001:1100), got {text!r}") from None
 
 
+def _flow_scale(text: str) -> float:
+    """``--flow-scale``: a fraction, or ``auto`` (0: chosen from the plate size)."""
+    if text.strip().lower() == "auto":
+        return 0.0
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"flow scale must be 'auto' or a number in (0, 1], got {text!r}") from None
+
+
 def _add_settings(p: argparse.ArgumentParser) -> None:
     """The tracking settings, the same for `track` and `assemble` (and baked into farm jobs)."""
     p.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
@@ -57,8 +68,9 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
                    help="keep a registration pass only if it beats fitting noise by K standard deviations")
     p.add_argument("--refine-edge", type=float, metavar="PX",
                    help="split skin triangles internally to at most PX on the plate (0: off)")
-    p.add_argument("--flow-scale", type=float, metavar="S",
-                   help="run the flows and the registration at this fraction of the plate's resolution")
+    p.add_argument("--flow-scale", type=_flow_scale, metavar="S",
+                   help="run the flows and the registration at this fraction (0-1] of the plate's "
+                        "resolution; 'auto' (the default): 1 up to 2560 px plates, 0.5 for 4K")
     p.add_argument("--slide-momentum", type=float, metavar="G",
                    help="motion prior: continue this fraction (0-1) of each vertex's last slide as the "
                         "body moves on (0: off; 0.7 for fast-sliding skin, docs/accuracy.md)")

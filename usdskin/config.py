@@ -16,6 +16,13 @@ BODY_MAPS = ("raycast", "linear", "natural")
 INIT_IMAGES = ("plate", "synthesized")
 PREDICTIONS = ("body", "flow")
 CORRECTIONS = ("mesh", "flow")
+#: ``flow_scale`` of 0 (the default) means "from the plate size": :func:`auto_flow_scale`.
+AUTO_FLOW_SCALE = 0.0
+#: The longest plate side, in pixels, that the automatic flow scale registers at full
+#: resolution. Measured in docs/speed.md ("2K and 4K plates"): 2048 px plates track best at
+#: full resolution, 4096 px plates at half (at full resolution a frame's slide outruns the
+#: registration's reach, which has no coarse-to-fine pyramid); this lies between.
+AUTO_FLOW_PIXELS = 2560
 
 #: Named sets of settings (``usdskin track --preset``); flags given beside one win over it.
 #: ``fast`` gives up some accuracy for speed (docs/speed.md and docs/accuracy.md measure
@@ -80,7 +87,9 @@ class TrackingConfig:
     flow_scale:
         Resolution, as a fraction of the plate's (``0 < s <= 1``), at which the flows and
         the mesh registration run: 2K and 4K plates can be registered at half or quarter
-        size; the points come back in full-resolution pixels.
+        size; the points come back in full-resolution pixels. ``0`` (the default): chosen
+        from the plate size by :func:`auto_flow_scale` when the shot is read, and recorded
+        as chosen (:meth:`at_plate_size`).
     landmarks_model:
         Absolute path of an eyelid-margin model (``usdskin landmarks train``), or ``None``
         (off). With one, the vertices the shot binds to the margin control points follow
@@ -109,7 +118,7 @@ class TrackingConfig:
     significance: float = 1.0
     grid_spacing: float = 10.0
     refine_edge: float = 4.0
-    flow_scale: float = 1.0
+    flow_scale: float = AUTO_FLOW_SCALE
     landmarks_model: str | None = None
     landmarks_radius: float = 12.0
     slide_momentum: float = 0.0
@@ -134,8 +143,9 @@ class TrackingConfig:
         if not (0.0 <= self.refine_edge < float("inf")) or 0.0 < self.refine_edge < 1.0:
             raise UsageError(
                 f"refine edge must be 0 (off) or a finite number of pixels >= 1, got {self.refine_edge}")
-        if not (0.0 < self.flow_scale <= 1.0):
-            raise UsageError(f"flow scale must be in (0, 1], got {self.flow_scale}")
+        if not (0.0 <= self.flow_scale <= 1.0):
+            raise UsageError(
+                f"flow scale must be 0 (from the plate size) or in (0, 1], got {self.flow_scale}")
         if not (0.0 < self.landmarks_radius < float("inf")):
             raise UsageError(f"landmarks radius must be a finite number of px > 0, "
                              f"got {self.landmarks_radius}")
@@ -148,6 +158,24 @@ class TrackingConfig:
             if b < a:
                 raise UsageError(f"frame range {a}:{b} ends before it starts")
 
+    def at_plate_size(self, width: int, height: int) -> TrackingConfig:
+        """This configuration for plates of ``width`` × ``height`` pixels: an automatic flow
+        scale (``0``) becomes :func:`auto_flow_scale`'s; anything else is kept."""
+        if self.flow_scale != AUTO_FLOW_SCALE:
+            return self
+        return dataclasses.replace(self, flow_scale=auto_flow_scale(width, height))
+
     def replace(self, **changes: object) -> TrackingConfig:
         """A copy with ``changes`` applied (``None`` values are ignored), validated again."""
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def auto_flow_scale(width: int, height: int) -> float:
+    """The flow scale for plates of ``width`` × ``height`` when none is given: 1 up to
+    :data:`AUTO_FLOW_PIXELS` on the long side, else the largest power-of-two fraction that
+    brings it within (0.5 for 4K, 0.25 for 8K). Powers of two keep the area-averaged plate
+    an exact mean of whole pixel blocks."""
+    scale, side = 1.0, max(int(width), int(height))
+    while side * scale > AUTO_FLOW_PIXELS:
+        scale *= 0.5
+    return scale

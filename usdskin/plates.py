@@ -66,6 +66,11 @@ class PlateSequence:
         assert self.pattern is not None
         return frame_path(self.pattern, frame)
 
+    def first_size(self) -> tuple[int, int]:
+        """``(width, height)`` of the first frame's plate, from its header."""
+        first = self.frames[0]
+        return image_size(self.path(first), f"plate of frame {first}")
+
     def check(self) -> tuple[int, int]:
         """Every plate exists and has one size; returns ``(width, height)``.
 

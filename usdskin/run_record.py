@@ -96,7 +96,8 @@ def provenance(req: Request) -> Provenance:
 
 
 def flow_backend(cfg: TrackingConfig) -> FlowBackend:
-    """The run's flow backend, at its flow scale."""
+    """The run's flow backend, at its flow scale (resolved: :meth:`TrackingConfig.at_plate_size`)."""
+    assert cfg.flow_scale > 0.0, "resolve the automatic flow scale from the plate size first"
     backend = get_backend(cfg.flow)
     return ReducedResolution(backend, cfg.flow_scale) if cfg.flow_scale < 1.0 else backend
 

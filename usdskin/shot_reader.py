@@ -17,7 +17,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from .camera import PinholeCamera
-from .config import TrackingConfig
+from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
 from .plates import _TOKEN, PlateSequence
@@ -151,6 +151,9 @@ class ShotReader:
         skin = self._skin(prim, frames[0], where)
         body_tris, body_n = self._body_topology(body, frames)
         plates, plates_asset = self._plates(prim, camera, frames, where)
+        # an automatic flow scale is chosen, and recorded, from the first plate's header
+        if config.flow_scale == AUTO_FLOW_SCALE:
+            config = config.at_plate_size(*plates.first_size())
         texture, source = self._texture(prim, where)
         landmarks = self._landmark_vertices(prim, len(skin.points_local), where)
         if config.landmarks_model is not None and landmarks is None:

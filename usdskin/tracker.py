@@ -151,6 +151,7 @@ class SkinTracker:
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
         """Initialise: ``u_0 = P(x̃_0)``, ``I_0``, and each vertex's body-surface coordinates."""
+        self.config = self.config.at_plate_size(first.camera.width, first.camera.height)
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
@@ -169,6 +170,7 @@ class SkinTracker:
         """Track one more frame (Algorithm 1, lines 3-9)."""
         assert self._uv is not None and self._visible is not None, "call start() first"
         cam, body, plate = fin.camera, fin.body, fin.plate
+        self.config = self.config.at_plate_size(cam.width, cam.height)  # a resumed run skips start()
         times = self.times
         self.last_fit = None
         with times("body map"):
