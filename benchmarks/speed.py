@@ -5,8 +5,9 @@
 Makes (once, cached in ``--work``) a synthetic finger shot at 1024×1024 with the project's
 own generator, subdivides its reference skin mesh to about 50,000 vertices (new vertices
 put back on the body), then runs each configuration in its own subprocess (so each
-reports its own peak RSS) and prints, per configuration, the median seconds per frame of
-every stage, end to end, the flow calls alone, and peak RSS:
+reports its own peak RSS) and prints, per configuration, the median over the frames of
+each stage's seconds in a frame, of the flow calls alone and of the frame end to end; the
+median share of a frame's time spent outside the flow calls; and peak RSS:
 
 - ``default``: the shipped defaults;
 - ``fast``: ``usdskin track --preset fast`` (no internal refinement, a coarser lattice,
@@ -99,14 +100,22 @@ def run_one(shot: str, name: str, frames: int | None) -> dict:
         overrides["frame_range"] = (1001, 1000 + frames)
     eq5 = "bfgs" if name == "paper" else "gauss-newton"  # as usdskin track --preset paper
     out = os.path.join(os.path.dirname(shot), f"bench_{name}.skin.usdc")
-    clock = FrameClock()
+    clock = FrameClock(times)
     track_shot(shot, out, overrides=overrides, on_frame=clock, times=times, eq5_solver=eq5)
     frame_ends = clock.seconds
-    n = max(1, len(frame_ends))
-    stages = {k: sum(v) / n for k, v in times.seconds.items()}
+    stages = {k: statistics.median(v) for k, v in clock.stages.items()}
+    # the read-ahead thread decodes ahead of the frames (all of them, on a two-frame run): its
+    # median per plate, not per frame interval
+    stages["plate decode"] = statistics.median(times.seconds.get("plate decode", [0.0]))
+    zero = [0.0] * len(frame_ends)
+    flows = [p + c for p, c in zip(clock.stages.get("predictive flow", zero),
+                                   clock.stages.get("corrective flow", zero), strict=True)]
     return dict(
         name=name, frames=len(frame_ends) + 1, end_to_end=statistics.median(frame_ends),
-        stages=stages, peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        stages=stages, flow_calls=statistics.median(flows),
+        # the "everything but the flow calls", as a share of each frame, then the median
+        outside_flow=statistics.median([1.0 - f / s for f, s in zip(flows, frame_ends, strict=True)]),
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     )
 
 
@@ -120,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run-config", help=argparse.SUPPRESS)
     ap.add_argument("--shot", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.paper_frames < 2:
+        ap.error("--paper-frames must be at least 2 (the first frame is the rest pose, not timed)")
     if args.run_config:  # child process
         frames = args.paper_frames if args.run_config == "paper" else None
         print(json.dumps(run_one(args.shot, args.run_config, frames)))
@@ -132,8 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.config or list(CONFIGS):
         cmd = [sys.executable, os.path.abspath(__file__), "--run-config", name, "--shot", shot,
                "--paper-frames", str(args.paper_frames)]
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-        results.append(json.loads(out.strip().splitlines()[-1]))
+        run = subprocess.run(cmd, capture_output=True, text=True)
+        if run.returncode:  # the child's own error, not a traceback of this one
+            print(run.stderr.strip().splitlines()[-1] if run.stderr.strip() else f"{name} failed",
+                  file=sys.stderr)
+            return run.returncode
+        results.append(json.loads(run.stdout.strip().splitlines()[-1]))
         print(f"done: {name}", file=sys.stderr)
     _print(results, args.markdown)
     return 0
@@ -143,12 +158,11 @@ def _print(results: list[dict], markdown: bool) -> None:
     from usdskin.timing import STAGES
 
     stages = list(STAGES) + ["plate wait"]
-    head = ["stage (s/frame: mean per stage, median end to end)"] + [r["name"] for r in results]
+    head = ["stage (s/frame, median over the frames)"] + [r["name"] for r in results]
     rows = [[s] + [f"{r['stages'].get(s, 0.0):.4f}" for r in results] for s in stages]
-    rows.append(["flow calls alone"] + [
-        f"{r['stages'].get('predictive flow', 0.0) + r['stages'].get('corrective flow', 0.0):.4f}"
-        for r in results])
+    rows.append(["flow calls alone"] + [f"{r['flow_calls']:.4f}" for r in results])
     rows.append(["end to end"] + [f"{r['end_to_end']:.4f}" for r in results])
+    rows.append(["all but the flow calls (share)"] + [f"{100 * r['outside_flow']:.0f} %" for r in results])
     rows.append(["frames timed"] + [str(r["frames"] - 1) for r in results])
     rows.append(["peak RSS (MB)"] + [f"{r['peak_rss_mb']:.0f}" for r in results])
     default = next((r for r in results if r["name"] == "default"), None)
