@@ -4,7 +4,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from usdskin.banded import MAX_BAND, BandedFactor, BandedPlan
+from usdskin.banded import MAX_BAND_VALUES, BandedFactor, BandedPlan, band_pays
 from usdskin.control_grid import ControlGrid
 
 
@@ -62,9 +62,18 @@ def test_not_positive_definite_gives_no_factor_and_the_grid_falls_back_to_lu():
 
 
 def test_a_band_too_wide_is_left_to_sparse_lu():
-    n = MAX_BAND + 10
+    n = 300
     dense = sp.csr_matrix(np.ones((n, n)))  # every numbering is a full band
     dense.sort_indices()
     plan = BandedPlan(dense)
     assert plan.band == n - 1
     assert not plan.worthwhile
+
+
+def test_the_bands_of_2k_3k_and_4k_plates_pay_and_a_huge_one_does_not():
+    # the registration lattices of the speed benchmarks (docs/speed.md): n unknowns, half-bandwidth
+    for n, band in [(3348, 57), (13038, 109), (28914, 161), (50752, 211), (80000, 400)]:
+        assert band_pays(n, band), (n, band)
+    assert not band_pays(80000, 600)  # past the measured cost
+    assert not band_pays(MAX_BAND_VALUES // 50, 60)  # within the cost model, over the memory cap
+    assert band_pays(MAX_BAND_VALUES // 50 - 1, 48)

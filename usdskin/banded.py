@@ -22,8 +22,20 @@ import scipy.linalg as la
 import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-#: Past this half-bandwidth a banded factorisation (cost ~ n·band²) stops beating sparse LU.
-MAX_BAND = 160
+#: A banded factorisation costs ~``n·band²``; SuperLU's on these lattices grows ~``n^1.47``. Measured
+#: on lattice systems of 3,348-90,000 unknowns (session 8, docs/speed.md), the banded one was the
+#: faster wherever ``band² <= 806·n^0.47`` (1.2× there, on a square 200 × 200-node lattice; 1.8-2.6×
+#: at the 3K and 4K plates' bands of 161 and 211, 2.6-4.6× at 1K's 57): past this it is not known to pay.
+MAX_BAND_COST = 800.0
+#: ...and at most this many stored values (256 MiB of float64), so that a huge lattice cannot
+#: multiply the peak memory.
+MAX_BAND_VALUES = 32 * 2**20
+
+
+def band_pays(n: int, band: int) -> bool:
+    """Whether a banded Cholesky of ``n`` unknowns and half-bandwidth ``band`` should be used
+    rather than a sparse LU: cheaper where measured, and within the memory cap."""
+    return band * band <= MAX_BAND_COST * n**0.47 and (band + 1) * n <= MAX_BAND_VALUES
 
 
 class BandedPlan:
@@ -55,8 +67,8 @@ class BandedPlan:
 
     @property
     def worthwhile(self) -> bool:
-        """Whether the band is narrow enough for :meth:`factor` to beat a sparse LU."""
-        return self.band <= MAX_BAND
+        """Whether the band is narrow enough for :meth:`factor` to beat a sparse LU (:func:`band_pays`)."""
+        return band_pays(self.n, self.band)
 
     def factor(self, data: np.ndarray) -> BandedFactor | None:
         """The Cholesky factor of the matrix with ``data``; ``None`` if it is not positive definite."""
