@@ -3,6 +3,7 @@ recorded as chosen, and never over a value the shot or the command line gives.""
 
 from __future__ import annotations
 
+import logging
 import shutil
 
 import numpy as np
@@ -13,7 +14,9 @@ from pxr import Usd
 from usdskin.config import AUTO_FLOW_PIXELS, TrackingConfig, auto_flow_scale
 from usdskin.errors import EXIT_OK, EXIT_USAGE, UsageError
 from usdskin.image_io import image_size, write_image
+from usdskin.pipeline import _setup
 from usdskin.shot_reader import ShotReader
+from usdskin.timing import StageTimes
 
 
 @pytest.mark.parametrize(("size", "scale"), [
@@ -72,6 +75,19 @@ def test_the_reader_halves_the_scale_for_plates_over_the_limit(wide_plates):
     assert _scale(wide_plates, {"flow_scale": 0.0}) == 0.5  # --flow-scale auto
     assert _scale(wide_plates, authored=1.0) == 1.0  # the shot's own value wins
     assert _scale(wide_plates, {"flow_scale": 0.25}, authored=1.0) == 0.25  # and the command line over it
+
+
+def test_a_chosen_scale_is_said_once_per_request(wide_plates, caplog):
+    reader = ShotReader(wide_plates)
+    req = reader.read_request(reader.stage.GetPrimAtPath(REFERENCE))
+    assert req.flow_scale_chosen and req.config.flow_scale == 0.5
+    with caplog.at_level(logging.INFO, logger="usdskin"):
+        _setup(reader, req, req.frames[:2], StageTimes(), "gauss-newton")
+    said = [r.getMessage() for r in caplog.records if "flow scale" in r.getMessage()]
+    assert said == [f"{REFERENCE}: 2720x2040 plates: registering at flow scale 0.5, chosen from the plate "
+                    "size (--flow-scale 1: full resolution)"]
+    given = reader.read_request(reader.stage.GetPrimAtPath(REFERENCE), {"flow_scale": 0.5})
+    assert not given.flow_scale_chosen  # a scale the user gave is not announced
 
 
 def test_the_command_line_takes_auto_and_refuses_a_word(cli, tracked, tmp_path):

@@ -168,6 +168,9 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     ``vectors``: a motion-vector cache folder for the flow predictor (:mod:`usdskin.flow.cache`)."""
     cfg = req.config
     size = req.plates.check()
+    if req.flow_scale_chosen and cfg.flow_scale < 1.0:
+        log.info("%s: %dx%d plates: registering at flow scale %g, chosen from the plate size "
+                 "(--flow-scale 1: full resolution)", req.prim_path, size[0], size[1], cfg.flow_scale)
     first = req.frames[0]
     cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)

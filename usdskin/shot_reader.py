@@ -125,6 +125,8 @@ class Request:
     texture_source: str  # "attribute" | "material" | "baked"
     #: skin vertex of each eyelid-margin control point ``(B,)``, or None (not bound)
     landmark_vertices: np.ndarray | None = None
+    #: the configuration's flow scale was chosen from the plate size (none was given)
+    flow_scale_chosen: bool = False
 
 
 class ShotReader:
@@ -152,7 +154,8 @@ class ShotReader:
         body_tris, body_n = self._body_topology(body, frames)
         plates, plates_asset = self._plates(prim, camera, frames, where)
         # an automatic flow scale is chosen, and recorded, from the first plate's header
-        if config.flow_scale == AUTO_FLOW_SCALE:
+        chosen = config.flow_scale == AUTO_FLOW_SCALE
+        if chosen:
             config = config.at_plate_size(*plates.first_size())
         texture, source = self._texture(prim, where)
         landmarks = self._landmark_vertices(prim, len(skin.points_local), where)
@@ -173,6 +176,7 @@ class ShotReader:
             texture_asset=texture,
             texture_source=source,
             landmark_vertices=landmarks,
+            flow_scale_chosen=chosen,
         )
 
     def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
