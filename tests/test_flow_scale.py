@@ -98,3 +98,21 @@ def test_the_command_line_takes_auto_and_refuses_a_word(cli, tracked, tmp_path):
     r = cli.inproc("track", tracked.shot.shot, "-o", str(tmp_path / "x.usda"), "--flow-scale", "half")
     assert r.code == EXIT_USAGE and "flow scale must be 'auto' or a number" in r.err
     assert len(r.err.strip().splitlines()) == 1
+
+
+def test_the_lattice_spacing_is_in_pixels_of_the_image_registered(wide_plates):
+    """At half resolution a spacing of S is 2·S plate pixels: the lattice the registration
+    fits is the same, in its own pixels, whatever the plate's size."""
+    reader = ShotReader(wide_plates)
+
+    def lattice(scale: float, spacing: float) -> float:
+        req = reader.read_request(reader.stage.GetPrimAtPath(REFERENCE),
+                                  {"flow_scale": scale, "grid_spacing": spacing, "refine_edge": 20.0})
+        run = _setup(reader, req, req.frames[:2], StageTimes(), "gauss-newton")
+        run.tracker._for_plates(run.cameras[req.frames[0]])
+        grid = run.tracker._registrar.grid
+        assert grid is not None  # the skin is denser than the lattice
+        return grid.spacing
+
+    assert lattice(0.5, 40.0) == pytest.approx(lattice(1.0, 80.0))
+    assert lattice(0.5, 40.0) == pytest.approx(2.0 * lattice(1.0, 40.0))

@@ -28,7 +28,7 @@ def test_fast_preset_is_recorded_and_a_flag_beside_it_wins(cli, tracked, tmp_pat
     got = _recorded(out)
     assert got["flowScale"] == PRESETS["fast"]["flow_scale"] and got["refineEdge"] == 0.0
     assert got["significance"] == PRESETS["fast"]["significance"] == 3.0
-    assert got["gridSpacing"] == 12.0  # the flag, not the preset's 16
+    assert got["gridSpacing"] == 12.0  # the flag, not the preset's 8
 
 
 def test_unknown_preset_is_a_usage_error(cli, tracked, tmp_path):

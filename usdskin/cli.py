@@ -75,8 +75,8 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
                    help="motion prior: continue this fraction (0-1) of each vertex's last slide as the "
                         "body moves on (0: off; 0.7 for fast-sliding skin, docs/accuracy.md)")
     p.add_argument("--grid-spacing", type=float, metavar="PX",
-                   help="plate pixels between the registration's lattice nodes on dense meshes "
-                        "(0: one per vertex)")
+                   help="pixels of the registered image (the plate at the flow scale) between the "
+                        "registration's lattice nodes on dense meshes (0: one per vertex)")
     p.add_argument("--landmarks-model", metavar="MODEL",
                    help="eyelid-margin model (`usdskin landmarks train`): bound vertices follow its margins")
     p.add_argument("--landmarks-radius", type=float, metavar="PX",

@@ -30,7 +30,7 @@ AUTO_FLOW_PIXELS = 2560
 #: pipeline's ``eq5_solver="bfgs"``).
 PRESETS: dict[str, dict[str, object]] = {
     "default": {},
-    "fast": {"refine_edge": 0.0, "grid_spacing": 16.0, "flow_scale": 0.5, "correction_iterations": 1,
+    "fast": {"refine_edge": 0.0, "grid_spacing": 8.0, "flow_scale": 0.5, "correction_iterations": 1,
              "significance": 3.0},
     "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
               "refine_edge": 0.0, "correction_iterations": 1},
@@ -76,7 +76,8 @@ class TrackingConfig:
         ``0``: every pass is kept). Lower follows the plate more closely, higher holds the skin
         on the body where the plate says little (docs/accuracy.md measures 0, 1 and 3).
     grid_spacing:
-        Plate pixels between the nodes of the atlas lattice that carries the mesh
+        Pixels of the image registered (the plate at ``flow_scale``: twice as many plate
+        pixels at 0.5) between the nodes of the atlas lattice that carries the mesh
         registration's unknowns when the skin mesh is denser than that
         (:mod:`usdskin.control_grid`); ``0``: one unknown per vertex whatever the mesh.
     refine_edge:

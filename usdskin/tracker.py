@@ -136,8 +136,6 @@ class SkinTracker:
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
-        if skin.rest_uv is not None and config.correction == "mesh":
-            self._registrar.control_grid(skin.rest_uv, config.grid_spacing)
         gain = config.slide_momentum if config.prediction == "body" else 0.0
         self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
@@ -151,7 +149,7 @@ class SkinTracker:
     # ------------------------------------------------------------------ frames
     def start(self, first: FrameInput) -> FrameResult:
         """Initialise: ``u_0 = P(x̃_0)``, ``I_0``, and each vertex's body-surface coordinates."""
-        self.config = self.config.at_plate_size(first.camera.width, first.camera.height)
+        self._for_plates(first.camera)
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
@@ -170,7 +168,7 @@ class SkinTracker:
         """Track one more frame (Algorithm 1, lines 3-9)."""
         assert self._uv is not None and self._visible is not None, "call start() first"
         cam, body, plate = fin.camera, fin.body, fin.plate
-        self.config = self.config.at_plate_size(cam.width, cam.height)  # a resumed run skips start()
+        self._for_plates(cam)  # a resumed run skips start()
         times = self.times
         self.last_fit = None
         with times("body map"):
@@ -265,6 +263,15 @@ class SkinTracker:
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
     # ------------------------------------------------------------------ helpers
+    def _for_plates(self, cam: PinholeCamera) -> None:
+        """What the plate size decides, once: an automatic flow scale, and the registration's
+        lattice. Its spacing is in pixels of the image registered (the plate at the flow scale):
+        at half resolution a lattice of 10 plate pixels was twice as fine for the image it
+        fits, and measured worse and slower at 2K, 3K and 4K (docs/speed.md)."""
+        self.config = self.config.at_plate_size(cam.width, cam.height)
+        if self.skin.rest_uv is not None and self.config.correction == "mesh":
+            self._registrar.control_grid(self.skin.rest_uv, self.config.grid_spacing / self.config.flow_scale)
+
     def _anchor_points(self, body: BodySurface, anchor_pts: np.ndarray | None) -> np.ndarray:
         """The vertices' body-surface points on ``body``; ``step`` computes them once per frame."""
         return anchor_pts if anchor_pts is not None else body.points_at(self._anchor_tri, self._anchor_bary)
