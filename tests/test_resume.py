@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from conftest import REFERENCE, Cli, script_path
 
+from usdskin import run_record
 from usdskin.checkpoint import DEFAULT_EVERY, FORMAT, MANIFEST, VERSION, checkpoint_folder
 from usdskin.errors import EXIT_MEDIA, EXIT_OK, EXIT_USAGE, UsageError
 from usdskin.pipeline import track_shot
@@ -158,6 +159,14 @@ def test_a_checkpoint_of_another_run_is_refused(copy: str, cli: Cli) -> None:
     r = cli.inproc("track", copy, "-o", out, *frames, "--resume")
     assert r.code == EXIT_USAGE and f"shot layers {copy} differs" in r.message, r.err
     assert os.path.isdir(checkpoint_folder(out)), "a refused checkpoint is left alone"
+
+
+def test_a_checkpoint_of_another_results_revision_is_refused(copy: str, monkeypatch) -> None:
+    """A build that tracks the same settings differently does not continue an older one's run."""
+    out = _checkpointed(copy, "revision.usda")
+    monkeypatch.setattr(run_record, "RESULTS_REVISION", run_record.RESULTS_REVISION + 1)
+    with pytest.raises(UsageError, match=r"\(results revision differs\)"):
+        track_shot(copy, out, overrides=dict(frame_range=SHORT), resume=True)
 
 
 def test_a_changed_plate_of_a_tracked_frame_is_refused(copy: str) -> None:
