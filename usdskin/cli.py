@@ -70,7 +70,7 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
                    help="split skin triangles internally to at most PX on the plate (0: off)")
     p.add_argument("--flow-scale", type=_flow_scale, metavar="S",
                    help="run the flows and the registration at this fraction (0-1] of the plate's "
-                        "resolution; 'auto' (the default): 1 up to 2560 px plates, 0.5 for 4K")
+                        "resolution; 'auto' (the default): 1 up to 2048 px plates, 0.5 for 4K")
     p.add_argument("--slide-momentum", type=float, metavar="G",
                    help="motion prior: continue this fraction (0-1) of each vertex's last slide as the "
                         "body moves on (0: off; 0.7 for fast-sliding skin, docs/accuracy.md)")
