@@ -24,15 +24,18 @@ class FrameClock:
         self.stages: dict[str, list[float]] = defaultdict(list)
         self._times = times
         self._last = time.perf_counter()
-        self._totals: dict[str, float] = {}
+        self._used: dict[str, int] = {}  # per stage, how many of its entries earlier frames took
 
     def __call__(self, prim: str, done: int, total: int, res: object) -> None:  # noqa: ARG002
         now = time.perf_counter()
-        totals = {} if self._times is None else {k: self._times.total(k) for k in list(self._times.seconds)}
+        new = {} if self._times is None else {
+            stage: entries[self._used.get(stage, 0):] for stage, entries in list(self._times.seconds.items())}
         if done > 1:
             self.seconds.append(now - self._last)
-            for stage, seconds in totals.items():
+            for stage, entries in new.items():
                 kept = self.stages[stage]
                 kept.extend([0.0] * (len(self.seconds) - 1 - len(kept)))  # a stage first used now
-                kept.append(seconds - self._totals.get(stage, 0.0))
-        self._last, self._totals = now, totals
+                kept.append(float(sum(entries)))
+        for stage, entries in new.items():
+            self._used[stage] = self._used.get(stage, 0) + len(entries)
+        self._last = now
