@@ -10,6 +10,8 @@ that does not fit the run, a damaged checkpoint, and the documented on-disk form
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -197,7 +199,7 @@ def test_a_damaged_checkpoint_is_refused(copy: str, damage: str) -> None:
         track_shot(copy, out, overrides=dict(frame_range=SHORT), resume=True)
     msg = str(info.value)
     assert msg.startswith(f"checkpoint {folder} is damaged (") and why in msg, msg
-    assert msg.endswith("delete it or run without --resume") and "\n" not in msg
+    assert msg.endswith("; run without --resume to start over") and "\n" not in msg
 
 
 def test_resume_without_a_checkpoint_starts_from_the_first_frame(copy: str, reference, cli: Cli) -> None:
@@ -292,3 +294,126 @@ def test_two_requests_resume_inside_the_second(copy: str) -> None:
 
 def _raise() -> None:
     raise KeyboardInterrupt
+
+
+# ------------------------------------------------------------------ tampered checkpoints
+@pytest.fixture(scope="module")
+def tampered(shot, tmp_path_factory: pytest.TempPathFactory):
+    """One real checkpoint (6 of 12 frames: chunks 1001-1003 and 1004-1006, the state after
+    1006), with a pristine copy to restore before each case edits it."""
+    root = tmp_path_factory.mktemp("tampered")
+    shutil.copytree(os.path.dirname(shot.shot), root / "shot")
+    copy = str(root / "shot" / "shot.usda")
+    out = _checkpointed(copy, "tampered.usda")
+    pristine = str(root / "pristine")
+    shutil.copytree(checkpoint_folder(out), pristine)
+    return copy, out, pristine
+
+
+def _fix_sums(folder: str, edit=None) -> None:
+    """Rewrite the manifest with every file's SHA-256 fixed up (after ``edit(manifest)``)."""
+    path = os.path.join(folder, MANIFEST)
+    m = json.loads(Path(path).read_text())
+    for r in m["requests"]:
+        for ref in [*r["chunks"], *([r["state"]] if "state" in r else [])]:
+            with open(os.path.join(folder, ref["file"]), "rb") as fh:
+                ref["sha256"] = hashlib.sha256(fh.read()).hexdigest()
+    if edit is not None:
+        edit(m)
+    Path(path).write_text(json.dumps(m, indent=1))
+
+
+def _arrays(folder: str, name: str, change, save=np.savez) -> None:
+    """Edit the arrays of ``name`` with ``change(dict) -> dict`` and save them back."""
+    path = os.path.join(folder, name)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: np.array(z[k]) for k in z.files}
+    with open(path, "wb") as fh:
+        save(fh, **change(arrays))
+    _fix_sums(folder)
+
+
+def _set(arrays: dict, **new) -> dict:
+    return {**arrays, **new}
+
+
+def _grow_state(arrays: dict) -> dict:
+    return {k: np.concatenate([v, v[:1]]) if v.ndim else v for k, v in arrays.items()}
+
+
+def _nan_points(arrays: dict) -> dict:
+    arrays["points"][1, 0, 0] = np.nan
+    return arrays
+
+
+def _raw_manifest(folder: str, old: str, new: str) -> None:
+    path = Path(folder, MANIFEST)
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+
+
+def _symlinked_chunk(folder: str) -> None:
+    chunk = os.path.join(folder, "r0-frames-1001-1003.npz")
+    shutil.move(chunk, chunk + ".elsewhere")
+    os.symlink(chunk + ".elsewhere", chunk)
+
+
+STATE, FIRST_CHUNK, SECOND_CHUNK = "r0-state-1006.npz", "r0-frames-1001-1003.npz", "r0-frames-1004-1006.npz"
+#: case -> (edit of the checkpoint folder, words of the reason); the ``.npz`` edits keep the
+#: manifest's checksums right, as a deliberate edit would
+TAMPERED = {
+    "body triangle index 2**40": (lambda d: _arrays(d, STATE, lambda a: _set(
+        a, anchor_tri=np.full_like(a["anchor_tri"], 2 ** 40))), "body triangles outside the body's"),
+    "points of 5 vertices": (lambda d: [_arrays(d, c, lambda a: _set(
+        a, points=a["points"][:, :5], visible=a["visible"][:, :5])) for c in (FIRST_CHUNK, SECOND_CHUNK)],
+        "the shot needs (3, 220, 3)"),
+    "done is a string": (lambda d: _fix_sums(d, lambda m: m["requests"][0].update(done="6")),
+                         "'6' frames done of 12"),
+    "done is null": (lambda d: _fix_sums(d, lambda m: m["requests"][0].update(done=None)),
+                     "None frames done of 12"),
+    "done is 1e999": (lambda d: _raw_manifest(d, '"done": 6', '"done": 1e999'), "inf frames done of 12"),
+    "no previous plate frame": (lambda d: _fix_sums(d, lambda m: m["requests"][0]["state"].pop(
+        "prev_plate_frame")), "previous plate frame None was not tracked"),
+    "requests is [5]": (lambda d: _fix_sums(d, lambda m: m.update(requests=[5])),
+                        "its requests do not match the shot's"),
+    "confidences as strings": (lambda d: _arrays(d, FIRST_CHUNK, lambda a: _set(
+        a, confidence=np.array(["0.9", "0.8", "0.7"]))), "array confidence is <U3 (3,)"),
+    "flags out of range": (lambda d: _arrays(d, FIRST_CHUNK, lambda a: _set(
+        a, flags=np.full(3, 7, np.int8))), "out of range"),
+    "manifest nested 100000 deep": (lambda d: _raw_manifest(d, '"fingerprint": {', '"fingerprint": '
+                                                            + "[" * 100000 + "]" * 100000 + ', "x": {'),
+                                    "manifest.json unreadable"),
+    # 72 MB of zeros in a 70 kB file: refused from its zip entry, before it is inflated
+    "compressed array": (lambda d: _arrays(d, FIRST_CHUNK, lambda a: _set(
+        a, points=np.zeros((3, 2_000_000, 3), np.float32)), save=np.savez_compressed), "is compressed"),
+    "NaN points in the second chunk": (lambda d: _arrays(d, SECOND_CHUNK, _nan_points),
+                                       f"{SECOND_CHUNK} holds NaN or infinite points"),
+    "a state of one more vertex": (lambda d: _arrays(d, STATE, _grow_state),
+                                   f"its tracker state does not fit {REFERENCE}"),
+    "a chunk that is a link": (_symlinked_chunk, f"{FIRST_CHUNK} is not a plain file"),
+}
+#: through the installed script: these crashed the process or wrote a wrong result
+SCRIPTED_TAMPER = {"body triangle index 2**40", "points of 5 vertices"}
+
+
+@pytest.mark.parametrize("case", list(TAMPERED))
+def test_a_tampered_checkpoint_is_damaged(tampered, cli: Cli, case: str) -> None:
+    """Every value read back is checked against the shot: exit 2, one line that says the
+    checkpoint is damaged and gives one instruction, nothing written."""
+    copy, out, pristine = tampered
+    folder = checkpoint_folder(out)
+    shutil.rmtree(folder, ignore_errors=True)  # (a run that took a tampered checkpoint removed it)
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(out)
+    shutil.copytree(pristine, folder, symlinks=True)
+    edit, why = TAMPERED[case]
+    edit(folder)
+    argv = ("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--resume")
+    r = cli.run_script(*argv) if case in SCRIPTED_TAMPER else cli.inproc(*argv)
+    assert r.code == EXIT_USAGE, (r.code, r.err[-2000:])
+    assert r.message.startswith(f"usdskin: error: checkpoint {folder} is damaged ("), r.err[-2000:]
+    assert why in r.message and r.message.endswith("; run without --resume to start over"), r.message
+    assert len(r.err_lines) <= 2 and "Traceback" not in r.err, r.err  # an info line at most, then the error
+    assert "rerun with --resume" not in r.err and "delete it" not in r.err
+    assert not os.path.exists(out)

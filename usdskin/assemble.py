@@ -13,6 +13,7 @@ import time
 from .clips import ClipInfo, blend_chunks, manifest_path, read_clip_info, write_manifest
 from .errors import UsageError
 from .layer_writer import SkinLayerWriter, check_output_path, default_output_path
+from .run_files import OutputLock, remove_stale
 from .run_record import (
     DEFAULT_LEAD_IN,
     RequestSummary,
@@ -22,7 +23,7 @@ from .run_record import (
     read_requests,
     run_fingerprint,
 )
-from .shot_reader import Request
+from .shot_reader import Request, ShotReader
 
 
 def assemble_shot(
@@ -47,7 +48,15 @@ def assemble_shot(
     reader, requests = read_requests(shot, prims, overrides)
     out = out or default_output_path(shot)
     check_output_path(out, shot)
-    clip_dir = os.path.abspath(clip_dir)
+    with OutputLock(out):
+        remove_stale(os.path.dirname(os.path.abspath(out)), os.path.splitext(os.path.basename(out))[0])
+        return _assemble(reader, requests, shot, os.path.abspath(clip_dir), out, lead_in, sublayer,
+                         eq5_solver)
+
+
+def _assemble(reader: ShotReader, requests: list[Request], shot: str, clip_dir: str, out: str, lead_in: int,
+              sublayer: bool, eq5_solver: str) -> TrackSummary:
+    """:func:`assemble_shot` once it holds the output's lock."""
     writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
     summaries = []
     for req in requests:

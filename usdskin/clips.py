@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Sdf, Usd, Vt
+from pxr import Sdf, Tf, Usd, Vt
 
 from .errors import OutputError, UsageError
+from .run_files import make_own_folder, staging_folder, temp_path
 
 #: The attributes that vary per frame, and so live in the clips (name, Sdf type name).
 CLIP_ATTRS: tuple[tuple[str, str], ...] = (
@@ -115,18 +117,41 @@ class ClipWriter:
 
 def export_atomic(layer: Sdf.Layer, path: str) -> None:
     """Export ``layer`` to ``path`` through a temporary file in the same folder."""
-    folder = os.path.dirname(path)
-    base, ext = os.path.splitext(os.path.basename(path))
-    tmp = os.path.join(folder, f".{base}.tmp-{os.getpid()}{ext}")
+    tmp = temp_path(path)
     try:
-        if not layer.Export(tmp):
-            raise OutputError(f"cannot write {path}")
+        export_layer(layer, tmp, path)
         os.replace(tmp, path)
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.remove(tmp)
+
+
+#: The reason in USD's text of a failed write ("Error occurred writing file: No space left on device").
+_WRITE_FAILED = re.compile(r"Error occurred writing file: ([^'\n]+)")
+
+
+def export_layer(layer: Sdf.Layer, tmp: str, path: str) -> None:
+    """Export ``layer`` to the temporary file ``tmp`` (renamed onto ``path`` by the caller).
+
+    Whatever was at ``tmp`` is removed first (a link there is removed, not written
+    through). A failed write (a full disk, a file-size limit) is an
+    :class:`~usdskin.errors.OutputError` with the system's reason in one line, as
+    ``cannot write output PATH: No space left on device``, instead of USD's multi-line
+    ``ErrorException``.
+    """
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+    try:
+        ok = layer.Export(tmp)
+    except Tf.ErrorException as exc:
+        found = _WRITE_FAILED.search(str(exc))
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        why = found.group(1).strip() if found else (lines[-1] if lines else "USD could not export the layer")
+        raise OutputError(f"cannot write output {path}: {why}") from None
+    if not ok:
+        raise OutputError(f"cannot write output {path}")
 
 
 @dataclass(frozen=True)
@@ -253,20 +278,27 @@ class ClipStream:
     between two blocks would hold the earlier frame instead of interpolating like the
     single-layer output.
 
-    Blocks are saved into a staging folder (``folder/.staging-<pid>``); :attr:`staged`
+    Blocks are saved into a staging folder (``folder/.staging-PID-HOST``); :attr:`staged`
     lists ``(staged, final)`` paths for the writer to move just before it renames the
     output layer into place, so a failed run leaves an earlier run's clips (and the output
-    layer that points at them) as they were.
+    layer that points at them) as they were. ``made`` collects the folders created here
+    (the clip folder, when it was not there), for a failed run to remove if left empty.
+    The clip and staging folders must be this user's own, never links
+    (:func:`~usdskin.run_files.check_own_folder`).
     """
 
     def __init__(self, folder: str, prim_path: str, frames: list[int], block: int,
-                 fingerprint: str = "", staged: list[tuple[str, str]] | None = None) -> None:
+                 fingerprint: str = "", staged: list[tuple[str, str]] | None = None,
+                 made: list[str] | None = None) -> None:
         if block < 1:
             raise UsageError(f"--clip-frames must be >= 1 (0: one layer), got {block}")
-        os.makedirs(folder, exist_ok=True)
+        made = made if made is not None else []
+        if make_own_folder(folder, "clip folder"):
+            made.append(folder)
         self.folder, self.prim_path, self.fingerprint = folder, prim_path, fingerprint
-        self.staging = os.path.join(folder, f".staging-{os.getpid()}")
-        os.makedirs(self.staging, exist_ok=True)
+        self.staging = staging_folder(folder)
+        if make_own_folder(self.staging, "staging folder"):
+            made.append(self.staging)
         self.staged: list[tuple[str, str]] = staged if staged is not None else []
         self.blocks = [frames[i:i + block] for i in range(0, len(frames), block)]
         self._block_of = {f: i for i, b in enumerate(self.blocks) for f in b}

@@ -18,9 +18,10 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from ._version import __version__
-from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
+from .clips import FrameSample, discard_staged, export_layer, frame_values, move_staged, reanchor, stitch
 from .config import TrackingConfig
 from .errors import OutputError
+from .run_files import remove_if_empty, temp_path
 from .shot_reader import API, Asset
 
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
@@ -123,6 +124,7 @@ class SkinLayerWriter:
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         self._clipped: list[str] = []  # prims whose samples are in value clips
         self.staged: list[tuple[str, str]] = []  # (staged, final) clip paths, moved at commit
+        self.made_folders: list[str] = []  # clip folders this run made: removed on failure if left empty
         self._copy_stage_metadata()
 
     def _copy_stage_metadata(self) -> None:
@@ -310,11 +312,9 @@ class SkinLayerWriter:
         self.layer.subLayerPaths.clear()
         if self.sublayer:
             self.layer.subLayerPaths.append(relative_asset(self.shot_path, self.out_dir))
-        base, ext = os.path.splitext(self.out_path)
-        tmp = os.path.join(self.out_dir, f".{os.path.basename(base)}.tmp-{os.getpid()}{ext}")
+        tmp = temp_path(self.out_path)
         try:
-            if not self.layer.Export(tmp):
-                raise OutputError(f"cannot write output {self.out_path}")
+            export_layer(self.layer, tmp, self.out_path)
             move_staged(self.staged)
             self.staged = []
             os.replace(tmp, self.out_path)
@@ -330,6 +330,8 @@ class SkinLayerWriter:
         """A failed run: remove the clips staged for this output (nothing else was written)."""
         discard_staged(self.staged)
         self.staged = []
+        for folder in reversed(self.made_folders):
+            remove_if_empty(folder)
 
 
 def _plain(v: object) -> object:

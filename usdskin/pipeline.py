@@ -16,6 +16,7 @@ from .body_surface import BodySurface
 from .checkpoint import (
     DEFAULT_EVERY,
     Checkpoint,
+    CheckpointError,
     FrameRecord,
     RequestProgress,
     file_stat,
@@ -45,6 +46,7 @@ from .layer_writer import (
 from .plates import PlateSequence
 from .raster import facing_triangles
 from .refine import refine_skin
+from .run_files import OutputLock, check_own_folder, remove_stale
 from .run_record import (
     DEFAULT_LEAD_IN,
     RequestSummary,
@@ -109,13 +111,29 @@ def track_shot(
     reader = ShotReader(shot)  # a missing shot is reported as such, not as its missing output folder
     out = out or default_output_path(shot)
     check_output_path(out, shot)
+    with OutputLock(out):  # a second run on this output is refused until this one ends
+        return _track_locked(reader, shot, out, prims, overrides, sublayer, on_frame, checkpoint_every,
+                             resume, times if times is not None else StageTimes(), eq5_solver, clip_frames,
+                             vectors)
+
+
+def _track_locked(reader: ShotReader, shot: str, out: str, prims: list[str] | None,
+                  overrides: dict[str, object] | None, sublayer: bool, on_frame: FrameCallback | None,
+                  checkpoint_every: int, resume: bool, times: StageTimes, eq5_solver: str,
+                  clip_frames: int | None, vectors: str | None) -> TrackSummary:
+    """:func:`track_shot` once it holds the output's lock."""
+    clips = clip_folder(out)
+    if check_own_folder(clips, "clip folder"):
+        remove_stale(clips)  # staging folders and clip temporaries of killed runs
+    remove_stale(os.path.dirname(os.path.abspath(out)), os.path.splitext(os.path.basename(out))[0])
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     # the fingerprint hashes every layer file: only when a checkpoint may be written or read
     needed = resume or checkpoint_every > 0
     ckpt = Checkpoint(out, fingerprint(reader, requests, out, sublayer, eq5_solver) if needed else {},
                       checkpoint_every)
-    progress = [RequestProgress(r.prim_path, r.frames, [r.plates.path(f) for f in r.frames])
-                for r in requests]
+    ckpt.check()
+    progress = [RequestProgress(r.prim_path, r.frames, [r.plates.path(f) for f in r.frames],
+                                len(r.skin.points_local), len(r.body_triangles)) for r in requests]
     restored: list[Iterator[FrameRecord]] | None = None
     if resume:
         restored = ckpt.load(progress)
@@ -127,10 +145,13 @@ def track_shot(
     try:
         summaries = [
             _track_request(reader, writer, req, i, progress, restored[i] if restored else [], ckpt, on_frame,
-                           times if times is not None else StageTimes(), eq5_solver, clip_frames, vectors)
+                           times, eq5_solver, clip_frames, vectors)
             for i, req in enumerate(requests)
         ]
         writer.commit()
+    except CheckpointError:  # the checkpoint itself is at fault: nothing of it to resume
+        writer.discard()
+        raise
     except UsdSkinError as exc:
         writer.discard()
         if ckpt.saved_at is not None:
@@ -253,7 +274,7 @@ def _track_request(
         try:
             tracker.import_state(prog.state, prev_plate)
         except ValueError as exc:
-            raise UsageError(f"checkpoint {ckpt.folder} does not fit {req.prim_path}: {exc}") from None
+            ckpt.damaged(f"its tracker state does not fit {req.prim_path}: {exc}")
         guard.reference = prog.reference
         log.info("%s: resuming after frame %d (%d of %d frames from the checkpoint)",
                  req.prim_path, req.frames[done - 1], done, len(req.frames))
@@ -319,7 +340,8 @@ class _ClipSink(_Sink):
     def __init__(self, writer: SkinLayerWriter, handle: TrackedPrim, frames: list[int], block: int) -> None:
         self.writer, self.handle = writer, handle
         self.folder = clip_folder(writer.out_path)
-        self.stream = ClipStream(self.folder, handle.path, frames, block, staged=writer.staged)
+        self.stream = ClipStream(self.folder, handle.path, frames, block, staged=writer.staged,
+                                 made=writer.made_folders)
 
     def add(self, sample: FrameSample) -> None:
         self.stream.add(sample)
@@ -437,6 +459,7 @@ def track_chunk(
     reader, requests = read_requests(shot, prims, overrides)
     if not os.path.isdir(clip_dir):
         os.makedirs(clip_dir, exist_ok=True)
+    remove_stale(clip_dir)  # what killed tasks of this host left (tasks of other hosts share it)
     times = times if times is not None else StageTimes()
     out: list[ChunkSummary] = []
     if not any(chunk_frames(r, chunk) for r in requests):
