@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -26,7 +27,7 @@ from conftest import REFERENCE, Cli, script_path
 
 from usdskin import run_record
 from usdskin.checkpoint import DEFAULT_EVERY, FORMAT, MANIFEST, VERSION, checkpoint_folder
-from usdskin.errors import EXIT_MEDIA, EXIT_OK, EXIT_USAGE, UsageError
+from usdskin.errors import EXIT_MEDIA, EXIT_OK, EXIT_OUTPUT, EXIT_USAGE, OutputError, UsageError
 from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
 
@@ -417,3 +418,135 @@ def test_a_tampered_checkpoint_is_damaged(tampered, cli: Cli, case: str) -> None
     assert len(r.err_lines) <= 2 and "Traceback" not in r.err, r.err  # an info line at most, then the error
     assert "rerun with --resume" not in r.err and "delete it" not in r.err
     assert not os.path.exists(out)
+
+
+# ------------------------------------------------------------------ links, locks and leftovers
+def _victim(tmp_path) -> tuple[str, dict[str, bytes]]:
+    """Another folder with files of its own, that a link will point at."""
+    victim = tmp_path / "elsewhere"
+    victim.mkdir()
+    for name in ("keep.txt", "manifest.json", "r0-frames-1001-1003.npz"):
+        (victim / name).write_text(f"not usdskin's: {name}\n")
+    return str(victim), {n: (victim / n).read_bytes() for n in sorted(os.listdir(victim))}
+
+
+@pytest.mark.parametrize("which", ["checkpoint folder", "clip folder"])
+def test_a_linked_checkpoint_or_clip_folder_is_refused(copy: str, tmp_path, cli: Cli, which: str) -> None:
+    """A link where usdskin keeps its own folder is never written through nor emptied: exit 5."""
+    from usdskin.clips import clip_folder
+
+    out = os.path.join(os.path.dirname(copy), "linked.usda")
+    victim, before = _victim(tmp_path)
+    link = checkpoint_folder(out) if which == "checkpoint folder" else clip_folder(out)
+    os.symlink(victim, link)
+    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3",
+                   "--clip-frames", "4")
+    assert r.code == EXIT_OUTPUT, r.err
+    assert r.message == (f"usdskin: error: {which} {link} is a symbolic link (to {victim}); usdskin writes "
+                         "only into a folder of its own: remove the link"), r.err
+    assert {n: Path(victim, n).read_bytes() for n in sorted(os.listdir(victim))} == before
+    assert os.path.islink(link) and not os.path.exists(out)
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="giving a folder away needs root")
+def test_another_users_checkpoint_folder_is_refused(copy: str, cli: Cli) -> None:
+    out = _checkpointed(copy, "theirs.usda")
+    folder = checkpoint_folder(out)
+    os.chown(folder, 12345, 12345)
+    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}")
+    assert r.code == EXIT_OUTPUT and r.message.startswith(
+        f"usdskin: error: checkpoint folder {folder} belongs to another user (uid 12345)"), r.err
+    assert os.path.isfile(os.path.join(folder, MANIFEST))
+
+
+def test_links_planted_for_a_run_are_not_written_through(copy: str, tmp_path, reference) -> None:
+    """A staging folder, temporary file or lock file named for this process's id, made links
+    to another folder: removed as links or refused, never followed."""
+    from usdskin.clips import clip_folder
+    from usdskin.run_files import lock_path, staging_folder, temp_path
+
+    out = os.path.join(os.path.dirname(copy), "planted.usda")
+    victim, before = _victim(tmp_path)
+    os.mkdir(clip_folder(out))
+    os.symlink(victim, staging_folder(clip_folder(out)))
+    os.symlink(os.path.join(victim, "keep.txt"), temp_path(out))
+    track_shot(copy, out, overrides=dict(frame_range=SHORT), checkpoint_every=0, clip_frames=4)
+    assert {n: Path(victim, n).read_bytes() for n in sorted(os.listdir(victim))} == before
+    assert not os.path.lexists(staging_folder(clip_folder(out))) and not os.path.lexists(temp_path(out))
+    os.symlink(os.path.join(victim, "keep.txt"), lock_path(out))
+    with pytest.raises(OutputError, match="is a symbolic link"):
+        track_shot(copy, out, overrides=dict(frame_range=SHORT), checkpoint_every=0)
+    assert {n: Path(victim, n).read_bytes() for n in sorted(os.listdir(victim))} == before
+
+
+def test_a_second_run_on_the_same_output_is_refused_at_once(copy: str, reference, cli: Cli) -> None:
+    """The first run holds a lock on its output (stopped with SIGSTOP while it does); a second
+    run is refused in one line naming it, and the first then finishes as if alone."""
+    from usdskin.run_files import lock_path
+
+    out = os.path.join(os.path.dirname(copy), "twice.usda")
+    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not os.path.exists(lock_path(out)) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGSTOP)
+        assert proc.poll() is None and os.path.exists(lock_path(out)), "the first run ended before the test"
+        start = time.monotonic()
+        r = cli.inproc("track", copy, "-o", out, "-q")
+        assert time.monotonic() - start < 10
+        assert r.code == EXIT_OUTPUT, r.err
+        holder = f"process {proc.pid} on {socket.gethostname()}"
+        assert r.message == (f"usdskin: error: output {out} is being written by another usdskin run "
+                             f"({holder}); wait for it to end or stop it, or choose another output"), r.err
+        assert len(r.err_lines) == 1
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        code = proc.wait(timeout=120)
+        err = proc.stderr.read()
+        proc.stderr.close()
+    assert code == EXIT_OK, err
+    assert Path(out).read_bytes() == reference["full"]
+    assert not os.path.exists(lock_path(out)) and not os.path.exists(checkpoint_folder(out))
+
+
+def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) -> None:
+    """A run killed while streaming clips leaves its staging folder; a temporary output named
+    for a process that is gone (a kill during the export) and a farm task's temporary clip
+    too. The next run of the output (or task in the folder) removes them; a live process's
+    temporaries stay."""
+    from usdskin.clips import clip_folder
+    from usdskin.run_files import host_tag
+
+    out = os.path.join(os.path.dirname(copy), "leftover.usda")
+    clips = clip_folder(out)
+    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q", "--clip-frames", "4",
+                             "--checkpoint-every", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline and not (
+            os.path.isdir(clips) and [n for n in os.listdir(clips) if n.startswith(".staging-")]):
+        time.sleep(0.002)
+    proc.kill()
+    assert proc.wait(timeout=30) == -signal.SIGKILL
+    assert [n for n in os.listdir(clips) if n.startswith(".staging-")], "the kill left no staging folder"
+    ended = subprocess.Popen(["true"])  # a process id that has ended
+    ended.wait()
+    dead = str(ended.pid)
+    folder = os.path.dirname(out)
+    left = {os.path.join(folder, f".leftover.tmp-{dead}-{host_tag()}.usda"),
+            os.path.join(clips, f".World_Finger_Skin_tracked.frames.1001-1004.tmp-{dead}-{host_tag()}.usdc")}
+    live = os.path.join(folder, f".leftover.tmp-{os.getpid()}-{host_tag()}.usda")  # this test's own process
+    for path in (*left, live):
+        Path(path).write_text("#usda 1.0\n")
+    r = cli.run_script("track", copy, "-o", out, "-q", "--clip-frames", "4")
+    assert r.code == EXIT_OK, r.err
+    assert not [n for n in os.listdir(clips) if n.startswith(".staging-") or ".tmp-" in n], os.listdir(clips)
+    assert sorted(n for n in os.listdir(folder) if ".tmp-" in n) == [os.path.basename(live)]
+    farm = os.path.join(os.path.dirname(copy), "farm_clips")
+    os.mkdir(farm)
+    stale = os.path.join(farm, f".World_Finger_Skin_tracked.frames.1001-1003.tmp-{dead}-{host_tag()}.usdc")
+    Path(stale).write_text("#usda 1.0\n")
+    r = cli.inproc("track", copy, "--chunk", "1001:1003", "--clip-dir", farm)
+    assert r.code == EXIT_OK, r.err
+    assert not [n for n in os.listdir(farm) if ".tmp-" in n], os.listdir(farm)
