@@ -23,7 +23,10 @@ from __future__ import annotations
 import logging
 import os
 import re
+import resource
+import shlex
 import shutil
+import subprocess
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -32,11 +35,13 @@ import cv2
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import BODY, CAMERA, REFERENCE, TRACKED, Cli, Tracked, run_script
+from conftest import BODY, CAMERA, REFERENCE, TRACKED, Cli, Tracked, run_script, script_path
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from test_cli import ShotCopy, assert_one_line_error, assert_same
 
-from usdskin.errors import EXIT_MEDIA, EXIT_SHOT, EXIT_USAGE
+from usdskin.checkpoint import checkpoint_folder
+from usdskin.clips import clip_folder
+from usdskin.errors import EXIT_MEDIA, EXIT_OUTPUT, EXIT_SHOT, EXIT_USAGE
 from usdskin.evaluation import evaluate_layer
 from usdskin.flow import get_backend
 from usdskin.frame_quality import FALLBACK_CONFIDENCE, WARN_CONFIDENCE, ForwardBackwardFlow, agreement
@@ -395,3 +400,101 @@ def test_vertices_leaving_the_plate_follow_the_body(tmp_path) -> None:
     rows = evaluate_layer(out, files.truth)
     assert rows[-1].px_rmse < 0.6 * rows[-1].baseline_px_rmse
     assert summary.visible_fraction == pytest.approx(vis.mean(), abs=1e-6)
+
+
+# ------------------------------------------------------------------ part three: a full disk
+def _entries(folder: str) -> dict[str, bytes | None]:
+    """Every file (with its bytes) and folder (None) under ``folder``: an empty folder left counts."""
+    found: dict[str, bytes | None] = {}
+    for root, dirs, names in os.walk(folder):
+        for d in dirs:
+            found[os.path.relpath(os.path.join(root, d), folder)] = None
+        for n in names:
+            found[os.path.relpath(os.path.join(root, n), folder)] = Path(root, n).read_bytes()
+    return found
+
+
+def _limited(limit: int, *argv: str) -> subprocess.CompletedProcess:
+    """``usdskin ARGV`` with files limited to ``limit`` bytes (RLIMIT_FSIZE: a write past it
+    fails with EFBIG, as a full disk fails with ENOSPC)."""
+    def limit_files() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return subprocess.run([script_path(), *argv], capture_output=True, text=True, timeout=300,
+                          preexec_fn=limit_files, check=False)
+
+
+@pytest.fixture
+def full_disk_copy(tracked: Tracked, tmp_path) -> ShotCopy:
+    shutil.copytree(os.path.dirname(tracked.shot.shot), tmp_path / "shot")
+    return ShotCopy(str(tmp_path))
+
+
+def test_an_output_that_does_not_fit_is_exit_5_and_leaves_nothing(full_disk_copy: ShotCopy) -> None:
+    """The 5-frame output (a 59 kB .usda) past a 32 kB limit: one line with the system's reason,
+    exit 5. The checkpoints (a 41 kB state) did not fit either: a warning each time, then none."""
+    c = full_disk_copy
+    before = _entries(c.folder)
+    out = os.path.join(c.folder, "big.usda")
+    r = _limited(32 << 10, "track", c.shot, "-o", out, "--checkpoint-every", "2", "-q")
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert r.returncode == EXIT_OUTPUT, r.stderr
+    assert lines[-1] == f"usdskin: error: cannot write output {out}: File too large", r.stderr
+    warned = [line for line in lines[:-1] if "cannot save a checkpoint" in line]
+    assert warned == [f"usdskin: warning: cannot save a checkpoint in {checkpoint_folder(out)}: File too "
+                      "large; going on without checkpoints"], lines
+    assert len(lines) == 2 and "Traceback" not in r.stderr
+    assert _entries(c.folder) == before, "a failed run left or changed files or folders"
+
+
+def test_a_checkpoint_that_does_not_fit_is_a_warning_and_the_run_goes_on(full_disk_copy: ShotCopy,
+                                                                          tracked: Tracked) -> None:
+    """A 20 kB .usdc output fits under the limit that the 41 kB checkpoint state does not."""
+    c = full_disk_copy
+    out = os.path.join(c.folder, "small.usdc")
+    r = _limited(32 << 10, "track", c.shot, "-o", out, "--checkpoint-every", "2", "-q")
+    assert r.returncode == 0, r.stderr
+    assert "cannot save a checkpoint" in r.stderr and "going on without checkpoints" in r.stderr
+    assert r.stdout.splitlines()[-1] == f"wrote {out}"
+    assert not os.path.exists(checkpoint_folder(out))
+    reference = os.path.join(c.root, "reference.usdc")
+    track_shot(c.shot, reference, checkpoint_every=0)
+    assert Usd.Stage.Open(out).ExportToString().replace(out, "") == Usd.Stage.Open(
+        reference).ExportToString().replace(reference, "")
+
+
+def test_a_clip_that_does_not_fit_leaves_no_clip_folder(full_disk_copy: ShotCopy) -> None:
+    c = full_disk_copy
+    before = _entries(c.folder)
+    out = os.path.join(c.folder, "clipped.usda")
+    r = _limited(8 << 10, "track", c.shot, "-o", out, "--clip-frames", "2", "--checkpoint-every", "0", "-q")
+    assert r.returncode == EXIT_OUTPUT, r.stderr
+    message = r.stderr.splitlines()[-1]  # the clip, in the run's staging folder of the clip folder
+    assert message.startswith(f"usdskin: error: cannot write output {clip_folder(out)}{os.sep}"), r.stderr
+    assert message.endswith("World_Finger_Skin_tracked.frames.1001-1002.usdc: File too large"), r.stderr
+    assert _entries(c.folder) == before
+
+
+def _tmpfs_works() -> bool:
+    try:
+        return subprocess.run(["unshare", "-rm", "sh", "-c", "mount -t tmpfs -o size=64k tmpfs /mnt"],
+                              capture_output=True, timeout=30, check=False).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+@pytest.mark.skipif(not _tmpfs_works(), reason="no user namespace to mount a small tmpfs in")
+def test_a_full_disk_is_no_space_left_on_device(full_disk_copy: ShotCopy, tmp_path) -> None:
+    """A real 48 kB tmpfs (mounted in a user namespace) as the output's folder."""
+    c = full_disk_copy
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    out = disk / "out.usda"
+    script = (f"mount -t tmpfs -o size=48k tmpfs {shlex.quote(str(disk))} && "
+              f"{shlex.quote(script_path())} track {shlex.quote(c.shot)} -o {shlex.quote(str(out))} "
+              f"--checkpoint-every 2 -q; echo \"exit $?\"; ls -A {shlex.quote(str(disk))}")
+    r = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=300,
+                       check=False)
+    assert r.stdout.splitlines() == ["exit 5"], (r.stdout, r.stderr)  # and nothing left on the disk
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert lines[-1] == f"usdskin: error: cannot write output {out}: No space left on device", r.stderr
+    assert all(line.startswith("usdskin: warning: cannot save a checkpoint") for line in lines[:-1]), lines
