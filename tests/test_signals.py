@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -163,3 +164,69 @@ def test_an_interrupt_inside_numbas_loader_waits_until_it_has_returned() -> None
         assert time.monotonic() - start < 2.0
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+# ------------------------------------------------------------------ signals during start-up
+#: Runs the console script's entry with a profile hook that counts Python calls and, at call
+#: N, sends the process a real SIGTERM or SIGINT (os.kill): start-up moments sampled
+#: uniformly over its 10^5-10^6 calls, inside every import and loader, which wall-clock
+#: delays hit too rarely to test (USD's module loader and trimesh's guarded imports
+#: swallowed the interrupt, and the run wrote its output with exit 0).
+DRIVER = """
+import os, signal, sys
+n, signum = int(sys.argv[1]), int(sys.argv[2])
+calls, startup = [0], [0]
+def count(frame, event, arg):
+    if event != "call":
+        return
+    calls[0] += 1
+    if not startup[0] and frame.f_code.co_name == "_track_frames":
+        startup[0] = calls[0]
+    if calls[0] == n:
+        os.kill(os.getpid(), signum)
+sys.argv = ["usdskin", *sys.argv[3:]]
+import atexit
+atexit.register(lambda: print(f"calls {calls[0]} startup {startup[0]}", file=sys.stderr))
+sys.setprofile(count)
+from usdskin.cli import main_entry
+main_entry()
+"""
+
+
+def _storm_run(driver: str, n: int, signum: int, argv: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, driver, str(n), str(signum), *argv], capture_output=True,
+                          text=True, timeout=600, check=False,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+def test_an_interrupt_at_any_moment_of_start_up_stops_the_run(copy: str, tmp_path) -> None:
+    """A signal at a random Python call of start-up (from the first of usdskin's to the first
+    frame), eight times: exit 130, one line, nothing written, every time."""
+    import random
+
+    folder, shot_file = os.path.dirname(copy), copy
+    driver = str(tmp_path / "driver.py")
+    Path(driver).write_text(DRIVER)
+
+    def argv(k: int) -> list[str]:  # an output each: the runs go two at a time
+        out = os.path.join(folder, f"storm{k}.usda")
+        return ["track", shot_file, "-o", out, "-q", "--frames", "1001:1002"]
+
+    probe = _storm_run(driver, 0, signal.SIGTERM, argv(0))  # no signal: how many calls start-up takes
+    assert probe.returncode == 0, probe.stderr
+    startup = int(probe.stderr.split("startup ")[-1].split()[0])
+    assert startup > 10_000, probe.stderr
+    os.remove(os.path.join(folder, "storm0.usda"))
+    before = snapshot(folder)
+    rng = random.Random(19)
+    moments = [(rng.randint(1, startup), rng.choice([signal.SIGTERM, signal.SIGINT])) for _ in range(8)]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        runs = list(pool.map(lambda k: _storm_run(driver, *moments[k], argv(k)), range(len(moments))))
+    failed = []
+    for (n, signum), r in zip(moments, runs, strict=True):
+        lines = [line for line in r.stderr.splitlines() if line.strip() and not line.startswith("calls ")]
+        if (r.returncode != EXIT_INTERRUPTED or lines != ["usdskin: interrupted; no output was written"]
+                or r.stdout):
+            failed.append((n, signal.Signals(signum).name, r.returncode, lines[-3:], r.stdout[-200:]))
+    assert not failed, f"{len(failed)} of {len(moments)} start-up interrupts (of {startup} calls): {failed}"
+    assert snapshot(folder) == before, "an interrupted start-up wrote or left files"

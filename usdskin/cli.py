@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from ._version import __version__
 from .config import PRESETS
 from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
+from .run_files import uninterruptible_now
 
 log = logging.getLogger("usdskin")
 
@@ -227,17 +228,26 @@ def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
         p.add_argument("-v", "--verbose", action="store_true")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit code (never raises for user errors)."""
-    args_list = list(sys.argv[1:] if argv is None else argv)
-    verbose = "-v" in args_list or "--verbose" in args_list
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="usdskin: %(message)s",
-        stream=sys.stderr,
-        force=True,
-    )
+def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> int:
+    """Run the command line; returns the exit code (never raises for user errors).
+
+    ``handle_signals`` (the console script's): SIGINT and SIGTERM end the run like Ctrl-C
+    (:func:`interrupt`), installed inside the same ``try`` that turns ``KeyboardInterrupt``
+    into exit 130, so that no moment of start-up lets one through as a traceback.
+    """
+    verbose = False
     try:
+        if handle_signals:
+            signal.signal(signal.SIGINT, interrupt)
+            signal.signal(signal.SIGTERM, interrupt)
+        args_list = list(sys.argv[1:] if argv is None else argv)
+        verbose = "-v" in args_list or "--verbose" in args_list
+        logging.basicConfig(
+            level=logging.DEBUG if verbose else logging.INFO,
+            format="usdskin: %(message)s",
+            stream=sys.stderr,
+            force=True,
+        )
         args = build_parser().parse_args(args_list)
         if args.command is None:
             build_parser().print_help(sys.stderr)
@@ -269,6 +279,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 #: carries on with a half-built object: the run then died of a segmentation fault (exit -11)
 #: instead of ending with the one-line message, in 2 of 8 runs of tests/test_signals.py.
 _NATIVE_LOADERS = (f"{os.sep}numba{os.sep}", f"{os.sep}llvmlite{os.sep}")
+#: Nor inside an import: libraries guard optional imports with ``except BaseException``
+#: (trimesh turns a failed import into a placeholder that raises when used) and USD's module
+#: loader reports a failed import as a warning and goes on, so a ``KeyboardInterrupt`` raised
+#: there was swallowed and the run went on to write its output (exit 0), or half-imported
+#: modules failed later; Python runs every import, nested ones too, in these frames.
+_IMPORT_MACHINERY = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
 
 #: Seconds between tries to deliver an interrupt that had to wait.
 INTERRUPT_RETRY_S = 0.02
@@ -283,11 +299,24 @@ def in_native_loader(frame) -> bool:
     return False
 
 
+def must_wait(frame) -> bool:
+    """Whether an interrupt arriving in ``frame`` must wait: inside numba's loader, inside an
+    import, or while a run renames its files into place (:func:`usdskin.run_files.uninterruptible`)."""
+    if uninterruptible_now():
+        return True
+    while frame is not None:
+        name = frame.f_code.co_filename
+        if name in _IMPORT_MACHINERY or any(part in name for part in _NATIVE_LOADERS):
+            return True
+        frame = frame.f_back
+    return False
+
+
 def interrupt(signum: int, frame) -> None:
-    """SIGINT and SIGTERM handler: end the run like Ctrl-C (``KeyboardInterrupt``), except inside
-    numba's loader, where the signal is sent again in :data:`INTERRUPT_RETRY_S` seconds (and
-    again, until the loader has returned)."""
-    if in_native_loader(frame):
+    """SIGINT and SIGTERM handler: end the run like Ctrl-C (``KeyboardInterrupt``), except where
+    it :func:`must_wait`; there the signal is sent again in :data:`INTERRUPT_RETRY_S` seconds
+    (and again, until it is out)."""
+    if must_wait(frame):
         import threading
 
         retry = threading.Timer(INTERRUPT_RETRY_S, os.kill, (os.getpid(), signum))
@@ -299,10 +328,15 @@ def interrupt(signum: int, frame) -> None:
 
 def main_entry() -> None:
     """Console-script entry: SIGINT and SIGTERM end the run like Ctrl-C, cleaning up temporary
-    files (:func:`interrupt`)."""
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
-    code = main()
+    files (:func:`interrupt`); once the command has returned they are ignored, so that a signal
+    in the last moments cannot turn a finished run into a traceback or a kill."""
+    try:
+        code = main(handle_signals=True)
+    except KeyboardInterrupt:  # between main's own handlers and here
+        print("usdskin: interrupted", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if code == EXIT_INTERRUPTED:
         # Native libraries interrupted mid-call (interrupt() keeps the signal out of numba's
         # loader, but not out of every library) can leave half-built objects that complain from

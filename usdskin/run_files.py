@@ -31,6 +31,7 @@ import re
 import shutil
 import socket
 import stat
+from collections.abc import Iterator
 
 from .errors import OutputError
 
@@ -150,6 +151,27 @@ def remove_if_empty(path: str) -> None:
     """Remove the folder ``path`` when it is empty (a folder a failed run made and left bare)."""
     with contextlib.suppress(OSError):
         os.rmdir(path)
+
+
+_HELD = [0]
+
+
+@contextlib.contextmanager
+def uninterruptible() -> Iterator[None]:
+    """The renames that put a run's files in place (the staged clips, then the output layer)
+    run to their end: the command line's SIGINT/SIGTERM handler (:func:`usdskin.cli.interrupt`)
+    sends an interrupt arriving meanwhile again once they are done, so an earlier output is
+    never left pointing at a new run's clips."""
+    _HELD[0] += 1
+    try:
+        yield
+    finally:
+        _HELD[0] -= 1
+
+
+def uninterruptible_now() -> bool:
+    """Whether :func:`uninterruptible` is in force."""
+    return _HELD[0] > 0
 
 
 def lock_path(out: str) -> str:
