@@ -22,23 +22,34 @@ request is unfinished, ``state`` (``file``, ``sha256``, ``prev_plate_frame``, th
 whose plate is the next flow's ``I_{t-1}``, and ``reference``, the best agreement so far
 of :mod:`usdskin.frame_quality`).
 
-Each ``.npz`` is read with ``numpy.load(allow_pickle=False)`` after its SHA-256 is
-checked. A chunk holds ``frames (K,)`` int64, ``points (K, N, 3)`` float32 (the prim's
-own space, exactly as authored), ``visible (K, N)`` bool, ``confidence (K,)`` float32 and
-``stats (K, 3)`` float64 (mean and max correction in pixels, fraction of vertices
-tracked) and ``flags (K,)`` int8 (0 a good frame, 1 flagged, 2 flagged and fell back to
-the body). A state holds the arrays of :meth:`usdskin.tracker.SkinTracker.export_state`
-(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``, and with ``skinTracking:slideMomentum``
-on the prior's ``momentum_points``, ``momentum_slide``, ``momentum_motion`` and
-``momentum_known``), one row per vertex the tracker works on (the reference's first, then
-those of :mod:`usdskin.refine`); the previous plate is read again from disk.
+Each ``.npz`` (written by ``numpy.savez``: stored, never compressed) is read only after
+its SHA-256 is checked and, from the zip directory and each ``.npy`` header, that it holds
+the arrays named below with their dtype kind and the shapes the shot gives (frames of the
+chunk, the reference's vertex count): no array is decompressed or read that is larger than
+the shot says, and nothing is ever unpickled. A chunk holds ``frames (K,)`` int64,
+``points (K, N, 3)`` float32 (the prim's own space, exactly as authored),
+``visible (K, N)`` bool, ``confidence (K,)`` float32 and ``stats (K, 3)`` float64 (mean and max
+correction in pixels, fraction of vertices tracked) and ``flags (K,)`` int8 (0 a good
+frame, 1 flagged, 2 flagged and fell back to the body). A state holds the arrays of
+:meth:`usdskin.tracker.SkinTracker.export_state` (``uv``, ``visible``, ``anchor_tri``,
+``anchor_bary``, and with ``skinTracking:slideMomentum`` on the prior's
+``momentum_points``, ``momentum_slide``, ``momentum_motion`` and ``momentum_known``), one
+row per vertex the tracker works on (the reference's first, then those of
+:mod:`usdskin.refine`); the previous plate is read again from disk.
 
 The fingerprint is the shot's path and the SHA-256 of every layer file the stage uses,
 the output path and ``--no-sublayer``, and for every request its prim, resolved
 settings, flow parameters, frames and texture file (size and modification time). A
 checkpoint is resumed only when it matches, and the plates of the frames already
 tracked are unchanged; later plates may have been replaced (fix a corrupt plate, then
-resume). Anything else is a :class:`~usdskin.errors.UsageError` naming what differs.
+resume). Anything else is a :class:`CheckpointError` (exit 2) naming what differs; a
+checkpoint whose values do not fit the shot (a wrong type, count, shape or range, a body
+triangle that does not exist, NaN points) is "damaged". Either way the one thing to do is
+to run without ``--resume``.
+
+The folder must be the user's own, never a symbolic link (:mod:`usdskin.run_files`): a run
+neither writes through nor empties a folder that a link points at. A save that cannot be
+written (a full disk) is a warning and the run goes on without checkpoints.
 
 Nothing here imports ``pxr``.
 """

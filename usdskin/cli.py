@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from ._version import __version__
 from .config import PRESETS
 from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
-from .run_files import uninterruptible_now
+from .run_files import WRITTEN, uninterruptible_now
 
 log = logging.getLogger("usdskin")
 
@@ -236,6 +236,7 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
     into exit 130, so that no moment of start-up lets one through as a traceback.
     """
     verbose = False
+    WRITTEN.clear()
     try:
         if handle_signals:
             signal.signal(signal.SIGINT, interrupt)
@@ -261,7 +262,10 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
         print(f"usdskin: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print("usdskin: interrupted; no output was written", file=sys.stderr)
+        if WRITTEN:  # it came as the run was finishing, its output already in place
+            print(f"usdskin: interrupted after writing {WRITTEN[-1]}", file=sys.stderr)
+        else:
+            print("usdskin: interrupted; no output was written", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # a bug: say so in one line unless asked for more
         if verbose:

@@ -21,7 +21,7 @@ from ._version import __version__
 from .clips import FrameSample, discard_staged, export_layer, frame_values, move_staged, reanchor, stitch
 from .config import TrackingConfig
 from .errors import OutputError
-from .run_files import remove_if_empty, temp_path, uninterruptible
+from .run_files import WRITTEN, remove_if_empty, temp_path, uninterruptible
 from .shot_reader import API, Asset
 
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
@@ -319,6 +319,7 @@ class SkinLayerWriter:
                 move_staged(self.staged)
                 self.staged = []
                 os.replace(tmp, self.out_path)
+                WRITTEN.append(self.out_path)
         except OSError as exc:
             raise OutputError(f"cannot write output {self.out_path}: {exc.strerror or exc}") from None
         finally:

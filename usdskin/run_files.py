@@ -174,6 +174,10 @@ def uninterruptible_now() -> bool:
     return _HELD[0] > 0
 
 
+#: Outputs this process has renamed into place (what an interrupt after them must not deny).
+WRITTEN: list[str] = []
+
+
 def lock_path(out: str) -> str:
     """``.NAME.lock`` beside the output ``out``."""
     folder, name = os.path.split(os.path.abspath(out))
