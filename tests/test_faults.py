@@ -190,9 +190,11 @@ def bad_runs(tracked: Tracked, tmp_path_factory: pytest.TempPathFactory):
 def test_more_bad_input(cli: Cli, bad_runs, case: str) -> None:
     _, code, fragments = BAD[case]
     copy, argv, before, script = bad_runs[case]
+    # the script's run first: both runs of a case write the same output, which a run locks
+    scripted = script.result() if script is not None else None
     runs = [cli.inproc(*argv)]
-    if script is not None:
-        runs.append(script.result())
+    if scripted is not None:
+        runs.append(scripted)
         assert_same(runs, code)
     assert runs[0].code == code, runs[0].err
     assert_one_line_error(runs, *fragments)
