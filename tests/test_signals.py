@@ -199,6 +199,7 @@ def _storm_run(driver: str, n: int, signum: int, argv: list[str]) -> subprocess.
                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
+@pytest.mark.slow
 def test_an_interrupt_at_any_moment_of_start_up_stops_the_run(copy: str, tmp_path) -> None:
     """A signal at a random Python call of start-up (from the first of usdskin's to the first
     frame), eight times: exit 130, one line, nothing written, every time."""
