@@ -55,6 +55,8 @@ FALLBACKS = {
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
+    "skinTracking:platesColorSpace": None,
+    "skinTracking:textureColorSpace": None,
     "skinTracking:texture": None,
     "skinTracking:version": None,
     "skinTracking:confidence": None,

@@ -4,12 +4,15 @@ Optical flow wants display-encoded grey, like the 8-bit video it was designed on
 EXR (and other float) plates are scene-linear and are encoded with the sRGB transfer
 function (values clipped to [0, 1]); 8- and 16-bit formats are display-encoded already
 and are used as they are. A file whose ``oiio:ColorSpace`` metadata names a linear space
-is treated as linear whatever its format.
+is treated as linear whatever its format. An image in a space the shot or the file names
+(a camera log, ACEScct, ACEScg) is first converted to linear Rec.709 by
+:mod:`usdskin.colour`.
 """
 
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
@@ -17,18 +20,30 @@ import OpenImageIO as oiio
 
 from .errors import MediaError
 
+if TYPE_CHECKING:
+    from .colour import ColourSpace
+
 _LINEAR_FORMATS = {"openexr", "hdr", "rla", "softimage"}
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
-def _is_linear(fmt: str, spec: oiio.ImageSpec) -> bool:
-    cs = str(spec.getattribute("oiio:ColorSpace") or "").lower()
+def tag_linear(tag: str) -> bool | None:
+    """Whether an ``oiio:ColorSpace`` tag names a linear (True) or a display-encoded (False)
+    space by its name alone, or None when the name says neither."""
+    cs = tag.lower()
     if cs:
         # OIIO 3 names an sRGB PNG "srgb_rec709_scene": test the encodings first
         if "srgb" in cs or "gamma" in cs or cs in ("rec709", "g22_rec709", "g18_rec709"):
             return False
         if "linear" in cs or cs.startswith("lin_") or cs in ("acescg", "aces2065-1", "scene_linear"):
             return True
+    return None
+
+
+def _is_linear(fmt: str, spec: oiio.ImageSpec) -> bool:
+    named = tag_linear(str(spec.getattribute("oiio:ColorSpace") or ""))
+    if named is not None:
+        return named
     return fmt in _LINEAR_FORMATS or spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
 
 
@@ -181,13 +196,19 @@ def _half_table(linear: bool) -> np.ndarray:
     return _HALF_TABLES[linear]
 
 
-def read_grey(path: str, what: str = "image") -> np.ndarray:
-    """``read_image`` then ``to_display_grey``, bit for bit.
+def read_grey(path: str, what: str = "image", space: ColourSpace | None = None) -> np.ndarray:
+    """``read_image`` then ``to_display_grey``, bit for bit; ``space``: the image's colour
+    space when one was named (:mod:`usdskin.colour`), else the rules above.
 
     A half-float file (the usual EXR plate) has its channels encoded through a table of all
     65,536 half values, indexed by each pixel's half bits: the per-pixel power was more than
     half of the plate decode's time (docs/speed.md)."""
     pixels, linear, half = _read(path, what)
+    if space is not None:
+        if space.convert:
+            pixels, linear = space.apply(_finite(pixels))
+            return to_display_grey(_finite(pixels), linear)
+        linear = space.linear
     if not half:
         return to_display_grey(_finite(pixels), linear)
     out = np.empty(pixels.shape[:2], np.float32)

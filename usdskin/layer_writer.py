@@ -19,6 +19,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from ._version import __version__
 from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
+from .colour import ColourSpace
 from .config import TrackingConfig
 from .errors import OutputError
 from .shot_reader import API, Asset
@@ -92,6 +93,9 @@ class Provenance:
     flow_params: dict[str, object]
     #: the vertices bound to eyelid-margin control points, when a landmarks model was used
     landmark_vertices: np.ndarray | None = None
+    #: the plates' and the texture's colour spaces, when the shot or the files named them
+    plates_space: ColourSpace | None = None
+    texture_space: ColourSpace | None = None
 
 
 @dataclass
@@ -239,6 +243,12 @@ class SkinLayerWriter:
         if texture is not None:
             attr("texture", t.Asset, Sdf.AssetPath(relative_asset(texture.absolute, self.out_dir)))
         attr("textureSource", t.Token, prov.texture_source)
+        spaces = (("platesColorSpace", prov.plates_space), ("textureColorSpace", prov.texture_space))
+        for name, space in spaces:
+            if space is not None:
+                recorded = attr(name, t.String, space.name)
+                for key, value in space.record().items():
+                    recorded.SetCustomDataByKey(key, value)
         flow = attr("flow", t.Token, config.flow)
         if prov.flow_params:
             # a key path: customData {usdskin: {params: {...}}}, read back with GetCustomDataByKey

@@ -208,7 +208,7 @@ def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: Stage
     """Track ``frames`` in order, reading plates ahead; ``start``: the first of them is the
     request's first frame (the rest pose), else the tracker continues from its state."""
     req = run.req
-    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame)
+    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame, space=req.plates.space)
     stream = plates.iter_read_ahead(times=times)  # decode time on the read-ahead thread
     for k in range(len(frames)):
         f, plate = next(stream)
@@ -366,7 +366,7 @@ def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np
 
 def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) -> Texture:
     if req.texture_asset is not None:
-        return load_texture(req.texture_asset.absolute)
+        return load_texture(req.texture_asset.absolute, req.texture_space)
     tris = req.skin.triangulation.triangles
     uv, depth = camera.project(rest)
     front = facing_triangles(uv, tris, np.ones(len(uv), bool))  # the tracker's own paint test

@@ -12,12 +12,16 @@ import re
 import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import MediaError
 from .image_io import image_size, read_grey
 from .timing import StageTimes
+
+if TYPE_CHECKING:
+    from .colour import ColourSpace
 
 _TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
 
@@ -44,10 +48,12 @@ def frame_path(pattern: str, frame: int) -> str:
 
 class PlateSequence:
     """The plates of ``frames``: from ``pattern`` (an absolute path with a frame token), or
-    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``)."""
+    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``); ``space``: their colour
+    space when the shot or the first plate names one (:mod:`usdskin.colour`)."""
 
     def __init__(
         self, pattern: str | None, frames: list[int], per_frame: dict[int, str] | None = None,
+        space: ColourSpace | None = None,
     ) -> None:
         if per_frame is None:
             if pattern is None or not has_frame_token(pattern):
@@ -59,6 +65,7 @@ class PlateSequence:
         self.pattern = pattern
         self.per_frame = per_frame
         self.frames = list(frames)
+        self.space = space
 
     def path(self, frame: int) -> str:
         if self.per_frame is not None:
@@ -92,7 +99,7 @@ class PlateSequence:
 
     def read(self, frame: int) -> np.ndarray:
         """Display-encoded grey plate ``(H, W)`` float32."""
-        return read_grey(self.path(frame), f"plate of frame {frame}")
+        return read_grey(self.path(frame), f"plate of frame {frame}", self.space)
 
     def iter_read_ahead(
         self, read_ahead: int = 3, times: StageTimes | None = None

@@ -96,7 +96,8 @@ def provenance(req: Request) -> Provenance:
     # a landmarks model is used whenever one is given (see pipeline._landmark_constraint)
     bound = req.landmark_vertices if req.config.landmarks_model is not None else None
     return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound)
+                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound,
+                      plates_space=req.plates.space, texture_space=req.texture_space)
 
 
 def flow_backend(cfg: TrackingConfig) -> FlowBackend:
@@ -118,6 +119,10 @@ def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer:
             "points": len(r.skin.points_local),
             "texture": [tex, file_stat(tex) if tex else None],
         }
+        named = (("plates", r.plates.space), ("texture", r.texture_space))
+        spaces = {k: dataclasses.asdict(s) for k, s in named if s is not None}
+        if spaces:  # a changed $OCIO changes the pixels the tracker reads
+            reqs[r.prim_path]["colour spaces"] = spaces
     return {
         "shot": os.path.abspath(reader.path),
         "shot layers": {p: sha256_file(p) for p in reader.layer_files()},

@@ -17,6 +17,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from .camera import PinholeCamera
+from .colour import ColourSpace, plate_space, texture_space
 from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
@@ -127,6 +128,8 @@ class Request:
     landmark_vertices: np.ndarray | None = None
     #: the configuration's flow scale was chosen from the plate size (none was given)
     flow_scale_chosen: bool = False
+    #: the texture's colour space when one is named (``sourceColorSpace`` or the file's tag)
+    texture_space: ColourSpace | None = None
 
 
 class ShotReader:
@@ -157,7 +160,7 @@ class ShotReader:
         chosen = config.flow_scale == AUTO_FLOW_SCALE
         if chosen:
             config = config.at_plate_size(*plates.first_size())
-        texture, source = self._texture(prim, where)
+        texture, source, texture_colour = self._texture(prim, where)
         landmarks = self._landmark_vertices(prim, len(skin.points_local), where)
         if config.landmarks_model is not None and landmarks is None:
             raise ShotError(f"{where}: a landmarks model is given but skinTracking:landmarks:vertexIndices "
@@ -177,6 +180,7 @@ class ShotReader:
             texture_source=source,
             landmark_vertices=landmarks,
             flow_scale_chosen=chosen,
+            texture_space=texture_colour,
         )
 
     def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
@@ -326,6 +330,13 @@ class ShotReader:
 
     # ---------------------------------------------------------------- assets
     def _plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
+        seq, asset = self._plate_files(prim, camera, frames, where)
+        space = prim.GetAttribute("skinTracking:platesColorSpace")
+        authored = str(space.Get() or "") if space and space.HasAuthoredValue() else None
+        seq.space = plate_space(authored, seq.path(frames[0]), where)
+        return seq, asset
+
+    def _plate_files(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
         attr = prim.GetAttribute("skinTracking:plates")
         if attr and attr.HasAuthoredValue():
             asset = anchored_asset(attr, Usd.TimeCode.Default())
@@ -354,13 +365,32 @@ class ShotReader:
             f"on {camera.GetPath()}"
         )
 
-    def _texture(self, prim: Usd.Prim, where: str) -> tuple[Asset | None, str]:
+    def _texture(self, prim: Usd.Prim, where: str) -> tuple[Asset | None, str, ColourSpace | None]:
+        """The texture, where it came from, and its colour space: the ``sourceColorSpace`` of
+        the bound ``UsdUVTexture`` that reads the file (whichever property named it), else
+        the file's own tag (:func:`usdskin.colour.texture_space`)."""
+        shaders = self._uv_textures(prim)
         attr = prim.GetAttribute("skinTracking:texture")
+        asset, source = None, "baked"
         if attr and attr.HasAuthoredValue():
             asset = anchored_asset(attr, Usd.TimeCode.Default())
-            if asset is not None:
-                return asset, "attribute"
+            source = "attribute" if asset is not None else source
+        if asset is None and shaders:
+            asset, source = shaders[0][1], "material"
+        if asset is None:
+            return None, "baked", None
+        shader = next((sh for sh, a in shaders if a.absolute == asset.absolute), None)
+        token = None
+        if shader is not None:
+            inp = shader.GetInput("sourceColorSpace")
+            token = str(inp.Get() or "") if inp and inp.GetAttr().HasAuthoredValue() else None
+        name = f"{self.path}: {shader.GetPath() if shader is not None else prim.GetPath()}"
+        return asset, source, texture_space(token, asset.absolute, name)
+
+    def _uv_textures(self, prim: Usd.Prim) -> list[tuple[UsdShade.Shader, Asset]]:
+        """The ``UsdUVTexture`` shaders of the material bound to ``prim`` that name a file."""
         mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+        found = []
         if mat:
             for p in Usd.PrimRange(mat.GetPrim()):
                 sh = UsdShade.Shader(p)
@@ -369,8 +399,8 @@ class ShotReader:
                     if inp and inp.GetAttr().HasAuthoredValue():
                         asset = anchored_asset(inp.GetAttr(), Usd.TimeCode.Default())
                         if asset is not None:
-                            return asset, "material"
-        return None, "baked"
+                            found.append((sh, asset))
+        return found
 
     # ------------------------------------------------------------- per frame
     def camera(self, camera_path: str, frame: int, size: tuple[int, int]) -> PinholeCamera:

@@ -11,12 +11,16 @@ import glob
 import os
 import re
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import MediaError
 from .image_io import read_grey
 from .raster import interpolate, rasterize, sample_image
+
+if TYPE_CHECKING:
+    from .colour import ColourSpace
 
 _UDIM = re.compile(r"<UDIM>", re.IGNORECASE)
 
@@ -38,10 +42,11 @@ class Texture:
         return np.stack([x, y], axis=-1)
 
 
-def load_texture(path: str) -> Texture:
-    """Read the atlas at ``path`` (``<UDIM>`` allowed) as display-encoded grey."""
+def load_texture(path: str, space: ColourSpace | None = None) -> Texture:
+    """Read the atlas at ``path`` (``<UDIM>`` allowed) as display-encoded grey; ``space``:
+    its colour space when one was named (:mod:`usdskin.colour`)."""
     if not _UDIM.search(path):
-        img = read_grey(path, "texture")
+        img = read_grey(path, "texture", space)
         return Texture(img, img.shape[1], img.shape[0], 1)
     tiles: dict[tuple[int, int], np.ndarray] = {}
     pattern = _UDIM.sub("[1-9][0-9][0-9][0-9]", path)
@@ -50,7 +55,7 @@ def load_texture(path: str) -> Texture:
         if not m:
             continue
         n = int(m.group(1)) - 1001
-        tiles[(n % 10, n // 10)] = read_grey(f, "texture tile")
+        tiles[(n % 10, n // 10)] = read_grey(f, "texture tile", space)
     if not tiles:
         raise MediaError(f"texture not found: no UDIM tiles match {path}")
     shapes = {t.shape for t in tiles.values()}

@@ -86,6 +86,16 @@ def _params(params: dict) -> SceneParams:
     return SceneParams(**params)
 
 
+def _check_color_space(name: str) -> None:
+    from ..colour import resolve
+    from ..errors import ShotError
+
+    try:
+        resolve(name, "plates colour space", "usdskin.synthetic")
+    except ShotError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
     """Generate a synthetic shot with its truth under ``out_dir``; see :class:`SceneParams`.
 
@@ -103,6 +113,8 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
         from .mitsuba_render import import_mitsuba
 
         import_mitsuba(p.mitsuba_variant)  # fail before writing anything
+    if p.plates_color_space is not None:
+        _check_color_space(p.plates_color_space)  # fail before writing anything
     root = os.path.abspath(os.fspath(out_dir))
     shot_dir, truth_dir = os.path.join(root, "shot"), os.path.join(root, "truth")
     plate_dir, tex_dir = os.path.join(shot_dir, "plates"), os.path.join(shot_dir, "textures")
@@ -143,7 +155,7 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
     start = time.perf_counter()
     for k, tc in enumerate(scene.time_codes):
         path = os.path.join(plate_dir, f"{p.name}.{tc:04d}.{ext}")
-        write_plate(path, renderer.render(k), ext, p.exr_compression)
+        write_plate(path, renderer.render(k), ext, p.exr_compression, p.plates_color_space)
         plates.append(path)
     seconds = (time.perf_counter() - start) / p.frames
 

@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes")
+                "motion_cycles", "eyelashes", "plates_color_space")
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,9 @@ class SceneParams:
     half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
     ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
     random every frame around the eyelid margins (:mod:`.eyelid_margins`).
+    plates_color_space: ``exr`` only: write the plates in this OpenColorIO colour space (for
+    example ``ARRI LogC3 (EI800)`` or ``ACEScct``), converted from the rendered linear Rec.709
+    through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.colour`).
     """
 
     scene: str = "finger"
@@ -88,6 +91,7 @@ class SceneParams:
     skin_vertices: int | None = None
     motion_cycles: float | None = None
     eyelashes: bool = False
+    plates_color_space: str | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -127,6 +131,8 @@ class SceneParams:
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
+            (self.plates_color_space is None or self.plate_format == "exr",
+             "a plates colour space needs plate format exr"),
         ]
         for ok, message in checks:
             if not ok:

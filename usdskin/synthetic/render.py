@@ -187,8 +187,11 @@ def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
 
 
-def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip") -> None:
-    """Write a scene-linear ``(H, W, 3)`` image as half EXR (``fmt="exr"``) or 8-bit sRGB PNG."""
+def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip",
+                space: str | None = None) -> None:
+    """Write a scene-linear ``(H, W, 3)`` image as half EXR (``fmt="exr"``) or 8-bit sRGB PNG;
+    ``space``: the EXR's values in this OpenColorIO space instead (a camera log, ACEScct), tagged
+    with its interop ID where it has one."""
     h, w, c = image.shape
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     out = oiio.ImageOutput.create(path)
@@ -197,7 +200,13 @@ def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip"
     if fmt == "exr":
         spec = oiio.ImageSpec(w, h, c, "half")
         spec.attribute("compression", compression)
-        spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+        tag = "lin_rec709_scene"
+        if space is not None:
+            from ..colour import from_linear, interop_id
+
+            image, tag = from_linear(image, space), interop_id(space) or ""
+        if tag:
+            spec.attribute("oiio:ColorSpace", tag)
         spec.attribute("DateTime", "")  # no write time: regenerated plates are byte-identical
         pixels = np.ascontiguousarray(image.astype(np.float16))
     else:

@@ -83,7 +83,7 @@ def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdSh
     return skin, body
 
 
-def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -> None:
+def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, space: str | None) -> None:
     """Author the SkinTrackingAPI request with explicit types (the schema may be unknown)."""
     prim.AddAppliedSchema("SkinTrackingAPI")
     prim.CreateRelationship("skinTracking:body", custom=False).SetTargets([paths["body"]])
@@ -99,6 +99,8 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -
         ("bodyMap", names.Token, "raycast"),
     ):
         prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
+    if space is not None:
+        prim.CreateAttribute("skinTracking:platesColorSpace", names.String, False, uniform).Set(space)
 
 
 def _landmark_binding(prim: Usd.Prim, scene: SceneBase) -> None:
@@ -186,7 +188,7 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
         pv.Set(Vt.Vec2fArray.FromNumpy(st))
         pv.SetIndices(Vt.IntArray.FromNumpy(scene.skin_face_indices))
     UsdShade.MaterialBindingAPI.Apply(skin.GetPrim()).Bind(skin_mat)
-    _request(skin.GetPrim(), paths, plates, texture)
+    _request(skin.GetPrim(), paths, plates, texture, p.plates_color_space)
     _landmark_binding(skin.GetPrim(), scene)
     _camera(stage, scene, paths["camera"])
     if not stage.GetRootLayer().Export(path):

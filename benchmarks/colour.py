@@ -1,0 +1,86 @@
+"""Seconds per plate of the plate decode, plain and converted through OpenColorIO, at 1024².
+
+    python benchmarks/colour.py [--frames 8] [--size 1024] [--work DIR] [--repeat 3] [--plain]
+
+Makes (once, cached in ``--work``) the same synthetic finger shot three times with the
+project's generator: plain (scene-linear half EXR), in ARRI LogC3 (EI800) and in ACEScct
+(``usdskin.synthetic --plates-color-space``). For each it reads the request as
+``usdskin track`` does and decodes every plate on the read-ahead thread
+(``PlateSequence.iter_read_ahead``), ``--repeat`` times, and prints the median seconds of
+``plate decode`` per plate, the OCIO processor's build (once per run: the first plate of the
+first pass of a converting shot pays it), and how far each shot's grey differs from the
+plain shot's. ``--plain``: the plain shot alone (runs on a build without ``usdskin.colour``
+too, to compare the plain decode with it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+
+SPACES = (None, "ARRI LogC3 (EI800)", "ACEScct")
+
+
+def make(work: str, frames: int, size: int, space: str | None) -> str:
+    from usdskin.synthetic import make_shot
+
+    name = "plain" if space is None else "".join(c for c in space if c.isalnum())
+    root = os.path.join(work, f"finger{size}_{frames}_{name}")
+    shot = os.path.join(root, "shot", "shot.usda")
+    if not os.path.exists(shot):
+        params = dict(scene="finger", width=size, height=size, frames=frames, seed=0, supersample=1)
+        if space is not None:
+            params["plates_color_space"] = space
+        make_shot(root, **params)
+    return shot
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--work", default=os.path.join("build", "bench"))
+    ap.add_argument("--plain", action="store_true", help="the plain shot only")
+    args = ap.parse_args()
+
+    from usdskin.run_record import read_requests
+    from usdskin.timing import StageTimes
+
+    rows = []
+    plain_grey: list[np.ndarray] = []
+    processors: dict = {}
+    if not args.plain:
+        from usdskin import colour
+
+        processors = colour._PROCESSORS
+    for space in SPACES[:1] if args.plain else SPACES:
+        shot = make(args.work, args.frames, args.size, space)
+        processors.clear()  # a fresh run: the processor is built in this one
+        start = time.perf_counter()
+        _, (req,) = read_requests(shot)
+        setup = time.perf_counter() - start
+        decode, greys = [], []
+        for _ in range(args.repeat):
+            times = StageTimes()
+            greys = [plate for _, plate in req.plates.iter_read_ahead(times=times)]
+            decode.extend(times.seconds["plate decode"])
+        if space is None:
+            plain_grey = greys
+        diff = max(float(np.abs(a - b).max()) for a, b in zip(greys, plain_grey, strict=True))
+        rows.append((space or "plain (linear EXR)", statistics.median(decode), max(decode), setup, diff,
+                     len(processors)))
+    print(f"{args.size}x{args.size} half RGB EXR, {args.frames} frames x {args.repeat} passes\n")
+    print("| plates | decode s/plate (median) | slowest plate | reading the request | max grey diff "
+          "to plain | processors built |")
+    print("|---|---|---|---|---|---|")
+    for name, med, worst, setup, diff, built in rows:
+        print(f"| {name} | {med:.4f} | {worst:.4f} | {setup:.3f} | {diff:.2e} | {built} |")
+
+
+if __name__ == "__main__":
+    main()
