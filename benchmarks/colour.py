@@ -1,6 +1,6 @@
 """Seconds per plate of the plate decode, plain and converted through OpenColorIO, at 1024².
 
-    python benchmarks/colour.py [--frames 8] [--size 1024] [--work DIR] [--repeat 3] [--plain]
+    python benchmarks/colour.py [--frames 8] [--size 1024] [--work DIR] [--repeat 3] [--plain] [--track]
 
 Makes (once, cached in ``--work``) the same synthetic finger shot three times with the
 project's generator: plain (scene-linear half EXR), in ARRI LogC3 (EI800) and in ACEScct
@@ -10,7 +10,8 @@ project's generator: plain (scene-linear half EXR), in ARRI LogC3 (EI800) and in
 ``plate decode`` per plate, the OCIO processor's build (once per run: the first plate of the
 first pass of a converting shot pays it), and how far each shot's grey differs from the
 plain shot's. ``--plain``: the plain shot alone (runs on a build without ``usdskin.colour``
-too, to compare the plain decode with it).
+too, to compare the plain decode with it). ``--track``: also track each shot with the defaults
+and print the median seconds per frame end to end and the seconds the tracker waited for plates.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--work", default=os.path.join("build", "bench"))
     ap.add_argument("--plain", action="store_true", help="the plain shot only")
+    ap.add_argument("--track", action="store_true", help="also track each shot with the defaults")
     args = ap.parse_args()
 
     from usdskin.run_record import read_requests
@@ -72,14 +74,31 @@ def main() -> None:
         if space is None:
             plain_grey = greys
         diff = max(float(np.abs(a - b).max()) for a, b in zip(greys, plain_grey, strict=True))
+        tracked = track(shot) if args.track else None
         rows.append((space or "plain (linear EXR)", statistics.median(decode), max(decode), setup, diff,
-                     len(processors)))
+                     len(processors), tracked))
     print(f"{args.size}x{args.size} half RGB EXR, {args.frames} frames x {args.repeat} passes\n")
     print("| plates | decode s/plate (median) | slowest plate | reading the request | max grey diff "
-          "to plain | processors built |")
-    print("|---|---|---|---|---|---|")
-    for name, med, worst, setup, diff, built in rows:
-        print(f"| {name} | {med:.4f} | {worst:.4f} | {setup:.3f} | {diff:.2e} | {built} |")
+          "to plain | processors built | tracking s/frame (median) | plate wait s (total) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, med, worst, setup, diff, built, tracked in rows:
+        end, wait = tracked or (float("nan"), float("nan"))
+        print(f"| {name} | {med:.4f} | {worst:.4f} | {setup:.3f} | {diff:.2e} | {built} | {end:.3f} "
+              f"| {wait:.3f} |")
+
+
+def track(shot: str) -> tuple[float, float]:
+    """Median seconds per frame end to end, and total seconds waiting for plates, of tracking
+    ``shot`` with the defaults."""
+    from frame_clock import FrameClock
+
+    from usdskin.pipeline import track_shot
+    from usdskin.timing import StageTimes
+
+    times = StageTimes()
+    clock = FrameClock(times)
+    track_shot(shot, os.path.join(os.path.dirname(shot), "bench.skin.usdc"), on_frame=clock, times=times)
+    return statistics.median(clock.seconds), times.total("plate wait")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ Log and ACES shots are the session shot's scene written by the generator in that
 the plain shot does: every point within ``SAME_AS_PLAIN_CM`` (0.05 mm; the session shot has
 about 0.6 mm per pixel, so 0.08 px) and their RMS within ``SAME_AS_PLAIN_RMS_CM`` (0.01 mm) of
 the plain shot's at every frame. The only difference left is the half float's rounding of the
-log values (measured: at most 0.013 mm for LogC3, 0.030 mm for ACEScct).
+log values (measured: at most 0.0007 mm for LogC3, 0.030 mm for ACEScct; the same plates read
+as linear, unconverted, are off by up to 0.13 and 0.16 mm, RMS 0.04 and 0.05 mm).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from usdskin.errors import ShotError, UsageError
 from usdskin.image_io import read_grey
 from usdskin.pipeline import track_shot
 from usdskin.run_record import read_requests
+from usdskin.shot_reader import ResultReader
 from usdskin.synthetic import make_shot
 
 SAME_AS_PLAIN_CM = 5e-3
@@ -86,6 +88,9 @@ def test_log_and_acescct_plates_track_as_the_plain_shot(space, log_shots, tracke
     assert rec.GetCustomDataByKey("usdskin:config").startswith("ocio://studio-config-v")
     tex = prim.GetAttribute("skinTracking:textureColorSpace")
     assert tex.Get() == "sRGB" and tex.GetCustomDataByKey("usdskin:from") == "inputs:sourceColorSpace"
+    # previews and evaluation read the plates back in the recorded space
+    (result,) = ResultReader(out).tracked()
+    assert result.plates.space is not None and result.plates.space.name == space
 
 
 def test_the_plain_shot_reads_as_before_and_records_no_plate_space(tracked):
