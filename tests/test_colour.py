@@ -126,11 +126,24 @@ def test_converted_plates_read_as_the_plain_plates(log_shots, shot):
         assert np.abs(read_grey(files.plates[0]) - read_grey(shot.plates[0])).mean() > 0.1
 
 
+def test_half_plates_convert_as_float_plates_do(log_shots):
+    """A half EXR runs OCIO's half-input processor (each channel's curve looked up by the
+    half's bits); its grey is the float processor's within 1e-4 (measured 4e-5)."""
+    from usdskin.image_io import half_rgb, read_image, to_display_grey
+
+    plate = log_shots[LOGC3].plates[2]
+    sp = colour.resolve(LOGC3, "test", "test")
+    pixels, _ = read_image(plate)
+    assert np.array_equal(half_rgb(pixels).astype(np.float32), pixels[..., :3])
+    float_path = to_display_grey(*sp.apply(pixels.copy(), half=False))
+    np.testing.assert_allclose(read_grey(plate, space=sp), float_path, rtol=0, atol=1e-4)
+
+
 def test_a_converting_processor_is_built_once_per_run(log_shots, monkeypatch):
     monkeypatch.setattr(colour, "_PROCESSORS", {})
     _, (req,) = read_requests(log_shots[LOGC3].shot)
     built = dict(colour._PROCESSORS)
-    assert len(built) == 1
+    assert len(built) == 2  # LogC3 to linear Rec.709, from float and from half pixels
     frames = [f for f, _ in req.plates.iter_read_ahead()]
     assert len(frames) == SHOT_PARAMS["frames"]
     # the same processor object served every frame

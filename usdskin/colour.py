@@ -35,6 +35,7 @@ import OpenImageIO as oiio
 import PyOpenColorIO as ocio
 
 from .errors import ShotError, UsageError
+from .image_io import half_rgb, tag_linear
 
 #: The config used when ``$OCIO`` is unset: OCIO's built-in ACES studio config (cameras' log
 #: spaces included; the default ``cg`` config has none).
@@ -74,20 +75,31 @@ class ColourSpace:
     convert: bool
     linear: bool
 
-    def apply(self, pixels: np.ndarray) -> tuple[np.ndarray, bool]:
+    def apply(self, pixels: np.ndarray, half: bool = False) -> tuple[np.ndarray, bool]:
         """``(pixels, linear)`` for :func:`usdskin.image_io.to_display_grey`.
 
         ``pixels`` is ``(H, W, C)`` float32, converted in place when it is a contiguous RGB
-        image (the caller's fresh read); the result is ``(H, W, 3)`` linear Rec.709 (a grey
-        image's one channel is taken as R, G and B, an alpha is dropped)."""
+        image (the caller's fresh read); the result is ``(H, W, 3)`` float32 linear Rec.709 (a
+        grey image's one channel is taken as R, G and B, an alpha is dropped). ``half``: every
+        value is a half float (a half EXR read to float), so OCIO's half-input processor runs,
+        which looks each channel's curve up by the half's bits: 4-5x faster on 1024² log
+        plates, and the grey within 4e-5 of the float path's (measured, docs/speed.md)."""
         if not self.convert:
             return pixels, self.linear
         assert self.config is not None
-        c = pixels.shape[2]
-        rgb = np.ascontiguousarray(pixels[..., :3] if c >= 3 else np.repeat(pixels[..., :1], 3, axis=2),
-                                   np.float32)
-        processor(self.config, self.name).applyRGB(rgb)
-        return rgb, True
+        if not half:
+            c = pixels.shape[2]
+            rgb = pixels[..., :3] if c >= 3 else np.repeat(pixels[..., :1], 3, axis=2)
+            rgb = np.ascontiguousarray(rgb, np.float32)
+            processor(self.config, self.name).applyRGB(rgb)
+            return rgb, True
+        src = half_rgb(pixels)
+        h, w = src.shape[:2]
+        out = np.empty((h, w, 3), np.float32)
+        processor(self.config, self.name, half_input=True).apply(
+            ocio.PackedImageDesc(src, w, h, 3, ocio.BIT_DEPTH_F16, 2, 6, 6 * w),
+            ocio.PackedImageDesc(out, w, h, 3, ocio.BIT_DEPTH_F32, 4, 12, 12 * w))
+        return out, True
 
     def record(self) -> dict[str, str]:
         """What the output records beside the name (``customData``)."""
@@ -98,7 +110,7 @@ class ColourSpace:
 
 
 _CONFIGS: dict[str, tuple[str, ocio.Config]] = {}
-_PROCESSORS: dict[tuple[str, str, str], ocio.CPUProcessor] = {}
+_PROCESSORS: dict[tuple[str, str, str, bool], ocio.CPUProcessor] = {}
 
 
 def load_config() -> tuple[str, ocio.Config]:
@@ -126,13 +138,14 @@ def _config(given: str, from_env: bool = False) -> tuple[str, ocio.Config]:
     return ident, config
 
 
-def processor(config: str, name: str, to_linear: bool = True) -> ocio.CPUProcessor:
+def processor(config: str, name: str, to_linear: bool = True, half_input: bool = False) -> ocio.CPUProcessor:
     """The CPU processor from ``name`` to linear Rec.709 (``to_linear=False``: the other
     way), built on first use and kept for the process: one per run and space, not per frame.
+    ``half_input``: for half-float pixels in, float32 out.
 
     A config without a linear Rec.709 space converts through its interchange role to the
     built-in studio config's (OCIO's ``GetProcessorFromConfigs``)."""
-    key = (config, name, "to" if to_linear else "from")
+    key = (config, name, "to" if to_linear else "from", half_input)
     if key not in _PROCESSORS:
         _, cfg = _config(config)
         target = _find(cfg, _LINEAR_NAMES)
@@ -142,7 +155,9 @@ def processor(config: str, name: str, to_linear: bool = True) -> ocio.CPUProcess
             _, builtin = _config(BUILTIN_CONFIG)
             proc = (ocio.Config.GetProcessorFromConfigs(cfg, name, builtin, LINEAR) if to_linear
                     else ocio.Config.GetProcessorFromConfigs(builtin, LINEAR, cfg, name))
-        _PROCESSORS[key] = proc.getDefaultCPUProcessor()
+        _PROCESSORS[key] = (proc.getOptimizedCPUProcessor(ocio.BIT_DEPTH_F16, ocio.BIT_DEPTH_F32,
+                                                          ocio.OPTIMIZATION_DEFAULT)
+                            if half_input else proc.getDefaultCPUProcessor())
     return _PROCESSORS[key]
 
 
@@ -173,6 +188,7 @@ def resolve(given: str, origin: str, where: str) -> ColourSpace:
     srgb = _find(cfg, _SRGB_NAMES)
     if srgb is not None and cfg.getProcessor(name, srgb).isNoOp():
         return ColourSpace(name, origin, ident, convert=False, linear=False)
+    processor(ident, name, half_input=True)  # both, before any plate is read
     return ColourSpace(name, origin, ident, convert=True, linear=True)
 
 
@@ -202,8 +218,6 @@ def tag_space(path: str) -> ColourSpace | None:
     none, one of OpenImageIO's plain tags, or one the format rules know by its name
     (``Rec709``, ``g22_rec709``...). A missing or unreadable file is None here: reading it
     fails later with its own message."""
-    from .image_io import tag_linear
-
     tag = _file_tag(path)
     if not tag or tag.lower() in _PLAIN_TAGS:
         return None

@@ -175,6 +175,27 @@ def _half_grey(bits, table, luma, out):  # pragma: no cover - compiled
             out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
 
 
+@numba.njit(cache=True, nogil=True)
+def _half_rgb(bits, out):  # pragma: no cover - compiled
+    """R, G, B half bits ``out (H, W, 3)`` uint16 of ``bits`` (float32 pixels that are half
+    values, viewed as uint32); a one-channel image is grey in all three."""
+    h, w, c = bits.shape
+    for i in range(h):
+        for j in range(w):
+            for k in range(3):
+                out[i, j, k] = _half_bits(bits[i, j, k if c >= 3 else 0])
+
+
+def half_rgb(pixels: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` float16 of ``(H, W, C)`` float32 pixels whose values are half floats (a
+    half file read to float), exactly; compiled, without Python's lock (numpy's cast to
+    float16 takes 3x as long and keeps the lock)."""
+    bits = np.ascontiguousarray(pixels, np.float32).view(np.uint32)
+    out = np.empty((*pixels.shape[:2], 3), np.uint16)
+    _half_rgb(bits, out)
+    return out.view(np.float16)
+
+
 @numba.njit(cache=True)
 def _encode_all(values, linear, out):  # pragma: no cover - compiled
     for i in range(values.size):
@@ -206,7 +227,7 @@ def read_grey(path: str, what: str = "image", space: ColourSpace | None = None) 
     pixels, linear, half = _read(path, what)
     if space is not None:
         if space.convert:
-            pixels, linear = space.apply(_finite(pixels))
+            pixels, linear = space.apply(_finite(pixels), half)
             return to_display_grey(_finite(pixels), linear)
         linear = space.linear
     if not half:
