@@ -1,6 +1,7 @@
 """Seconds per plate of the plate decode, plain and converted through OpenColorIO, at 1024².
 
     python benchmarks/colour.py [--frames 8] [--size 1024] [--work DIR] [--repeat 3] [--plain] [--track]
+    python benchmarks/colour.py --ab OTHER_CHECKOUT [--repeat 10]
 
 Makes (once, cached in ``--work``) the same synthetic finger shot three times with the
 project's generator: plain (scene-linear half EXR), in ARRI LogC3 (EI800) and in ACEScct
@@ -12,6 +13,9 @@ first pass of a converting shot pays it), and how far each shot's grey differs f
 plain shot's. ``--plain``: the plain shot alone (runs on a build without ``usdskin.colour``
 too, to compare the plain decode with it). ``--track``: also track each shot with the defaults
 and print the median seconds per frame end to end and the seconds the tracker waited for plates.
+``--ab DIR``: the plain decode of another checkout (``DIR/usdskin``, copied into ``--work`` as a
+package of another name) against this one's, in one process, alternating plate by plate, so
+that both see the same load.
 """
 
 from __future__ import annotations
@@ -48,7 +52,11 @@ def main() -> None:
     ap.add_argument("--work", default=os.path.join("build", "bench"))
     ap.add_argument("--plain", action="store_true", help="the plain shot only")
     ap.add_argument("--track", action="store_true", help="also track each shot with the defaults")
+    ap.add_argument("--ab", metavar="DIR", help="A/B the plain decode against the checkout DIR")
     args = ap.parse_args()
+    if args.ab:
+        ab(args.ab, make(args.work, args.frames, args.size, None), args.work, args.repeat)
+        return
 
     from usdskin.run_record import read_requests
     from usdskin.timing import StageTimes
@@ -85,6 +93,40 @@ def main() -> None:
         end, wait = tracked or (float("nan"), float("nan"))
         print(f"| {name} | {med:.4f} | {worst:.4f} | {setup:.3f} | {diff:.2e} | {built} | {end:.3f} "
               f"| {wait:.3f} |")
+
+
+def ab(other: str, shot: str, work: str, repeat: int) -> None:
+    """Median ``PlateSequence.read`` seconds of the checkout ``other`` and of this one."""
+    import importlib
+    import shutil
+    import sys
+
+    pkg = os.path.join(work, "ab", "usdskin_ab")
+    shutil.rmtree(pkg, ignore_errors=True)
+    shutil.copytree(os.path.join(other, "usdskin"), pkg)
+    with open(os.path.join(pkg, "__init__.py"), "w") as fh:  # no schema registration: not needed
+        fh.write('"""Another checkout\'s usdskin, for an A/B timing."""\n')
+    sys.path.insert(0, os.path.dirname(pkg))
+    theirs = importlib.import_module("usdskin_ab.plates")
+    from usdskin import plates as ours
+    from usdskin.run_record import read_requests
+
+    _, (req,) = read_requests(shot)
+    seqs = {"other": theirs.PlateSequence(req.plates.pattern, req.frames),
+            "this": ours.PlateSequence(req.plates.pattern, req.frames)}
+    for seq in seqs.values():
+        seq.read(req.frames[0])  # load the compiled kernels
+    times: dict[str, list[float]] = {k: [] for k in seqs}
+    for rep in range(repeat):
+        for f in req.frames:
+            order = list(seqs) if (rep + f) % 2 else list(seqs)[::-1]
+            for k in order:
+                start = time.perf_counter()
+                seqs[k].read(f)
+                times[k].append(time.perf_counter() - start)
+    a, b = (statistics.median(times[k]) for k in ("other", "this"))
+    print(f"{len(times['this'])} reads each: {other} median {a:.4f} s, this checkout {b:.4f} s, "
+          f"ratio {b / a:.3f}")
 
 
 def track(shot: str) -> tuple[float, float]:
