@@ -15,12 +15,12 @@ built-in ACES studio config, with its aliases and roles; ``UsdUVTexture``'s own 
 ``sRGB`` and ``raw`` need no config. A name the config does not have is an error, so a
 log plate is never read as linear without a word.
 
-The conversion uses the ``opencolorio`` package rather than OpenImageIO's own OCIO: its
-Python ``colorconvert`` takes the config by name and builds config and processor again on
-every call (measured: 0.14 s of overhead per call on an 8x8 image, README). Here a CPU
-processor is built once per process and space and kept (:func:`processor`); its
-``applyRGB`` lets go of Python's lock, so a conversion on the plate read-ahead thread
-does not hold the tracker up.
+The conversion uses the ``opencolorio`` package rather than OpenImageIO's own OCIO: that
+binding's ``colorconvert`` takes the config by name, and each call costs 0.14 s even on an
+8x8 image (measured; the config is loaded again). Here the CPU processors of a space (from
+float and from half pixels) are built once per process, when the space is resolved, and
+kept (:func:`processor`); OCIO lets go of Python's lock while it converts, so a conversion
+on the plate read-ahead thread does not hold the tracker up.
 """
 
 from __future__ import annotations
@@ -221,7 +221,7 @@ def tag_space(path: str) -> ColourSpace | None:
     tag = _file_tag(path)
     if not tag or tag.lower() in _PLAIN_TAGS:
         return None
-    ident, cfg = load_config()
+    _, cfg = load_config()
     if cfg.getColorSpace(tag) is None and tag_linear(tag) is not None:
         return None
     return resolve(tag, "oiio:ColorSpace", path)

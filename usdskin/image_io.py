@@ -219,7 +219,8 @@ def _half_table(linear: bool) -> np.ndarray:
 
 def read_grey(path: str, what: str = "image", space: ColourSpace | None = None) -> np.ndarray:
     """``read_image`` then ``to_display_grey``, bit for bit; ``space``: the image's colour
-    space when one was named (:mod:`usdskin.colour`), else the rules above.
+    space when one was named (:mod:`usdskin.colour`; a converting one runs its OCIO
+    processor between the two), else the rules above.
 
     A half-float file (the usual EXR plate) has its channels encoded through a table of all
     65,536 half values, indexed by each pixel's half bits: the per-pixel power was more than
