@@ -9,6 +9,7 @@ is treated as linear whatever its format.
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numba
@@ -55,38 +56,126 @@ def _finite(pixels: np.ndarray) -> np.ndarray:
 
 
 def _read(path: str, what: str) -> tuple[np.ndarray, bool, bool]:
-    """``(pixels (H, W, C) float32, is_scene_linear, every channel stored as half)``.
+    """``(pixels (H, W, C) float32, is_scene_linear, every channel read stored as half)``.
 
-    Always read to float: OpenImageIO's Python binding lets go of Python's lock while it
-    reads to float, but not while it reads to half (measured: a read-ahead thread reading
-    1024² half plates to half held the tracking thread to 56 % of its pace, to float 93 %)."""
-    if not os.path.isfile(path):
-        raise MediaError(f"{what} not found: {path}")
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise MediaError(f"{what} unreadable: {path}: {_last_error()}")
+    ``C`` is 3 (the R, G, B channels) or 1 (Y), picked by name (:func:`_picked_channels`);
+    ``(H, W)`` is the display window (:func:`_frame`). Always read to float: OpenImageIO's
+    Python binding lets go of Python's lock while it reads to float, but not while it reads
+    to half (measured: a read-ahead thread reading 1024² half plates to half held the
+    tracking thread to 56 % of its pace, to float 93 %)."""
+    inp = _open(path, what)
     try:
         spec = inp.spec()
-        half = spec.format == oiio.HALF and all(f == oiio.HALF for f in (spec.channelformats or ()))
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        picked = _picked_channels(spec, path, what)
+        _check_memory(spec, len(picked), path, what)
+        lo, hi = min(picked), max(picked) + 1
+        formats = spec.channelformats or ()
+        half = all((formats[c] if formats else spec.format) == oiio.HALF for c in picked)
+        pixels = inp.read_image(0, 0, lo, hi, oiio.FLOAT)
         if pixels is None or inp.has_error:
             raise MediaError(f"{what} truncated or corrupt: {path}: {_last_error(inp)}")
         linear = _is_linear(inp.format_name(), spec)
     finally:
         inp.close()
-    return np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels), linear, half
+    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, hi - lo)
+    if picked != list(range(lo, hi)):
+        pixels = np.ascontiguousarray(pixels[..., [c - lo for c in picked]])
+    return _frame(pixels, spec), linear, half
 
 
-def image_size(path: str, what: str = "image") -> tuple[int, int]:
-    """``(width, height)`` of an image from its header alone."""
+def _open(path: str, what: str) -> oiio.ImageInput:
     if not os.path.isfile(path):
         raise MediaError(f"{what} not found: {path}")
     inp = oiio.ImageInput.open(path)
     if inp is None:
         raise MediaError(f"{what} unreadable: {path}: {_last_error()}")
+    return inp
+
+
+def _picked_channels(spec: oiio.ImageSpec, path: str, what: str) -> list[int]:
+    """Indices of the R, G, B channels, else of Y: the picture, by name, wherever a
+    multi-channel EXR stores it (``Z``, ``id`` or ``N.x`` may come first). Names are those
+    of the unprefixed layer, case-insensitive (``r``, ``g``, ``b`` as some writers name
+    them); an image with neither (alpha only, depth only) is refused."""
+    names = [str(n) for n in spec.channelnames]
+    index = {n.lower(): i for i, n in reversed(list(enumerate(names)))}
+    if all(c in index for c in "rgb"):
+        return [index[c] for c in "rgb"]
+    if "y" in index:
+        return [index["y"]]
+    shown = ", ".join(names[:8]) + (", ..." if len(names) > 8 else "")
+    raise MediaError(f"{what} has no R, G, B or Y channel (it has {shown}): {path}")
+
+
+def _check_memory(spec: oiio.ImageSpec, channels: int, path: str, what: str) -> None:
+    """Refuse an image whose float pixels (the data window read, and the display window
+    it is framed into) need more memory than the process can get: a 50000² header in a
+    small file would otherwise be read until memory runs out."""
+    stored, shown = spec.width * spec.height, spec.full_width * spec.full_height
+    framed = (spec.x, spec.y, spec.width, spec.height) != (spec.full_x, spec.full_y, spec.full_width,
+                                                            spec.full_height)
+    need = 4 * channels * (stored + (shown if framed else 0))
+    free = available_memory()
+    if free is not None and need > free:
+        size = f"{spec.full_width}x{spec.full_height} pixels"
+        if framed:
+            size += f" ({spec.width}x{spec.height} stored)"
+        raise MediaError(f"{what} is {size}: reading it needs {need / 2**30:.1f} GiB of memory, "
+                         f"{free / 2**30:.1f} GiB is available: {path}")
+
+
+def available_memory() -> int | None:
+    """Bytes this process can still allocate: the system's available memory
+    (``MemAvailable``), less under an address-space limit (``ulimit -v``, as farms set);
+    None where neither can be read."""
+    free: int | None = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    free = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        with contextlib.suppress(ValueError, OSError, AttributeError):
+            free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    try:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if limit != resource.RLIM_INFINITY:
+            with open("/proc/self/statm", encoding="ascii") as fh:
+                used = int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+            room = max(limit - used, 0)
+            free = room if free is None else min(free, room)
+    except (ImportError, OSError, ValueError):
+        pass
+    return free
+
+
+def _frame(pixels: np.ndarray, spec: oiio.ImageSpec) -> np.ndarray:
+    """The display window of ``pixels`` (the data window's): OpenImageIO's and Nuke's
+    convention, that the display window is the frame. Overscan outside it is cropped; what
+    an autocropped data window does not cover is black; the plate is the display window's
+    size, with its top-left pixel at ``(full_x, full_y)``."""
+    x0, y0, w, h = spec.full_x, spec.full_y, spec.full_width, spec.full_height
+    if (spec.x, spec.y, spec.width, spec.height) == (x0, y0, w, h):
+        return pixels
+    out = np.zeros((h, w, pixels.shape[2]), np.float32)
+    left, top = max(spec.x, x0), max(spec.y, y0)
+    right, bottom = min(spec.x + spec.width, x0 + w), min(spec.y + spec.height, y0 + h)
+    if right > left and bottom > top:
+        out[top - y0:bottom - y0, left - x0:right - x0] = \
+            pixels[top - spec.y:bottom - spec.y, left - spec.x:right - spec.x]
+    return out
+
+
+def image_size(path: str, what: str = "image") -> tuple[int, int]:
+    """``(width, height)`` of an image's frame (its display window) from its header alone,
+    which also says it has a picture channel and fits in memory (:func:`_read`'s checks)."""
+    inp = _open(path, what)
     try:
         spec = inp.spec()
-        return int(spec.width), int(spec.height)
+        _check_memory(spec, len(_picked_channels(spec, path, what)), path, what)
+        return int(spec.full_width), int(spec.full_height)
     finally:
         inp.close()
 

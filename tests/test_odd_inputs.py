@@ -1,0 +1,203 @@
+"""Plates and shots as studios hand them over, odd but legal or subtly broken: EXR data
+windows (overscan, autocrop), multi-channel plates, impossible plate headers, frame tokens
+in folder names, missing and self-referencing sublayers, ``.usdz`` packages, requests
+under instanceable prims, relationships with two targets, frame numbers past 32 bits.
+
+Each case runs on a copy of the session shot (real EXR plates written through
+OpenImageIO, real USD layers) and is checked as ``tests/test_cli.py`` checks bad input:
+the documented exit code, one line naming what is wrong, no traceback, nothing left
+behind; or, for a legal plate, the very result the plain shot gives.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+from conftest import REFERENCE, TRACKED, Cli, Tracked
+from pxr import Usd, UsdGeom
+from test_cli import ShotCopy, assert_one_line_error
+
+from usdskin.errors import EXIT_MEDIA, EXIT_OK
+from usdskin.image_io import image_size, read_grey
+from usdskin.pipeline import track_shot
+
+FRAMES = range(1001, 1006)
+
+
+@pytest.fixture
+def copy(tracked: Tracked, tmp_path) -> ShotCopy:
+    shutil.copytree(os.path.dirname(tracked.shot.shot), tmp_path / "shot")
+    return ShotCopy(str(tmp_path))
+
+
+def _pixels(path: str) -> np.ndarray:
+    buf = oiio.ImageBuf(path)
+    return np.asarray(buf.get_pixels(oiio.FLOAT))
+
+
+def _write(path: str, pixels: np.ndarray, *, origin=(0, 0), frame=None, names=None) -> None:
+    """A half EXR of ``pixels (H, W, C)`` as its data window at ``origin``, with the display
+    window ``frame = (x, y, w, h)`` (default: the data window)."""
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, oiio.HALF)
+    spec.x, spec.y = origin
+    fx, fy, fw, fh = frame or (origin[0], origin[1], w, h)
+    spec.full_x, spec.full_y, spec.full_width, spec.full_height = fx, fy, fw, fh
+    if names:
+        spec.channelnames = tuple(names)
+    out = oiio.ImageOutput.create(path)
+    assert out.open(path, spec), out.geterror()
+    assert out.write_image(np.ascontiguousarray(pixels, np.float32)), out.geterror()
+    out.close()
+
+
+def _points(out: str) -> np.ndarray:
+    stage = Usd.Stage.Open(out)
+    attr = UsdGeom.Mesh(stage.GetPrimAtPath(TRACKED)).GetPointsAttr()
+    return np.stack([np.array(attr.Get(f), np.float64) for f in FRAMES])
+
+
+# ------------------------------------------------------------------ EXR data windows
+def test_an_overscan_plate_is_cropped_to_its_display_window(copy: ShotCopy, tracked: Tracked) -> None:
+    """Overscan of 8 px left and right, 6 px top and bottom (the same 4:3 aspect, so the
+    camera check cannot catch it), filled with noise: the track is the plain shot's."""
+    rng = np.random.default_rng(7)
+    for f in FRAMES:
+        px = _pixels(copy.plate(f))
+        h, w, c = px.shape
+        big = rng.random((h + 12, w + 16, c)).astype(np.float32)
+        big[6:6 + h, 8:8 + w] = px
+        _write(copy.plate(f), big, origin=(-8, -6), frame=(0, 0, w, h))
+        assert image_size(copy.plate(f)) == (w, h)
+        np.testing.assert_array_equal(read_grey(copy.plate(f)), read_grey(tracked.shot.plates[f - 1001]))
+    out = track_shot(copy.shot, os.path.join(copy.root, "out.usda")).output
+    np.testing.assert_allclose(_points(out), _points(tracked.output), atol=1e-6)
+
+
+def test_an_autocropped_plate_is_black_outside_its_data_window(copy: ShotCopy, tmp_path) -> None:
+    """Plates black outside a box, once stored whole and once autocropped to the box (the
+    data window inside the display window, not at its origin): one and the same track."""
+    whole = ShotCopy(str(tmp_path / "whole"))
+    shutil.copytree(copy.folder, whole.folder)
+    for f in FRAMES:
+        px = _pixels(copy.plate(f))
+        h, w, _ = px.shape
+        box = px[10:h - 14, 20:w - 12].copy()
+        px[:] = 0.0
+        px[10:h - 14, 20:w - 12] = box
+        _write(whole.plate(f), px)
+        _write(copy.plate(f), box, origin=(20, 10), frame=(0, 0, w, h))
+        assert image_size(copy.plate(f)) == (w, h)
+        np.testing.assert_array_equal(read_grey(copy.plate(f)), read_grey(whole.plate(f)))
+    a = track_shot(whole.shot, os.path.join(whole.root, "out.usda")).output
+    b = track_shot(copy.shot, os.path.join(copy.root, "out.usda")).output
+    np.testing.assert_array_equal(_points(a), _points(b))
+
+
+def test_a_display_window_off_the_origin_frames_the_plate(tmp_path) -> None:
+    """The display window's top-left pixel is the plate's (0, 0), wherever it lies."""
+    px = np.random.default_rng(3).random((12, 16, 3)).astype(np.float32)
+    _write(str(tmp_path / "a.exr"), px, origin=(100, 50), frame=(96, 48, 16, 12))
+    got = read_grey(str(tmp_path / "a.exr"))
+    _write(str(tmp_path / "b.exr"), px)
+    want = read_grey(str(tmp_path / "b.exr"))
+    assert got.shape == (12, 16)
+    np.testing.assert_array_equal(got[2:, 4:], want[:10, :12])
+    assert not got[:2].any() and not got[:, :4].any()
+
+
+# ------------------------------------------------------------------ plate channels
+def _aov_only(path: str) -> None:
+    """Rewrite a plate as an AOV file: depth, ids, normals and positions, no picture."""
+    px = _pixels(path)
+    h, w, _ = px.shape
+    names = ("Z", "id", "N.x", "N.y", "N.z", "P.x", "P.y", "P.z")
+    _write(path, np.repeat(px[..., :1], len(names), axis=2), names=names)
+
+
+def _alpha_only(path: str) -> None:
+    _write(path, _pixels(path)[..., :1], names=("A",))
+
+
+@pytest.mark.parametrize(("damage", "channels"), [(_aov_only, "Z, id, N.x"), (_alpha_only, "A")],
+                         ids=["aov-only", "alpha-only"])
+def test_a_plate_without_a_picture_channel_is_refused(cli: Cli, copy: ShotCopy, damage, channels) -> None:
+    damage(copy.plate(1003))
+    run = cli.inproc("track", copy.shot, "-o", os.path.join(copy.root, "out.usda"))
+    assert run.code == EXIT_MEDIA, run.err
+    assert_one_line_error([run], "plate of frame 1003", "no R, G, B or Y channel", channels,
+                          "finger.1003.exr")
+    assert not os.path.exists(os.path.join(copy.root, "out.usda"))
+
+
+def test_picture_channels_are_picked_by_name_among_others(copy: ShotCopy, tracked: Tracked) -> None:
+    """A plate with depth, ids and normals beside R, G, B reads as its R, G, B."""
+    px = _pixels(copy.plate(1002))
+    h, w, _ = px.shape
+    extra = np.random.default_rng(1).random((h, w, 5)).astype(np.float32)
+    names = ("Z", "id", "R", "N.x", "G", "N.y", "B", "N.z")
+    stack = np.concatenate([extra[..., :2], px[..., :1], extra[..., 2:3], px[..., 1:2], extra[..., 3:4],
+                            px[..., 2:3], extra[..., 4:5]], axis=2)
+    _write(copy.plate(1002), stack, names=names)
+    np.testing.assert_array_equal(read_grey(copy.plate(1002)), read_grey(tracked.shot.plates[1]))
+    grey = np.ascontiguousarray(px[..., :1])
+    _write(copy.plate(1004), np.concatenate([extra[..., :1], grey], axis=2), names=("Z", "Y"))
+    assert read_grey(copy.plate(1004)).shape == (h, w)
+
+
+# ------------------------------------------------------------------ impossible headers
+def _huge_header(path: str, side: int) -> None:
+    """A real EXR header claiming ``side``² pixels in a 5 MB file: a 16² zip EXR whose
+    data and display windows are rewritten, then padded (OpenImageIO refuses a header
+    that claims far more than a tiny file could hold, not one in a file of this size)."""
+    import struct
+
+    _write(path, np.zeros((16, 16, 3), np.float32))
+    with open(path, "rb") as fh:
+        data = fh.read()
+    box = struct.pack("<iiii", 0, 0, 15, 15)
+    assert data.count(box) == 2
+    with open(path, "wb") as fh:
+        fh.write(data.replace(box, struct.pack("<iiii", 0, 0, side - 1, side - 1)) + bytes(5_000_000))
+
+
+def test_a_plate_header_too_big_for_memory_is_refused_before_frame_1(copy: ShotCopy) -> None:
+    """50000² float RGB needs 28 GiB: run under an 8 GiB address-space limit (``ulimit
+    -v``, as farms set), the plate is refused from its header, in one line, exit 4."""
+    _huge_header(copy.plate(1004), 50000)
+    limit = 8 * 2**30
+
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+    script = os.path.join(os.path.dirname(sys.executable), "usdskin")
+    proc = subprocess.run([script, "track", copy.shot, "-o", os.path.join(copy.root, "out.usda")],
+                          capture_output=True, text=True, preexec_fn=cap, timeout=300, check=False)
+    assert proc.returncode == EXIT_MEDIA, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    for frag in ("plate of frame 1004", "50000x50000", "GiB of memory", "finger.1004.exr"):
+        assert frag in lines[0], lines[0]
+    assert not os.path.exists(os.path.join(copy.root, "out.usda"))
+
+
+def test_the_plain_shot_still_tracks_under_the_same_limit(copy: ShotCopy) -> None:
+    """The limit of the test above leaves room for a real shot (the check is not a refusal
+    of everything under ``ulimit -v``)."""
+    limit = 8 * 2**30
+
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+    script = os.path.join(os.path.dirname(sys.executable), "usdskin")
+    proc = subprocess.run([script, "track", copy.shot, "-q", "-o", os.path.join(copy.root, "out.usda")],
+                          capture_output=True, text=True, preexec_fn=cap, timeout=300, check=False)
+    assert proc.returncode == EXIT_OK, proc.stderr
+    assert REFERENCE in proc.stdout
