@@ -14,17 +14,20 @@ from __future__ import annotations
 import os
 import resource
 import shutil
+import struct
 import subprocess
 import sys
+import zipfile
+from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import REFERENCE, TRACKED, Cli, Tracked
-from pxr import Usd, UsdGeom
+from conftest import BODY, CAMERA, REFERENCE, TRACKED, Cli, Tracked
+from pxr import Sdf, Usd, UsdGeom
 from test_cli import ShotCopy, assert_one_line_error
 
-from usdskin.errors import EXIT_MEDIA, EXIT_OK
+from usdskin.errors import EXIT_MEDIA, EXIT_OK, EXIT_OUTPUT, EXIT_SHOT
 from usdskin.image_io import image_size, read_grey
 from usdskin.pipeline import track_shot
 
@@ -157,8 +160,6 @@ def _huge_header(path: str, side: int) -> None:
     """A real EXR header claiming ``side``² pixels in a 5 MB file: a 16² zip EXR whose
     data and display windows are rewritten, then padded (OpenImageIO refuses a header
     that claims far more than a tiny file could hold, not one in a file of this size)."""
-    import struct
-
     _write(path, np.zeros((16, 16, 3), np.float32))
     with open(path, "rb") as fh:
         data = fh.read()
@@ -201,3 +202,175 @@ def test_the_plain_shot_still_tracks_under_the_same_limit(copy: ShotCopy) -> Non
                           capture_output=True, text=True, preexec_fn=cap, timeout=300, check=False)
     assert proc.returncode == EXIT_OK, proc.stderr
     assert REFERENCE in proc.stdout
+
+
+# ------------------------------------------------------------------ what the shot composes
+def _script(*argv: object) -> subprocess.CompletedProcess[str]:
+    """``usdskin ARGV`` through the installed script: USD prints its own diagnostics on the
+    process's stderr, where only a subprocess sees them."""
+    script = os.path.join(os.path.dirname(sys.executable), "usdskin")
+    return subprocess.run([script, *map(str, argv)], capture_output=True, text=True, timeout=300, check=False)
+
+
+def _one_line(proc: subprocess.CompletedProcess[str], code: int, *fragments: str) -> None:
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == code, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("usdskin: error: "), proc.stderr
+    for frag in fragments:
+        assert frag in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
+def _sublayer(shot: str, *paths: str) -> None:
+    layer = Sdf.Layer.FindOrOpen(shot)
+    for p in paths:
+        layer.subLayerPaths.append(p)
+    assert layer.Save()
+
+
+def test_a_missing_sublayer_is_an_error(copy: ShotCopy) -> None:
+    """USD skips a sublayer it cannot load with a warning; the shot is then not what its
+    author composed: exit 3, one line naming the sublayer and the layer that lists it."""
+    grade = os.path.join(copy.folder, "grade.usda")
+    Sdf.Layer.CreateNew(grade).Save()
+    _sublayer(grade, "./lighting_v003.usda")
+    _sublayer(copy.shot, "./grade.usda")
+    out = os.path.join(copy.root, "out.usda")
+    _one_line(_script("track", copy.shot, "-o", out), EXIT_SHOT, "could not load sublayer",
+              "lighting_v003.usda", "grade.usda")
+    assert not os.path.exists(out)
+
+
+def test_self_sublayering_layers_give_one_warning_line_each(copy: ShotCopy, tracked: Tracked) -> None:
+    """A shot and a layer it sublayers that both sublayer themselves: USD skips the repeats;
+    the track is the plain shot's, and each cycle is one warning line (no C++ dump)."""
+    extra = os.path.join(copy.folder, "extra.usda")
+    Sdf.Layer.CreateNew(extra).Save()
+    _sublayer(extra, "./extra.usda")
+    _sublayer(copy.shot, "./shot.usda", "./extra.usda")
+    out = os.path.join(copy.root, "out.usda")
+    proc = _script("track", copy.shot, "-q", "-o", out)
+    assert proc.returncode == EXIT_OK, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 2, proc.stderr
+    assert all(line.startswith("usdskin: warning: ") and "cycles" in line for line in lines), proc.stderr
+    assert any("shot.usda@ has cycles" in line for line in lines) and any("extra.usda@ has cycles" in line
+                                                                          for line in lines), proc.stderr
+    np.testing.assert_allclose(_points(out), _points(tracked.output), atol=1e-6)
+
+
+def test_a_usdz_shot_is_refused_in_one_line(copy: ShotCopy) -> None:
+    """A ``.usdz`` package: its plates (were they packaged) cannot be read from inside it."""
+    usdz = os.path.join(copy.folder, "shot.usdz")
+    assert Sdf.Layer.FindOrOpen(copy.shot).Export(os.path.join(copy.folder, "inner.usdc"))
+    with zipfile.ZipFile(usdz, "w", zipfile.ZIP_STORED) as z:
+        z.write(os.path.join(copy.folder, "inner.usdc"), "inner.usdc")
+        for f in FRAMES:
+            z.write(copy.plate(f), f"plates/finger.{f}.exr")
+    assert Usd.Stage.Open(usdz).GetPrimAtPath(REFERENCE)  # a real package, with the shot inside
+    _one_line(_script("track", usdz), EXIT_SHOT, "shot.usdz", ".usdz package", "unzip")
+
+
+def _second_target(rel: str, kind: str):
+    def edit(stage: Usd.Stage) -> None:
+        skin = stage.GetPrimAtPath(REFERENCE)
+        first = skin.GetRelationship(rel).GetTargets()[0]
+        twin = first.ReplaceName(first.name + "B")
+        Sdf.CopySpec(stage.GetRootLayer(), first, stage.GetRootLayer(), twin)
+        skin.GetRelationship(rel).AddTarget(twin)
+        assert stage.GetPrimAtPath(twin).GetTypeName() == kind
+    return edit
+
+
+@pytest.mark.parametrize(("rel", "kind", "first", "second"),
+                         [("skinTracking:camera", "Camera", CAMERA, CAMERA + "B"),
+                          ("skinTracking:body", "Mesh", BODY, BODY + "B")], ids=["camera", "body"])
+def test_a_relationship_with_two_targets_is_refused_naming_both(cli: Cli, copy: ShotCopy, rel, kind, first,
+                                                                 second) -> None:
+    copy.edit(_second_target(rel, kind))
+    run = cli.inproc("track", copy.shot, "-o", os.path.join(copy.root, "out.usda"))
+    assert run.code == EXIT_SHOT, run.err
+    assert_one_line_error([run], REFERENCE, rel, first, second)
+
+
+def test_frames_past_32_bits_are_refused_in_one_line(copy: ShotCopy) -> None:
+    """The shot retimed past frame 2³¹ − 1 (a root layer sublayering it with an offset):
+    ``skinTracking:frameRange`` is an int2, so the range is refused before anything runs."""
+    offset = 2**31
+    root = Sdf.Layer.CreateNew(os.path.join(copy.folder, "late.usda"))
+    root.subLayerPaths.append("./shot.usda")
+    root.subLayerOffsets[0] = Sdf.LayerOffset(offset)
+    root.startTimeCode, root.endTimeCode = offset + 1001, offset + 1005
+    assert root.Save()
+    out = os.path.join(copy.root, "out.usda")
+    _one_line(_script("track", root.identifier, "-o", out), EXIT_SHOT, REFERENCE, str(offset + 1001),
+              "2147483647", "frameRange")
+    assert not os.path.exists(out)
+
+
+# ------------------------------------------------------------------ odd folder names
+@pytest.mark.parametrize("folder", ["take#2", "grade_100%d", "$FX_elements"])
+def test_frame_tokens_in_folder_names_are_taken_as_written(tracked: Tracked, tmp_path, folder) -> None:
+    """Only the plate pattern's file name carries a frame token: a shot in ``take#2/``
+    tracks its own plates, as the plain shot does."""
+    shot_dir = tmp_path / folder / "shot"
+    shutil.copytree(os.path.dirname(tracked.shot.shot), shot_dir)
+    out = track_shot(str(shot_dir / "shot.usda"), str(tmp_path / "out.usda")).output
+    np.testing.assert_allclose(_points(out), _points(tracked.output), atol=1e-6)
+
+
+def test_a_newline_in_the_shot_folder_is_refused_before_frame_1(tracked: Tracked, tmp_path, cli: Cli) -> None:
+    """USD cannot record a path holding a newline as the output's sublayer: exit 5, one
+    line, before anything is tracked (no checkpoint, no clip, no output)."""
+    shot_dir = tmp_path / "day\n2" / "shot"
+    shutil.copytree(os.path.dirname(tracked.shot.shot), shot_dir)
+    os.remove(shot_dir / "shot.skin.usda")
+    before = sorted(os.listdir(shot_dir))
+    run = cli.inproc("track", shot_dir / "shot.usda", "--checkpoint-every", "1")
+    assert run.code == EXIT_OUTPUT, run.err
+    assert_one_line_error([run], "shot path", "day\\n2", "control character 0x0a")
+    assert not [line for line in run.err_lines if "frames" in line], run.err  # frame 1 was not tracked
+    assert sorted(os.listdir(shot_dir)) == before
+
+
+# ------------------------------------------------------------------ instanced reference skins
+def _instance_the_skin(shot: str) -> str:
+    """Move the reference skin into a prototype (``class "SkinAsset"``) that an
+    instanceable ``/World/Finger/SkinGroup`` references; returns the skin's new path."""
+    layer = Sdf.Layer.FindOrOpen(shot)
+    asset = Sdf.CreatePrimInLayer(layer, "/SkinAsset")
+    asset.specifier, asset.typeName = Sdf.SpecifierClass, "Xform"
+    assert Sdf.CopySpec(layer, REFERENCE, layer, "/SkinAsset/Skin")
+    edit = Sdf.BatchNamespaceEdit()
+    edit.Add(REFERENCE, Sdf.Path.emptyPath)
+    assert layer.Apply(edit)
+    group = Sdf.CreatePrimInLayer(layer, "/World/Finger/SkinGroup")
+    group.specifier, group.typeName, group.instanceable = Sdf.SpecifierDef, "Xform", True
+    group.referenceList.Prepend(Sdf.Reference(primPath="/SkinAsset"))
+    assert layer.Save()
+    stage = Usd.Stage.Open(shot)
+    skin = stage.GetPrimAtPath("/World/Finger/SkinGroup/Skin")
+    assert skin.IsInstanceProxy()
+    return str(skin.GetPath())
+
+
+@pytest.mark.parametrize("named", [False, True], ids=["found", "--prim"])
+def test_a_reference_skin_inside_an_instance_is_tracked(cli: Cli, copy: ShotCopy, tracked: Tracked,
+                                                        named: bool) -> None:
+    """Requests are found in instance proxies; the output layer un-instances the enclosing
+    prim (the shot stays as it was) so the tracked skin is authored beside the reference."""
+    skin = _instance_the_skin(copy.shot)
+    shot_bytes = Path(copy.shot).read_bytes()
+    out = os.path.join(copy.root, "out.usda")
+    run = cli.inproc("track", copy.shot, "-q", "-o", out, *(["--prim", skin] if named else []))
+    assert run.code == EXIT_OK, run.err
+    assert run.out.startswith(f"{skin}_tracked: 5 frames"), run.out
+    stage = Usd.Stage.Open(out)
+    prim = stage.GetPrimAtPath(skin + "_tracked")
+    assert prim and not prim.IsInstanceProxy()
+    assert not stage.GetPrimAtPath("/World/Finger/SkinGroup").IsInstance()
+    attr = UsdGeom.Mesh(prim).GetPointsAttr()
+    got = np.stack([np.array(attr.Get(f), np.float64) for f in FRAMES])
+    np.testing.assert_allclose(got, _points(tracked.output), atol=1e-6)
+    assert Path(copy.shot).read_bytes() == shot_bytes
+    assert Usd.Stage.Open(copy.shot).GetPrimAtPath("/World/Finger/SkinGroup").IsInstance()

@@ -11,17 +11,20 @@ place: a run that fails leaves nothing where the output should be.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 
 from ._version import __version__
 from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
 from .config import TrackingConfig
 from .errors import OutputError
-from .shot_reader import API, Asset
+from .shot_reader import API, Asset, usd_diagnostics
+
+log = logging.getLogger("usdskin")
 
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
 _COPIED_ATTRS = (
@@ -47,8 +50,24 @@ def default_output_path(shot: str) -> str:
     return stem + ".skin.usda"
 
 
+def check_asset_path(path: str, what: str) -> None:
+    """Fail (exit 5) if USD cannot record ``path`` as an asset path in the output layer
+    (the shot as its sublayer, plates and clips re-anchored from the output's folder):
+    USD refuses control characters such as a newline in a folder's name."""
+    try:
+        Sdf.AssetPath(path)
+    except Tf.ErrorException:
+        bad = next((c for c in path if ord(c) < 0x20 or ord(c) == 0x7F), "")
+        why = f"the control character {ord(bad):#04x}" if bad else "a character USD refuses in asset paths"
+        raise OutputError(f"{what} path {path!r} holds {why}: USD cannot record it in the output layer; "
+                          "rename the folder") from None
+
+
 def check_output_path(out: str, shot: str) -> None:
-    """Fail before tracking if ``out`` is the input or cannot be written."""
+    """Fail before tracking if ``out`` is the input or cannot be written, or if the output
+    layer could not refer to the shot or be referred to (:func:`check_asset_path`)."""
+    check_asset_path(os.path.abspath(shot), "shot")
+    check_asset_path(os.path.abspath(out), "output")
     if os.path.abspath(out) == os.path.abspath(shot) or (os.path.exists(out) and os.path.samefile(out, shot)):
         raise OutputError(f"output {out} is the input shot itself; choose another path with -o")
     if not Sdf.FileFormat.FindByExtension(os.path.splitext(out)[1].lstrip(".") or "x"):
@@ -119,7 +138,8 @@ class SkinLayerWriter:
         self.sublayer = sublayer
         self.layer = Sdf.Layer.CreateAnonymous("skin.usda")
         self.layer.subLayerPaths.append(self.shot_path)
-        self.stage = Usd.Stage.Open(self.layer)
+        with usd_diagnostics(shot_path, report=False):  # the shot's, reported when it was read
+            self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         self._clipped: list[str] = []  # prims whose samples are in value clips
         self.staged: list[tuple[str, str]] = []  # (staged, final) clip paths, moved at commit
@@ -148,6 +168,7 @@ class SkinLayerWriter:
     def define(
         self, reference_path: str, out_prim_path: str, provenance: Provenance, to_local: dict[int, np.ndarray]
     ) -> TrackedPrim:
+        self._uninstance(out_prim_path)
         ref = self.stage.GetPrimAtPath(reference_path)
         if self.stage.GetPrimAtPath(out_prim_path):
             raise OutputError(
@@ -180,6 +201,20 @@ class SkinLayerWriter:
             out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local,
             conf,
         )
+
+    def _uninstance(self, path: str) -> None:
+        """Make ``path`` authorable when it lies inside an instance (a reference skin in an
+        instanceable asset): USD ignores opinions below an instance, so the output layer
+        sets ``instanceable = false`` on each enclosing instance, outermost first. The shot
+        is untouched; only these instances stop sharing their prototype."""
+        parent = Sdf.Path(path).GetParentPath()
+        while True:
+            roots = [p for p in parent.GetPrefixes() if self.stage.GetPrimAtPath(p).IsInstance()]
+            if not roots:
+                return
+            self.stage.GetPrimAtPath(roots[0]).SetInstanceable(False)
+            log.info("%s is inside instance %s: the output layer makes that prim not instanceable, so the "
+                     "tracked skin can be authored beside the reference", path, roots[0])
 
     def _copy_st(self, ref: Usd.Prim, out: Usd.Prim) -> None:
         src = UsdGeom.PrimvarsAPI(ref).GetPrimvar("st")

@@ -1,13 +1,16 @@
 """Plate sequences: frame tokens, existence checks up front, and read-ahead decoding.
 
 Frame tokens (SHOT_FORMAT.md): ``####`` is the frame zero-padded to the number of ``#``;
-``%04d`` (printf) and ``$F4`` (Houdini) mean the same; ``$F`` is unpadded. Plates are
+``%04d`` (printf) and ``$F4`` (Houdini) mean the same; ``$F`` is unpadded. Only the file
+name carries tokens: folders such as ``take#2/``, ``grade_100%d/`` or ``$FX_elements/``
+are taken as they are written. Plates are
 decoded on a background thread a few frames ahead of the tracker, so disk and EXR
 decompression overlap with the flow computation.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from collections.abc import Iterator
@@ -22,12 +25,18 @@ from .timing import StageTimes
 _TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
 
 
+def frame_tokens(pattern: str) -> Iterator[re.Match[str]]:
+    """The frame tokens of ``pattern``'s file name (its folders carry none), matched
+    against the file name alone."""
+    return _TOKEN.finditer(os.path.basename(pattern))
+
+
 def has_frame_token(pattern: str) -> bool:
-    return _TOKEN.search(pattern) is not None
+    return next(frame_tokens(pattern), None) is not None
 
 
 def frame_path(pattern: str, frame: int) -> str:
-    """The file of ``frame`` in ``pattern`` (every token in the pattern is replaced)."""
+    """The file of ``frame`` in ``pattern`` (every token in its file name is replaced)."""
 
     def sub(m: re.Match[str]) -> str:
         tok = m.group(0)
@@ -39,7 +48,8 @@ def frame_path(pattern: str, frame: int) -> str:
             width = int(m.group(2) or 0)
         return f"{frame:0{width}d}" if frame >= 0 else f"-{-frame:0{width}d}"
 
-    return _TOKEN.sub(sub, pattern)
+    folder, name = os.path.split(pattern)
+    return os.path.join(folder, _TOKEN.sub(sub, name))
 
 
 class PlateSequence:

@@ -9,24 +9,31 @@ texture (the attribute, else the bound ``UsdPreviewSurface``'s ``UsdUVTexture``)
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
+from pxr import Pcp, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from .camera import PinholeCamera
 from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
-from .plates import _TOKEN, PlateSequence
+from .plates import PlateSequence, frame_tokens
 
 API = "SkinTrackingAPI"
 ASPECT_TOLERANCE = 1e-3
 #: Longest frame range tracked in one run, and widest frame-number padding of a plate path.
 MAX_FRAMES = 1_000_000
 MAX_FRAME_DIGITS = 16
+#: Frames must fit the ``int2`` that ``skinTracking:frameRange`` records them in.
+FRAME_LIMITS = (-(2**31), 2**31 - 1)
+
+log = logging.getLogger("usdskin")
 
 
 def gf_to_np(m: object) -> np.ndarray:
@@ -35,20 +42,55 @@ def gf_to_np(m: object) -> np.ndarray:
 
 
 def open_stage(path: str) -> Usd.Stage:
-    """Open a shot layer, turning every failure into one line naming the file."""
+    """Open a shot layer, turning every failure into one line naming the file.
+
+    A sublayer that cannot be loaded is an error (USD skips it with a warning, and the
+    shot is then not what its author composed); USD's other diagnostics while composing,
+    a sublayer cycle among them, become one warning line each."""
     if not os.path.exists(path):
         raise ShotError(f"shot not found: {path}")
     if not os.path.isfile(path) or not os.access(path, os.R_OK):
         raise ShotError(f"shot unreadable: {path}")
-    if not Sdf.FileFormat.FindByExtension(os.path.splitext(path)[1].lstrip(".") or "x"):
+    ext = os.path.splitext(path)[1].lstrip(".").lower()
+    if ext == "usdz":
+        raise ShotError(f"shot is a .usdz package, which usdskin does not track (plates are read from files, "
+                        f"not from inside a package): {path}; unzip it and track the layer inside")
+    if not Sdf.FileFormat.FindByExtension(ext or "x"):
         raise ShotError(f"shot is not a USD layer (.usda, .usdc, .usd): {path}")
-    try:
-        stage = Usd.Stage.Open(path)
-    except Tf.ErrorException as exc:
-        raise ShotError(f"shot is not a readable USD layer: {path}: {_tf_message(exc)}") from None
-    if stage is None:
-        raise ShotError(f"shot is not a readable USD layer: {path}")
+    with usd_diagnostics(path) as composed:
+        try:
+            stage = Usd.Stage.Open(path)
+        except Tf.ErrorException as exc:
+            raise ShotError(f"shot is not a readable USD layer: {path}: {_tf_message(exc)}") from None
+        if stage is None:
+            raise ShotError(f"shot is not a readable USD layer: {path}")
+        for err in stage.GetCompositionErrors():
+            text = " ".join(str(err).split())
+            if isinstance(err, Pcp.ErrorInvalidSublayerPath):
+                text = text.removesuffix("; skipping.").removesuffix(".")
+                raise ShotError(f"{path}: {text[:1].lower()}{text[1:]}")
+            composed.append(text)
     return stage
+
+
+@contextlib.contextmanager
+def usd_diagnostics(path: str, *, report: bool = True) -> Iterator[list[str]]:
+    """Hold back what USD prints while the block composes a stage (multi-line warnings
+    naming C++ files) and log each warning once, as one line naming ``path``.
+
+    The block may put into the yielded list its own one-line wording of diagnostics (a
+    composition error's text): those are logged instead of USD's diagnostic that begins
+    with the same text. Nothing is logged when ``report`` is false (the stage was reported
+    when the shot was read) or when the block raises (its error is the one line)."""
+    delegate = UsdUtils.CoalescingDiagnosticDelegate()
+    worded: list[str] = []
+    yield worded  # an exception from the block propagates and nothing is logged
+    texts = [" ".join(str(d.commentary).split()) for d in delegate.TakeUncoalescedDiagnostics()]
+    del delegate
+    if report:
+        lines = worded + [t for t in texts if not any(t.startswith(w) for w in worded)]
+        for line in dict.fromkeys(lines):
+            log.warning("warning: %s: %s", path, line[:300])
 
 
 def _tf_message(exc: Exception) -> str:
@@ -84,7 +126,8 @@ def find_requests(stage: Usd.Stage, shot: str, prim_paths: list[str] | None = No
                 raise ShotError(f"{shot}: {p} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
             prims.append(prim)
         return prims
-    prims = [p for p in stage.Traverse() if has_api(p)]
+    # into instance proxies too: a reference skin inside an instanceable asset is a request
+    prims = [p for p in stage.Traverse(Usd.TraverseInstanceProxies()) if has_api(p)]
     if not prims:
         raise ShotError(
             f"{shot}: no prim has {API} applied; apply it to the reference skin mesh or name one with --prim"
@@ -251,6 +294,10 @@ class ShotReader:
             raise ShotError(f"{self.path}: stage has no startTimeCode/endTimeCode; give --frames A:B")
         if b - a < 1:
             raise ShotError(f"{where}: frame range {a}:{b} needs at least two frames")
+        lo, hi = FRAME_LIMITS
+        if a < lo or b > hi:
+            raise ShotError(f"{where}: frame range {a}:{b} goes past frame {lo if a < lo else hi}, the "
+                            "last that skinTracking:frameRange (int2) records")
         if b - a >= MAX_FRAMES:
             raise ShotError(f"{where}: frame range {a}:{b} has {b - a + 1} frames; at most {MAX_FRAMES}")
         return list(range(int(a), int(b) + 1))
@@ -260,6 +307,10 @@ class ShotReader:
         targets = rel.GetForwardedTargets() if rel else []
         if not targets:
             raise ShotError(f"{where}: {rel_name} targets nothing")
+        if len(targets) > 1:
+            listed = ", ".join(str(t) for t in targets[:4]) + (", ..." if len(targets) > 4 else "")
+            raise ShotError(f"{where}: {rel_name} targets {len(targets)} prims ({listed}); a request is "
+                            f"tracked against one {type_name}")
         target = self.stage.GetPrimAtPath(targets[0])
         if not target:
             raise ShotError(f"{where}: {rel_name} targets {targets[0]}, which does not exist")
@@ -469,7 +520,7 @@ def _invertible(m: np.ndarray) -> bool:
 
 def _check_frame_padding(pattern: str, where: str) -> None:
     """Refuse frame tokens padded beyond :data:`MAX_FRAME_DIGITS` digits (``%0999d``)."""
-    for m in _TOKEN.finditer(pattern):
+    for m in frame_tokens(pattern):
         tok = m.group(0)
         width = len(tok) if tok.startswith("#") else int(m.group(1) or m.group(2) or 0)
         if width > MAX_FRAME_DIGITS:
