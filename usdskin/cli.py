@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shlex
 import signal
 import sys
 from collections.abc import Sequence
@@ -453,8 +454,8 @@ def _settings_argv(args: argparse.Namespace) -> list[str]:
 
 
 def _cmd_farm(args: argparse.Namespace) -> int:
-    from .farm import DEFAULT_CHUNK, FarmShot, build_template, work_names, write_bundle
-    from .run_record import DEFAULT_LEAD_IN, shot_frame_range
+    from .farm import DEFAULT_CHUNK, FarmShot, build_template, check_shot, work_names, write_bundle
+    from .run_record import DEFAULT_LEAD_IN
 
     chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
     lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in
@@ -462,15 +463,15 @@ def _cmd_farm(args: argparse.Namespace) -> int:
         raise UsageError(f"usdskin farm: --chunk must be >= 1 and --lead-in >= 0, got {chunk}, {lead_in}")
     shots = []
     for path, work in zip(args.shots, work_names(args.shots), strict=True):
-        first, last = shot_frame_range(path, prims=args.prim, overrides=_overrides(args))
+        first, last = check_shot(path, prims=args.prim, overrides=_overrides(args))
         shots.append(FarmShot(os.path.abspath(path), work, first, last))
     template = build_template(shots, chunk, _settings_argv(args), lead_in,
                               ["--no-sublayer"] if args.no_sublayer else [],
                               vectors=args.prediction == "flow")
     tasks = write_bundle(args.output, template)
-    print(f"wrote {os.path.join(args.output, 'template.yaml')}: {len(shots)} shots, {tasks} tasks "
-          f"(run it here with `openjd run {os.path.join(args.output, 'template.yaml')} --step Assemble "
-          f"--run-dependencies`)")
+    template_path = os.path.join(args.output, "template.yaml")
+    print(f"wrote {template_path}: {len(shots)} shots, {tasks} tasks "
+          f"(run it here with `openjd run {shlex.quote(template_path)} --step Assemble --run-dependencies`)")
     return EXIT_OK
 
 

@@ -34,6 +34,10 @@ from pathlib import Path
 from .errors import OutputError, UsageError
 
 TEMPLATE = "template.yaml"
+#: Open Job Description's limits (``jobtemplate-2023-09``): tasks in one step's parameter
+#: range, and characters in one parameter value.
+MAX_TASKS_PER_STEP = 1024
+MAX_VALUE_CHARS = 1024
 PARAMETER_VALUES = "parameter_values.yaml"
 #: Default frames per Track task. Every chunk but the first also tracks ``lead-in + 1``
 #: frames and starts a process (about 10 s CPU on the benchmark shot): with the default
@@ -49,6 +53,52 @@ class FarmShot:
     work: str
     first: int
     last: int
+
+
+def check_shot(shot: str, *, prims: list[str] | None = None,
+               overrides: dict[str, object] | None = None) -> tuple[int, int]:
+    """Check ``shot`` as its Track tasks would before their first frame, so a job is never
+    written whose every task fails; returns the first and last frame its requests track.
+
+    Every request is read with the settings (:func:`~usdskin.run_record.read_requests`),
+    its flow backend made, its landmarks model loaded, and the shot's path checked as a
+    USD asset path (:func:`~usdskin.layer_writer.check_asset_path`: the Assemble step's
+    output layer sublayers it) and as a job parameter value (:func:`check_job_value`)."""
+    from .layer_writer import check_asset_path
+    from .run_record import flow_backend, read_requests
+
+    path = os.path.abspath(shot)
+    check_job_value(path, "shot")
+    _, requests = read_requests(shot, prims, overrides)
+    check_asset_path(path, "shot")
+    for req in requests:
+        flow_backend(req.config)
+        if req.config.landmarks_model is not None:
+            from .landmarks.model import LandmarkModel
+
+            LandmarkModel.load(req.config.landmarks_model)
+    return min(r.frames[0] for r in requests), max(r.frames[-1] for r in requests)
+
+
+def check_job_value(value: str, what: str) -> None:
+    """Refuse text the job runner would not pass through as it is: ``{{`` or ``}}`` (Open
+    Job Description reads ``{{...}}`` as a parameter to substitute, and has no escape), or
+    more than :data:`MAX_VALUE_CHARS` characters."""
+    if "{{" in value or "}}" in value:
+        raise UsageError(f"{what} {value!r} holds '{{{{' or '}}}}', which the job runner would read as a job "
+                         "parameter (Open Job Description has no escape for them): rename it")
+    if len(value) > MAX_VALUE_CHARS:
+        raise UsageError(f"{what} {value[:60]!r}... is {len(value)} characters; a job parameter holds at "
+                         f"most {MAX_VALUE_CHARS}")
+
+
+def smallest_chunk(lengths: list[int]) -> int:
+    """The fewest frames per Track task that keeps shots of ``lengths`` frames within
+    :data:`MAX_TASKS_PER_STEP` tasks."""
+    size = max(1, -(-sum(lengths) // MAX_TASKS_PER_STEP))
+    while sum(-(-n // size) for n in lengths) > MAX_TASKS_PER_STEP:
+        size += 1
+    return size
 
 
 def chunks(first: int, last: int, size: int) -> list[tuple[int, int]]:
@@ -71,12 +121,19 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
     predictor) adds a ``Vectors`` step before ``Track`` that fills each shot's
     motion-vector cache chunk by chunk.
     """
+    for arg in (*settings, *assemble_only):
+        check_job_value(arg, "setting")
     shot_col, work_col, frames_col = [], [], []
     for s in shots:
+        check_job_value(s.path, "shot")
         for a, b in chunks(s.first, s.last, chunk):
             shot_col.append(s.path)
             work_col.append(s.work)
             frames_col.append(f"{a}:{b}")
+    if len(frames_col) > MAX_TASKS_PER_STEP:
+        least = smallest_chunk([s.last - s.first + 1 for s in shots])
+        raise UsageError(f"the job would have {len(frames_col)} Track tasks of {chunk} frames; a step holds "
+                         f"at most {MAX_TASKS_PER_STEP}: give --chunk {least} or more")
     clip_dir = "{{Param.JobDir}}/{{Task.Param.Work}}/clips"
     track_args = ["track", "{{Task.Param.Shot}}", "--chunk", "{{Task.Param.Frames}}", "--clip-dir", clip_dir,
                   "--lead-in", str(lead_in), "--quiet", *settings]
@@ -174,6 +231,7 @@ def write_bundle(job_dir: str, template: dict) -> int:
         raise OutputError(f"job folder's parent does not exist: {parent}")
     if os.path.exists(job_dir) and not os.path.isdir(job_dir):
         raise OutputError(f"job folder {job_dir} is a file")
+    check_job_value(job_dir, "job folder")
     tasks = validate(template, job_dir)
     os.makedirs(job_dir, exist_ok=True)
     values = {"parameterValues": [{"name": "JobDir", "value": job_dir}]}
