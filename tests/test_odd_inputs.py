@@ -374,3 +374,41 @@ def test_a_reference_skin_inside_an_instance_is_tracked(cli: Cli, copy: ShotCopy
     np.testing.assert_allclose(got, _points(tracked.output), atol=1e-6)
     assert Path(copy.shot).read_bytes() == shot_bytes
     assert Usd.Stage.Open(copy.shot).GetPrimAtPath("/World/Finger/SkinGroup").IsInstance()
+
+
+# ------------------------------------------------------------------ what a viewer shows
+_FLATTEN = """
+import sys
+from pxr import Usd, Sdf
+stage = Usd.Stage.Open(sys.argv[1])
+assert not Usd.SchemaRegistry().FindAppliedAPIPrimDefinition("SkinTrackingAPI")  # no plugin path
+flat = stage.Flatten()
+attr = flat.GetAttributeAtPath(sys.argv[2] + ".skinTracking:confidence")
+print(sorted(flat.ListTimeSamplesForPath(attr.path)) if attr else "missing")
+"""
+
+
+def test_a_clip_output_flattened_without_the_plugin_keeps_its_confidence(copy: ShotCopy) -> None:
+    """The clip root declares ``skinTracking:confidence`` like the other clip attributes:
+    ``Usd.Stage.Flatten`` in a process that does not know the schema keeps every frame's
+    confidence."""
+    out = os.path.join(copy.root, "out.usda")
+    track_shot(copy.shot, out, clip_frames=2)
+    layer = Sdf.Layer.FindOrOpen(out)
+    spec = layer.GetPrimAtPath(TRACKED)
+    assert spec.HasInfo("clips")
+    assert spec.properties["skinTracking:confidence"].typeName == Sdf.ValueTypeNames.Float
+    env = {k: v for k, v in os.environ.items() if k != "PXR_PLUGINPATH_NAME"}
+    proc = subprocess.run([sys.executable, "-c", _FLATTEN, out, TRACKED], capture_output=True, text=True,
+                          env=env, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("\n")[0] == str([float(f) for f in FRAMES]), proc.stdout
+
+
+def test_the_output_shows_the_tracked_skin_not_the_reference(tracked: Tracked) -> None:
+    """Opened in a viewer, the superseded reference skin (which lies where the tracked skin
+    starts) is invisible, by one opinion of the output layer; the tracked skin is shown."""
+    stage = Usd.Stage.Open(tracked.output)
+    shown = [p.GetPath() for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)
+             and UsdGeom.Imageable(p).ComputeVisibility(1001) != UsdGeom.Tokens.invisible]
+    assert Sdf.Path(TRACKED) in shown and Sdf.Path(REFERENCE) not in shown

@@ -155,9 +155,18 @@ def test_visibility_is_a_bool_per_point_and_frame(out: Usd.Stage) -> None:
         assert 0.5 < v.mean() <= 1.0, f  # most of the patch faces the camera
 
 
-def test_the_reference_is_untouched(tracked: Tracked, out: Usd.Stage, shot_stage: Usd.Stage) -> None:
+def test_the_reference_is_untouched_but_hidden(tracked: Tracked, out: Usd.Stage,
+                                                shot_stage: Usd.Stage) -> None:
+    """The output layer's one opinion on the reference: ``visibility = invisible`` (it lies
+    where the tracked skin starts and would hide it in a viewer); the shot keeps it visible."""
     spec = out.GetRootLayer().GetPrimAtPath(REFERENCE)
-    assert spec is None or (not spec.properties and not spec.ListInfoKeys()), spec
+    assert spec.specifier == Sdf.SpecifierOver, spec
+    assert list(spec.properties.keys()) == ["visibility"], spec.properties
+    assert spec.properties["visibility"].default == UsdGeom.Tokens.invisible
+    assert UsdGeom.Imageable(out.GetPrimAtPath(REFERENCE)).ComputeVisibility(1003) == UsdGeom.Tokens.invisible
+    assert UsdGeom.Imageable(out.GetPrimAtPath(TRACKED)).ComputeVisibility(1003) == UsdGeom.Tokens.inherited
+    assert UsdGeom.Imageable(shot_stage.GetPrimAtPath(REFERENCE)).ComputeVisibility(1003) == \
+        UsdGeom.Tokens.inherited
     ro, rs = mesh(out, REFERENCE), mesh(shot_stage, REFERENCE)
     assert ro.GetPointsAttr().GetNumTimeSamples() == 0
     assert np.array_equal(arr(ro.GetPointsAttr().Get()), arr(rs.GetPointsAttr().Get()))

@@ -194,13 +194,21 @@ class SkinLayerWriter:
         vis.GetAttr().SetDocumentation(
             "Per vertex and frame: tracked from the plate (else following the body)."
         )
-        conf = out.GetAttribute("skinTracking:confidence")  # the schema's, when it is registered
-        if not conf:
-            conf = out.CreateAttribute("skinTracking:confidence", Sdf.ValueTypeNames.Float, False)
+        # declared here like the other per-frame attributes, whether or not the schema is
+        # registered: with the samples in value clips, a layer flattened without the plugin
+        # would otherwise drop it
+        conf = out.CreateAttribute("skinTracking:confidence", Sdf.ValueTypeNames.Float, False)
+        self._hide_reference(ref)
         return TrackedPrim(
             out_prim_path, omesh.CreatePointsAttr(), omesh.CreateExtentAttr(), vis.GetAttr(), to_local,
             conf,
         )
+
+    def _hide_reference(self, ref: Usd.Prim) -> None:
+        """The superseded reference skin, invisible in the output layer only (the shot keeps
+        it as it is): it lies where the tracked skin starts and would hide it in a viewer.
+        Removing this one opinion from the output layer shows it again."""
+        UsdGeom.Imageable(ref).CreateVisibilityAttr().Set(UsdGeom.Tokens.invisible)
 
     def _uninstance(self, path: str) -> None:
         """Make ``path`` authorable when it lies inside an instance (a reference skin in an
