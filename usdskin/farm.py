@@ -225,6 +225,8 @@ def write_bundle(job_dir: str, template: dict) -> int:
     bundle there is replaced, its clips kept for reuse); returns the number of tasks."""
     import yaml
 
+    from .layer_writer import check_asset_path
+
     job_dir = os.path.abspath(job_dir)
     parent = os.path.dirname(job_dir)
     if not os.path.isdir(parent):
@@ -232,6 +234,7 @@ def write_bundle(job_dir: str, template: dict) -> int:
     if os.path.exists(job_dir) and not os.path.isdir(job_dir):
         raise OutputError(f"job folder {job_dir} is a file")
     check_job_value(job_dir, "job folder")
+    check_asset_path(job_dir, "job folder")  # the clips and outputs the Assemble step records
     tasks = validate(template, job_dir)
     os.makedirs(job_dir, exist_ok=True)
     values = {"parameterValues": [{"name": "JobDir", "value": job_dir}]}

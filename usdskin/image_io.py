@@ -67,7 +67,7 @@ def _read(path: str, what: str) -> tuple[np.ndarray, bool, bool]:
     try:
         spec = inp.spec()
         picked = _picked_channels(spec, path, what)
-        _check_memory(spec, len(picked), path, what)
+        _check_memory(spec, picked, path, what)
         lo, hi = min(picked), max(picked) + 1
         formats = spec.channelformats or ()
         half = all((formats[c] if formats else spec.format) == oiio.HALF for c in picked)
@@ -107,14 +107,15 @@ def _picked_channels(spec: oiio.ImageSpec, path: str, what: str) -> list[int]:
     raise MediaError(f"{what} has no R, G, B or Y channel (it has {shown}): {path}")
 
 
-def _check_memory(spec: oiio.ImageSpec, channels: int, path: str, what: str) -> None:
-    """Refuse an image whose float pixels (the data window read, and the display window
-    it is framed into) need more memory than the process can get: a 50000² header in a
-    small file would otherwise be read until memory runs out."""
+def _check_memory(spec: oiio.ImageSpec, picked: list[int], path: str, what: str) -> None:
+    """Refuse an image whose float pixels (the channels ``picked`` and those between them,
+    read over the data window, then framed into the display window) need more memory than
+    the process can get: a 50000² header in a small file would otherwise be read until
+    memory runs out."""
     stored, shown = spec.width * spec.height, spec.full_width * spec.full_height
     framed = (spec.x, spec.y, spec.width, spec.height) != (spec.full_x, spec.full_y, spec.full_width,
                                                             spec.full_height)
-    need = 4 * channels * (stored + (shown if framed else 0))
+    need = 4 * ((max(picked) - min(picked) + 1) * stored + (len(picked) * shown if framed else 0))
     free = available_memory()
     if free is not None and need > free:
         size = f"{spec.full_width}x{spec.full_height} pixels"
@@ -174,7 +175,7 @@ def image_size(path: str, what: str = "image") -> tuple[int, int]:
     inp = _open(path, what)
     try:
         spec = inp.spec()
-        _check_memory(spec, len(_picked_channels(spec, path, what)), path, what)
+        _check_memory(spec, _picked_channels(spec, path, what), path, what)
         return int(spec.full_width), int(spec.full_height)
     finally:
         inp.close()
