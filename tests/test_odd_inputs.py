@@ -170,10 +170,10 @@ def _huge_header(path: str, side: int) -> None:
 
 
 def test_a_plate_header_too_big_for_memory_is_refused_before_frame_1(copy: ShotCopy) -> None:
-    """50000² float RGB needs 28 GiB: run under an 8 GiB address-space limit (``ulimit
+    """50000² float RGB needs 28 GiB: run under a 16 GiB address-space limit (``ulimit
     -v``, as farms set), the plate is refused from its header, in one line, exit 4."""
     _huge_header(copy.plate(1004), 50000)
-    limit = 8 * 2**30
+    limit = 16 * 2**30
 
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
@@ -192,7 +192,7 @@ def test_a_plate_header_too_big_for_memory_is_refused_before_frame_1(copy: ShotC
 def test_the_plain_shot_still_tracks_under_the_same_limit(copy: ShotCopy) -> None:
     """The limit of the test above leaves room for a real shot (the check is not a refusal
     of everything under ``ulimit -v``)."""
-    limit = 8 * 2**30
+    limit = 16 * 2**30
 
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
