@@ -23,6 +23,10 @@ from .config import TrackingConfig
 from .errors import OutputError
 from .shot_reader import API, Asset
 
+#: The output prim's ``customData`` key under which the registration step's record goes (a
+#: reference that was aligned to the body before tracking; :mod:`usdskin.reference_alignment`).
+ALIGNMENT_KEY = "usdskin:referenceAlignment"
+
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
 _COPIED_ATTRS = (
     "faceVertexCounts",
@@ -92,6 +96,9 @@ class Provenance:
     flow_params: dict[str, object]
     #: the vertices bound to eyelid-margin control points, when a landmarks model was used
     landmark_vertices: np.ndarray | None = None
+    #: what the registration step did to a reference off the body
+    #: (:meth:`usdskin.reference_alignment.ReferenceAlignment.record`), else ``None``
+    reference_alignment: dict[str, object] | None = None
 
 
 @dataclass
@@ -264,6 +271,8 @@ class SkinLayerWriter:
             attr("landmarks:model", t.Asset, Sdf.AssetPath(model))
             attr("landmarks:radius", t.Float, float(config.landmarks_radius))
         attr("version", t.String, __version__)
+        if prov.reference_alignment is not None:
+            out.SetCustomDataByKey(ALIGNMENT_KEY, _alignment_record(prov.reference_alignment))
 
     # ---------------------------------------------------------------- frames
     def write_frame(
@@ -330,6 +339,20 @@ class SkinLayerWriter:
         """A failed run: remove the clips staged for this output (nothing else was written)."""
         discard_staged(self.staged)
         self.staged = []
+
+
+def _alignment_record(record: dict[str, object]) -> dict[str, object]:
+    """The registration step's record as USD values: the 4x4 transform in USD's row-vector
+    convention (``p' = p * M``, as ``xformOp:transform``), vectors as ``double3``."""
+    out: dict[str, object] = {}
+    for key, value in record.items():
+        if isinstance(value, np.ndarray) and value.shape == (4, 4):
+            out[key] = Gf.Matrix4d(value.T.tolist())
+        elif isinstance(value, np.ndarray):
+            out[key] = Gf.Vec3d(*(float(v) for v in value))
+        else:
+            out[key] = _plain(value)
+    return out
 
 
 def _plain(v: object) -> object:

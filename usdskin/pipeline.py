@@ -44,7 +44,8 @@ from .layer_writer import (
 )
 from .plates import PlateSequence
 from .raster import facing_triangles
-from .refine import refine_skin
+from .reference_alignment import REACH, ReferenceAlignment, align_in_plate, align_to_body, fit_rigid
+from .refine import RefinedSkin, refine_skin
 from .run_record import (
     DEFAULT_LEAD_IN,
     RequestSummary,
@@ -65,8 +66,9 @@ from .tracker import FrameInput, FrameResult, SkinMesh, SkinTracker, body_coordi
 
 log = logging.getLogger("usdskin")
 
-#: The reference skin must lie on the body at the first frame (contract); farther than
-#: this fraction of the skin's size and the shot is probably misregistered.
+#: The reference skin lies on the body at the first frame when no vertex is farther from it
+#: than this fraction of the skin's size; a reference farther off is aligned to the body first
+#: (:mod:`usdskin.reference_alignment`), and must lie this close once rigidly aligned.
 ON_BODY_TOLERANCE = 0.01
 
 
@@ -176,10 +178,17 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     to_world = reader.skin_to_world(req, first)
     rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
-    _check_on_body(reader, req, body0, rest)
-    texture = _texture(req, cameras[first], rest, req.plates.read(first))
+    reference, aligned = rest, _align_to_body(reader, req, body0, rest)
+    if aligned is not None:
+        rest = aligned.points
+    plate0 = req.plates.read(first)
+    texture = _texture(req, cameras[first], rest, plate0)
     fine = refine_skin(rest, req.skin.triangulation.triangles, texture.st_to_texel(req.skin.corner_st),
                        cameras[first].project(rest)[0], body0, cfg.refine_edge)
+    alignment = None
+    if aligned is not None:
+        fine, alignment = _align_in_plate(reader, req, reference, aligned, fine, texture.image,
+                                          FrameInput(first, cameras[first], body0, plate0))
     if fine.levels:
         log.debug("%s: tracking %d vertices (%d split levels) for the %d of the reference",
                  req.prim_path, len(fine.points), fine.levels, fine.original)
@@ -199,8 +208,10 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     tracker.constraint = _landmark_constraint(reader, req, cameras[first], fine.points, fine.triangles, size,
                                               body0)
     guard = FrameGuard(tracker, uses_plate=cfg.drift_correction or cfg.prediction == "flow", flow=checked)
-    return _Run(req, tracker, guard, cameras, body0, output_prim(req), provenance(req), fine.original,
-                cache)
+    prov = provenance(req)
+    if alignment is not None:
+        prov = dataclasses.replace(prov, reference_alignment=alignment.record())
+    return _Run(req, tracker, guard, cameras, body0, output_prim(req), prov, fine.original, cache)
 
 
 def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: StageTimes, *,
@@ -352,16 +363,72 @@ def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndar
                         f"{exc}") from None
 
 
-def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> None:
+def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray):
+    """``None`` when the reference lies on the body at the first frame (the contract's case);
+    else its rigid 3D alignment to the body (:func:`~usdskin.reference_alignment.align_to_body`).
+
+    Raises ``ShotError`` naming the distance when the reference is too far off to align
+    (:data:`~usdskin.reference_alignment.REACH`) or, once aligned, still off the body by more
+    than :data:`ON_BODY_TOLERANCE` of its size (it does not have this body's shape)."""
     _, _, dist = body_coordinates(body, rest)
     scale = float(np.ptp(rest, axis=0).max()) or 1.0
     worst = float(dist.max())
-    if worst > ON_BODY_TOLERANCE * scale:
-        raise ShotError(
-            f"{reader.path}: {req.prim_path}: reference points lie up to {worst:.4g} scene units "
-            f"off the body "
-            f"{req.body_path} at frame {req.frames[0]} (the contract puts them on it)"
-        )
+    if worst <= ON_BODY_TOLERANCE * scale:
+        return None
+    where = (f"{reader.path}: {req.prim_path}: reference points lie up to {worst:.4g} scene units off the "
+             f"body {req.body_path} at frame {req.frames[0]}")
+    if worst > REACH * scale:
+        raise ShotError(f"{where}: too far to align (at most {REACH * scale:.4g}, {REACH:.0%} of the skin's "
+                        f"size); place the reference on the body, or check the frame range and its transform")
+    fit = align_to_body(rest, body)
+    if fit.residual > ON_BODY_TOLERANCE * scale:
+        raise ShotError(f"{where}: aligned rigidly to the body they still lie up to {fit.residual:.4g} off it "
+                        f"(at most {ON_BODY_TOLERANCE * scale:.4g}, {ON_BODY_TOLERANCE:.0%} of the skin's size): "
+                        f"the reference does not fit the body's shape")
+    return _Aligned(worst, fit.points, fit.residual, ON_BODY_TOLERANCE * scale)
+
+
+@dataclass(frozen=True)
+class _Aligned:
+    """A reference aligned to the body in 3D: how far off it was, where it went, how well it fits."""
+
+    off_body: float
+    points: np.ndarray
+    residual: float
+    tolerance: float
+
+
+def _align_in_plate(reader: ShotReader, req: Request, reference: np.ndarray, aligned: _Aligned,
+                    fine: RefinedSkin, texture: np.ndarray, first: FrameInput
+                    ) -> tuple[RefinedSkin, ReferenceAlignment]:
+    """The plate stage of the registration step on the skin the tracker works on (a texture
+    baked from the first plate cannot place the skin along the body: the 3D fit is kept), and
+    the info line that says what the step did."""
+    plate = None
+    if req.texture_source != "baked":
+        skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, first.camera.project(fine.points)[0])
+        plate = align_in_plate(req.config, skin, texture, first, flow_backend(req.config.at_plate_size(
+            first.camera.width, first.camera.height)))
+        if not plate.seen.any():
+            raise ShotError(f"{reader.path}: {req.prim_path}: the reference, aligned to the body "
+                            f"{req.body_path}, has no vertex the camera sees at frame {first.frame}: "
+                            f"nothing in the plate to align it along the body with")
+        fine = dataclasses.replace(fine, points=plate.points)
+    done = fine.points[:fine.original]
+    motion = fit_rigid(reference, done)
+    out = ReferenceAlignment(aligned.off_body, motion, done.mean(axis=0) - reference.mean(axis=0),
+                             aligned.residual, aligned.tolerance, plate)
+    if plate is None:
+        along = "no texture given, so its slide along the body is the 3D fit's"
+    else:
+        agreement = "" if plate.agreement is None else f" (atlas agreement {plate.agreement:.2f})"
+        along = f"the first plate slid it {plate.slide_px:.2f} px along the body{agreement}"
+    shift = out.centroid_shift
+    log.info("%s: reference up to %.4g scene units off the body at frame %d; aligned: rotated %.2f deg, "
+             "centroid moved %.4g scene units (%.4g, %.4g, %.4g); residual off the body after the rigid fit "
+             "%.4g (at most %.4g); %s", req.prim_path, aligned.off_body, first.frame, motion.angle_deg,
+             float(np.linalg.norm(shift)), *shift, aligned.residual, aligned.tolerance, along)
+    return fine, out
 
 
 def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) -> Texture:

@@ -80,7 +80,7 @@ def _params(params: dict) -> SceneParams:
     unknown = sorted(set(params) - known)
     if unknown:
         raise UsageError(f"unknown shot parameter(s): {', '.join(unknown)}")
-    for key, cast in (("aperture_offset", float), ("body_resolution", int)):
+    for key, cast in (("aperture_offset", float), ("body_resolution", int), ("reference_offset", float)):
         if params.get(key) is not None:
             params = dict(params, **{key: tuple(cast(v) for v in params[key])})
     return SceneParams(**params)

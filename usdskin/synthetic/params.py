@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes")
+                "motion_cycles", "eyelashes", "reference_offset")
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,9 @@ class SceneParams:
     half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
     ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
     random every frame around the eyelid margins (:mod:`.eyelid_margins`).
+    reference_offset: ``(mm, degrees)``: the shot layer's reference skin is written off the
+    body by this rigid motion, as a scan registered by hand would be (the plates and the truth
+    are those of the skin on the body; :func:`.shot_writer.offset_reference`); ``None``: on it.
     """
 
     scene: str = "finger"
@@ -88,6 +91,7 @@ class SceneParams:
     skin_vertices: int | None = None
     motion_cycles: float | None = None
     eyelashes: bool = False
+    reference_offset: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -127,6 +131,11 @@ class SceneParams:
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
+            (self.reference_offset is None
+             or (len(self.reference_offset) == 2 and 0.0 <= self.reference_offset[0] <= 100.0
+                 and 0.0 <= self.reference_offset[1] <= 180.0),
+             f"reference offset must be a distance in [0, 100] mm and an angle in [0, 180] degrees, "
+             f"got {self.reference_offset}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -6,7 +6,8 @@ Layout (``<Group>`` is ``Finger``, ``Arm``, ``Hand`` or ``Face``)::
       /<Group>              Xform, kind component, static translate + rotateY (double)
         /Body               Mesh, triangles, time-sampled points and extent
         /Skin               Mesh, the reference skin: default-time points on the body at
-                            the first frame, tris and quads, primvars:st, SkinTrackingAPI
+                            the first frame (or off it by ``reference_offset``), tris and
+                            quads, primvars:st, SkinTrackingAPI
       /Looks/SkinMaterial   UsdPreviewSurface <- UsdUVTexture <- UsdPrimvarReader_float2
       /Looks/BodyMaterial   UsdPreviewSurface, constant colour
       /Camera               perspective, xformOp:transform (time-sampled with camera motion)
@@ -26,6 +27,11 @@ from .scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
 BODY_RGB = (0.62, 0.42, 0.34)
+#: ``reference_offset``'s directions in the group's frame: the translation's, and the axis of the
+#: rotation about the skin's centroid. Neither is a body axis, so the offset moves the skin off the
+#: body and along it at once, as a scan placed by hand would be.
+OFFSET_DIRECTION = (1.0, 2.0, 2.0)
+OFFSET_AXIS = (2.0, -1.0, 2.0)
 
 
 _GROUPS = {"finger": "Finger", "forearm": "Arm", "finger-flexing": "Finger", "hand-grasping": "Hand",
@@ -51,6 +57,19 @@ def _extent(points: np.ndarray) -> Vt.Vec3fArray:
 
 def _points(points: np.ndarray) -> Vt.Vec3fArray:
     return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32))
+
+
+def offset_reference(local: np.ndarray, mm: float, degrees: float) -> np.ndarray:
+    """The reference skin's points ``local (N, 3)`` (the group's frame, cm) moved rigidly:
+    rotated by ``degrees`` about :data:`OFFSET_AXIS` through their centroid, then translated
+    by ``mm`` along :data:`OFFSET_DIRECTION`."""
+    axis = np.asarray(OFFSET_AXIS) / np.linalg.norm(OFFSET_AXIS)
+    a = np.radians(degrees)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    rot = np.eye(3) + np.sin(a) * k + (1.0 - np.cos(a)) * (k @ k)  # Rodrigues
+    centre = local.mean(axis=0)
+    step = np.asarray(OFFSET_DIRECTION) / np.linalg.norm(OFFSET_DIRECTION) * (mm / 10.0)
+    return (local - centre) @ rot.T + centre + step
 
 
 def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdShade.Material]:
@@ -169,6 +188,8 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
     x0, _ = scene.skin_world(0)
     mp_inv = np.linalg.inv(scene.parent_matrix)
     local = x0 @ mp_inv[:3, :3].T + mp_inv[:3, 3]
+    if p.reference_offset is not None:
+        local = offset_reference(local, *p.reference_offset)
     skin.CreatePointsAttr(_points(local))
     skin.CreateExtentAttr(_extent(local))
     skin.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(scene.skin_face_counts))
