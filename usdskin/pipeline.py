@@ -382,10 +382,10 @@ def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np
                         f"size); place the reference on the body, or check the frame range and its transform")
     fit = align_to_body(rest, body)
     if fit.residual > ON_BODY_TOLERANCE * scale:
-        raise ShotError(f"{where}: aligned rigidly to the body they still lie up to {fit.residual:.4g} off it "
-                        f"(at most {ON_BODY_TOLERANCE * scale:.4g}, {ON_BODY_TOLERANCE:.0%} of the skin's size): "
-                        f"the reference does not fit the body's shape")
-    return _Aligned(worst, fit.points, fit.residual, ON_BODY_TOLERANCE * scale)
+        raise ShotError(f"{where}: aligned rigidly to the body they still lie up to {fit.residual:.4g} "
+                        f"off it (at most {ON_BODY_TOLERANCE * scale:.4g}, {ON_BODY_TOLERANCE:.0%} of the "
+                        f"skin's size): the reference does not fit the body's shape")
+    return _Aligned(worst, fit.points, fit.residual, ON_BODY_TOLERANCE * scale, scale)
 
 
 @dataclass(frozen=True)
@@ -396,6 +396,8 @@ class _Aligned:
     points: np.ndarray
     residual: float
     tolerance: float
+    #: the reference's size (scene units), which :data:`ON_BODY_TOLERANCE` is a fraction of
+    size: float
 
 
 def _align_in_plate(reader: ShotReader, req: Request, reference: np.ndarray, aligned: _Aligned,
@@ -406,9 +408,14 @@ def _align_in_plate(reader: ShotReader, req: Request, reference: np.ndarray, ali
     the info line that says what the step did."""
     plate = None
     if req.texture_source != "baked":
-        skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, first.camera.project(fine.points)[0])
-        plate = align_in_plate(req.config, skin, texture, first, flow_backend(req.config.at_plate_size(
-            first.camera.width, first.camera.height)))
+        uv = first.camera.project(fine.points)[0]
+        skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, uv)
+        # the slide the 3D fit leaves is at most about the offset it started from, in plate pixels
+        finite = np.all(np.isfinite(uv), axis=1)
+        extent = float(np.ptp(uv[finite], axis=0).max()) if finite.any() else 0.0
+        backend = flow_backend(req.config.at_plate_size(first.camera.width, first.camera.height))
+        plate = align_in_plate(req.config, skin, texture, first, backend,
+                               aligned.off_body / aligned.size * extent + 2.0)
         if not plate.seen.any():
             raise ShotError(f"{reader.path}: {req.prim_path}: the reference, aligned to the body "
                             f"{req.body_path}, has no vertex the camera sees at frame {first.frame}: "
@@ -420,9 +427,13 @@ def _align_in_plate(reader: ShotReader, req: Request, reference: np.ndarray, ali
                              aligned.residual, aligned.tolerance, plate)
     if plate is None:
         along = "no texture given, so its slide along the body is the 3D fit's"
+    elif plate.kept:
+        along = (f"the first plate slid it {plate.slide_px:.2f} px along the body (atlas agreement "
+                 f"{plate.start_agreement:.3f} -> {plate.agreement:.3f})")
     else:
-        agreement = "" if plate.agreement is None else f" (atlas agreement {plate.agreement:.2f})"
-        along = f"the first plate slid it {plate.slide_px:.2f} px along the body{agreement}"
+        along = (f"the first plate left it where the 3D fit put it (atlas agreement "
+                 f"{plate.start_agreement:.3f} there, {plate.agreement:.3f} where the registration would "
+                 f"move it)")
     shift = out.centroid_shift
     log.info("%s: reference up to %.4g scene units off the body at frame %d; aligned: rotated %.2f deg, "
              "centroid moved %.4g scene units (%.4g, %.4g, %.4g); residual off the body after the rigid fit "

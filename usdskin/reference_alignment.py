@@ -27,11 +27,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .body_surface import BodySurface
 from .config import TrackingConfig
+from .drift_correction import local_normalize, masked_normalize
 from .flow import FlowBackend
+from .frame_quality import MIN_PIXELS, agreement
 from .tracker import FrameInput, SkinMesh, SkinTracker, body_coordinates
 
 #: A reference whose worst vertex is farther from the body than this fraction of the skin's
@@ -54,6 +57,8 @@ MIN_LEVEL_PIXELS = 96
 #: seen vertices by less than :data:`PLATE_CONVERGED_PX` (mean, full-resolution pixels).
 PLATE_STEPS = 6
 PLATE_CONVERGED_PX = 0.02
+#: σ in pixels of the local normalisation before the shift search (:func:`best_shift`).
+SHIFT_SIGMA = 4.0
 
 
 @dataclass(frozen=True)
@@ -73,7 +78,8 @@ class RigidMotion:
 
     def then(self, other: RigidMotion) -> RigidMotion:
         """This motion followed by ``other``."""
-        return RigidMotion(other.rotation @ self.rotation, other.rotation @ self.translation + other.translation)
+        rot = other.rotation
+        return RigidMotion(rot @ self.rotation, rot @ self.translation + other.translation)
 
     @property
     def angle_deg(self) -> float:
@@ -166,16 +172,20 @@ class PlateFit:
     """The plate stage's result.
 
     points: ``(N, 3)`` the skin on the body, registered to the first plate; seen: ``(N,)``
-    the vertices the plate placed (the others follow the seen ones' rigid motion); slide_px:
-    mean distance (first-plate pixels) the registration moved the seen vertices; agreement:
-    the registration's last correlation of atlas and plate (``None`` when nothing was seen);
-    levels: the flow scales registered at.
+    the vertices the camera sees there (the others follow the seen ones' rigid motion);
+    slide_px: mean distance (first-plate pixels) the stage moved the seen vertices;
+    agreement, start_agreement: correlation of the warped atlas with the plate where the skin
+    ends and where it started (the frame guard's measure); kept: whether the registration's
+    result was kept (it is not when it agrees less with the plate than the start, which
+    ``points`` then is); levels: the flow scales registered at.
     """
 
     points: np.ndarray
     seen: np.ndarray
     slide_px: float
-    agreement: float | None
+    agreement: float
+    start_agreement: float
+    kept: bool
     levels: tuple[float, ...]
 
 
@@ -188,44 +198,127 @@ def plate_levels(config: TrackingConfig, width: int, height: int) -> tuple[float
 
 
 def align_in_plate(config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, first: FrameInput,
-                   flow: FlowBackend) -> PlateFit:
+                   flow: FlowBackend, reach_px: float) -> PlateFit:
     """Register ``skin`` (its ``rest_points`` on ``first.body``, from :func:`align_to_body`) to
     ``first``'s plate against the atlas ``texture``, and lift it back to the body.
 
-    Each level is a :class:`~usdskin.tracker.SkinTracker` at that flow scale, started on the
-    first frame and stepped on that same frame again: a step predicts from the body (no
-    motion), registers the warped atlas against the plate and lifts the result onto the body,
-    exactly as tracking will. ``flow`` is only handed to the tracker (the body predicts).
+    First the whole warped atlas is shifted to where it matches the plate best, within
+    ``reach_px`` pixels (:func:`best_shift`): the registration itself reaches a few pixels.
+    Then each level is a :class:`~usdskin.tracker.SkinTracker` at that flow scale, started
+    on the first frame and stepped on that same frame again: a step predicts from the body
+    (no motion), registers the warped atlas against the plate and lifts the result onto the
+    body, exactly as tracking will. ``flow`` is only handed to the tracker (the body
+    predicts). When the atlas agrees less with the plate where all this put the skin than
+    where it started, the start is kept (``kept`` is false).
     """
     cam = first.camera
     cfg = config.replace(prediction="body", correction="mesh", slide_momentum=0.0)
     cfg = dataclasses.replace(cfg, drift_correction=True, landmarks_model=None)
     start = np.asarray(skin.rest_points, np.float64)
     uv_start, _ = cam.project(start)
-    points = start
-    seen = np.zeros(len(start), bool)
-    agreement = None
+    full = SkinTracker(dataclasses.replace(cfg, flow_scale=1.0), skin, texture, flow)
+    r0 = full.start(first)
+    before = _agreement(full, first, r0.uv, r0.visible)
+    if not r0.visible.any():
+        return PlateFit(start, r0.visible, 0.0, before, before, False, ())
+    points, seen = _shifted(full, first, r0.uv, r0.visible, start, reach_px)
     levels = plate_levels(config, cam.width, cam.height)
     for scale in levels:
         level = dataclasses.replace(skin, rest_points=points, rest_uv=cam.project(points)[0])
         tracker = SkinTracker(dataclasses.replace(cfg, flow_scale=scale), level, texture, flow)
         tracker.start(first)
         for _ in range(PLATE_STEPS):
-            before = points
+            last = points
             res = tracker.step(first)
             points, seen = res.points, seen | res.visible
-            if tracker.last_fit is not None:
-                agreement = tracker.last_fit.agreement
-            moved = np.linalg.norm(cam.project(points)[0] - cam.project(before)[0], axis=1)
+            moved = np.linalg.norm(cam.project(points)[0] - cam.project(last)[0], axis=1)
             if not res.visible.any() or float(moved[res.visible].mean()) < PLATE_CONVERGED_PX:
                 break
     if seen.any() and not seen.all():  # the unseen follow the seen ones' motion, on the body
-        carry = fit_rigid(start[seen], points[seen]).apply(start[~seen])
-        tri, bary, _ = body_coordinates(first.body, carry)
         points = points.copy()
-        points[~seen] = first.body.points_at(tri, bary)
+        points[~seen] = _on_body(first.body, fit_rigid(start[seen], points[seen]).apply(start[~seen]))
+    done = SkinTracker(full.config,
+                       dataclasses.replace(skin, rest_points=points),
+                       texture, flow)
+    r1 = done.start(first)
+    after = _agreement(done, first, r1.uv, r1.visible)
+    kept = after >= before
+    if not kept:
+        points = start
     slide = np.linalg.norm(cam.project(points)[0] - uv_start, axis=1)
-    return PlateFit(points, seen, float(slide[seen].mean()) if seen.any() else 0.0, agreement, levels)
+    seen = r0.visible
+    return PlateFit(points, seen, float(slide[seen].mean()), after, before, kept, levels)
+
+
+def _on_body(body: BodySurface, points: np.ndarray) -> np.ndarray:
+    """The body's closest points to ``points (N, 3)``."""
+    tri, bary, _ = body_coordinates(body, points)
+    return body.points_at(tri, bary)
+
+
+def _agreement(tracker: SkinTracker, fin: FrameInput, uv: np.ndarray, visible: np.ndarray) -> float:
+    """How well the atlas warped to ``uv`` matches ``fin``'s plate (the frame guard's measure)."""
+    if not visible.any():
+        return 0.0
+    synth = tracker.synthesized(fin, uv, visible)
+    return agreement(synth.image, synth.covered, fin.plate)
+
+
+def best_shift(synth_image: np.ndarray, covered: np.ndarray, plate: np.ndarray, reach_px: float,
+               sigma: float = SHIFT_SIGMA) -> tuple[np.ndarray, float]:
+    """The image translation ``(2,)`` px, within ``reach_px``, that best matches the warped atlas
+    ``synth_image`` (where ``covered``) to ``plate``, and its correlation.
+
+    Both are locally normalised (the atlas over the skin only), and the atlas slid over the
+    plate by normalised cross-correlation (``cv2.matchTemplate``); the peak is refined to a
+    fraction of a pixel by a parabola through its neighbours.
+    """
+    mask = np.asarray(covered, bool)
+    if int(mask.sum()) < MIN_PIXELS:
+        return np.zeros(2), 0.0
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    r = max(1, int(np.ceil(reach_px)))
+    h, w = mask.shape
+    # the template's box, and the plate box it may move within (kept inside the plate)
+    t0, t1, s0, s1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    top, bottom = min(r, t0), min(r, h - t1)
+    left, right = min(r, s0), min(r, w - s1)
+    tmask = mask[t0:t1, s0:s1]
+    tmpl = masked_normalize(synth_image[t0:t1, s0:s1], tmask, sigma) - 0.5
+    tmpl[~tmask] = 0.0
+    area = local_normalize(plate[t0 - top:t1 + bottom, s0 - left:s1 + right], sigma) - 0.5
+    score = cv2.matchTemplate(area.astype(np.float32), tmpl.astype(np.float32), cv2.TM_CCORR_NORMED)
+    score = np.nan_to_num(score, nan=-1.0)
+    iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
+    sub = [0.0, 0.0]
+    for axis, (i, n) in enumerate(((ix, score.shape[1]), (iy, score.shape[0]))):
+        if 0 < i < n - 1:
+            a, b, c = ((score[iy, i - 1], score[iy, i], score[iy, i + 1]) if axis == 0 else
+                       (score[i - 1, ix], score[i, ix], score[i + 1, ix]))
+            den = a - 2.0 * b + c
+            sub[axis] = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+    return np.array([ix - left + sub[0], iy - top + sub[1]]), float(score[iy, ix])
+
+
+def _shifted(tracker: SkinTracker, fin: FrameInput, uv: np.ndarray, visible: np.ndarray,
+             points: np.ndarray, reach_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """``points`` with the seen vertices moved by :func:`best_shift` on the plate and lifted
+    onto the body (the unseen follow rigidly), and which were moved."""
+    moved = np.zeros(len(points), bool)
+    if not visible.any() or reach_px <= 0:
+        return points, moved
+    synth = tracker.synthesized(fin, uv, visible)
+    shift, _ = best_shift(synth.image, synth.covered, fin.plate, reach_px)
+    if not np.any(shift):
+        return points, moved
+    idx = np.flatnonzero(visible)
+    hits = fin.body.raycast(*fin.camera.rays(uv[idx] + shift))
+    out = points.copy()
+    out[idx[hits.hit]] = hits.points[hits.hit]
+    moved[idx[hits.hit]] = True
+    if moved.any() and not moved.all():
+        out[~moved] = _on_body(fin.body, fit_rigid(points[moved], out[moved]).apply(points[~moved]))
+    return out, moved
 
 
 @dataclass(frozen=True)
@@ -259,6 +352,7 @@ class ReferenceAlignment:
         }
         if self.plate is not None:
             out["plateSlidePixels"] = self.plate.slide_px
-            if self.plate.agreement is not None:
-                out["plateAgreement"] = self.plate.agreement
+            out["plateAgreement"] = self.plate.agreement
+            out["plateStartAgreement"] = self.plate.start_agreement
+            out["plateKept"] = self.plate.kept
         return out

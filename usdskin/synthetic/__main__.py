@@ -92,8 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
 _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_compression", "renderer",
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
-         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "reference_offset",
-         "name")
+         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes",
+         "reference_offset", "name")
 
 
 def main(argv: list[str] | None = None) -> int:
