@@ -202,27 +202,52 @@ def align_in_plate(config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, 
     """Register ``skin`` (its ``rest_points`` on ``first.body``, from :func:`align_to_body`) to
     ``first``'s plate against the atlas ``texture``, and lift it back to the body.
 
-    First the whole warped atlas is shifted to where it matches the plate best, within
-    ``reach_px`` pixels (:func:`best_shift`): the registration itself reaches a few pixels.
-    Then each level is a :class:`~usdskin.tracker.SkinTracker` at that flow scale, started
-    on the first frame and stepped on that same frame again: a step predicts from the body
-    (no motion), registers the warped atlas against the plate and lifts the result onto the
-    body, exactly as tracking will. ``flow`` is only handed to the tracker (the body
-    predicts). When the atlas agrees less with the plate where all this put the skin than
-    where it started, the start is kept (``kept`` is false).
+    The registration runs coarse to fine (:func:`plate_levels`): each level is a
+    :class:`~usdskin.tracker.SkinTracker` at that flow scale, started on the first frame and
+    stepped on that same frame again: a step predicts from the body (no motion), registers the
+    warped atlas against the plate and lifts the result onto the body, exactly as tracking
+    will. ``flow`` is only handed to the tracker (the body predicts). It starts twice: from
+    the 3D fit, and from the 3D fit with the whole warped atlas shifted to where it matches
+    the plate best within ``reach_px`` pixels (:func:`best_shift`), for a slide beyond the
+    coarsest level's reach; the start whose result agrees best with the plate wins. When
+    neither agrees with the plate better than the 3D fit itself, the 3D fit is kept
+    (``kept`` is false).
     """
     cam = first.camera
     cfg = config.replace(prediction="body", correction="mesh", slide_momentum=0.0)
-    cfg = dataclasses.replace(cfg, drift_correction=True, landmarks_model=None)
+    cfg = dataclasses.replace(cfg, drift_correction=True, landmarks_model=None, flow_scale=1.0)
     start = np.asarray(skin.rest_points, np.float64)
     uv_start, _ = cam.project(start)
-    full = SkinTracker(dataclasses.replace(cfg, flow_scale=1.0), skin, texture, flow)
+    full = SkinTracker(cfg, skin, texture, flow)
     r0 = full.start(first)
     before = _agreement(full, first, r0.uv, r0.visible)
-    if not r0.visible.any():
-        return PlateFit(start, r0.visible, 0.0, before, before, False, ())
-    points, seen = _shifted(full, first, r0.uv, r0.visible, start, reach_px)
     levels = plate_levels(config, cam.width, cam.height)
+    if not r0.visible.any():
+        return PlateFit(start, r0.visible, 0.0, before, before, False, levels)
+    starts = [(start, np.zeros(len(start), bool))]
+    shifted = _shifted(full, first, r0.uv, r0.visible, start, reach_px)
+    if shifted[1].any():
+        starts.append(shifted)
+    best, after = start, -np.inf
+    for points, seen in starts:
+        points = _register(cfg, skin, texture, first, flow, levels, start, points, seen)
+        done = SkinTracker(cfg, dataclasses.replace(skin, rest_points=points), texture, flow)
+        r1 = done.start(first)
+        score = _agreement(done, first, r1.uv, r1.visible)
+        if score > after:
+            best, after = points, score
+    kept = after >= before
+    points = best if kept else start
+    slide = np.linalg.norm(cam.project(points)[0] - uv_start, axis=1)
+    return PlateFit(points, r0.visible, float(slide[r0.visible].mean()), after, before, kept, levels)
+
+
+def _register(cfg: TrackingConfig, skin: SkinMesh, texture: np.ndarray, first: FrameInput, flow: FlowBackend,
+              levels: tuple[float, ...], start: np.ndarray, points: np.ndarray, seen: np.ndarray
+              ) -> np.ndarray:
+    """The skin registered to ``first``'s plate coarse to fine from ``points``; the vertices no
+    level saw follow the seen ones' rigid motion from ``start``, on the body."""
+    cam = first.camera
     for scale in levels:
         level = dataclasses.replace(skin, rest_points=points, rest_uv=cam.project(points)[0])
         tracker = SkinTracker(dataclasses.replace(cfg, flow_scale=scale), level, texture, flow)
@@ -234,20 +259,10 @@ def align_in_plate(config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, 
             moved = np.linalg.norm(cam.project(points)[0] - cam.project(last)[0], axis=1)
             if not res.visible.any() or float(moved[res.visible].mean()) < PLATE_CONVERGED_PX:
                 break
-    if seen.any() and not seen.all():  # the unseen follow the seen ones' motion, on the body
+    if seen.any() and not seen.all():
         points = points.copy()
         points[~seen] = _on_body(first.body, fit_rigid(start[seen], points[seen]).apply(start[~seen]))
-    done = SkinTracker(full.config,
-                       dataclasses.replace(skin, rest_points=points),
-                       texture, flow)
-    r1 = done.start(first)
-    after = _agreement(done, first, r1.uv, r1.visible)
-    kept = after >= before
-    if not kept:
-        points = start
-    slide = np.linalg.norm(cam.project(points)[0] - uv_start, axis=1)
-    seen = r0.visible
-    return PlateFit(points, seen, float(slide[seen].mean()), after, before, kept, levels)
+    return points
 
 
 def _on_body(body: BodySurface, points: np.ndarray) -> np.ndarray:
