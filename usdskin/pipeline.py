@@ -44,7 +44,14 @@ from .layer_writer import (
 )
 from .plates import PlateSequence
 from .raster import facing_triangles
-from .reference_alignment import REACH, ReferenceAlignment, align_in_plate, align_to_body, fit_rigid
+from .reference_alignment import (
+    REACH,
+    ReferenceAlignment,
+    align_in_plate,
+    align_to_body,
+    fit_rigid,
+    slide_reach_px,
+)
 from .refine import RefinedSkin, refine_skin
 from .run_record import (
     DEFAULT_LEAD_IN,
@@ -410,12 +417,9 @@ def _align_in_plate(reader: ShotReader, req: Request, reference: np.ndarray, ali
     if req.texture_source != "baked":
         uv = first.camera.project(fine.points)[0]
         skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, uv)
-        # the slide the 3D fit leaves is at most about the offset it started from, in plate pixels
-        finite = np.all(np.isfinite(uv), axis=1)
-        extent = float(np.ptp(uv[finite], axis=0).max()) if finite.any() else 0.0
         backend = flow_backend(req.config.at_plate_size(first.camera.width, first.camera.height))
         plate = align_in_plate(req.config, skin, texture, first, backend,
-                               aligned.off_body / aligned.size * extent + 2.0)
+                               slide_reach_px(aligned.off_body, aligned.size, uv))
         if not plate.seen.any():
             raise ShotError(f"{reader.path}: {req.prim_path}: the reference, aligned to the body "
                             f"{req.body_path}, has no vertex the camera sees at frame {first.frame}: "

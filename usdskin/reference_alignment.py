@@ -197,6 +197,15 @@ def plate_levels(config: TrackingConfig, width: int, height: int) -> tuple[float
     return tuple(levels)
 
 
+def slide_reach_px(off_body: float, size: float, uv: np.ndarray) -> float:
+    """How far (plate pixels) the 3D fit may have left the skin along the body: about the
+    offset it started from (``off_body``, scene units, of a skin ``size`` across), at the
+    scale the skin's pixels ``uv (N, 2)`` show it, plus 2 px."""
+    finite = np.all(np.isfinite(uv), axis=1)
+    extent = float(np.ptp(uv[finite], axis=0).max()) if finite.any() else 0.0
+    return off_body / size * extent + 2.0
+
+
 def align_in_plate(config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, first: FrameInput,
                    flow: FlowBackend, reach_px: float) -> PlateFit:
     """Register ``skin`` (its ``rest_points`` on ``first.body``, from :func:`align_to_body`) to
