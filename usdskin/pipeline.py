@@ -370,7 +370,7 @@ def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndar
                         f"{exc}") from None
 
 
-def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray):
+def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> _Aligned | None:
     """``None`` when the reference lies on the body at the first frame (the contract's case);
     else its rigid 3D alignment to the body (:func:`~usdskin.reference_alignment.align_to_body`).
 

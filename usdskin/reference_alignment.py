@@ -5,8 +5,8 @@ A scan registered to the body by hand is off by a millimetre or two and a few de
 stages put it back:
 
 1. **On the body, in 3D** (:func:`align_to_body`): a rigid ICP against the body's surface
-   (closest points, then the rotation and translation that best map the skin onto them,
-   Kabsch), until the motion a pass adds is negligible. Its residual (the worst distance of
+   (closest points, then the small rotation and translation that best bring the skin onto
+   their tangent planes, damped), until the motion a pass adds is negligible. Its residual (the worst distance of
    the rigidly moved skin from the body) says whether the reference *can* lie on this body:
    a reference of another shape, or one ICP pulled into a wrong fit, stays far from it.
 2. **Along the body, in the first plate** (:func:`align_in_plate`): the body's own shape
@@ -14,9 +14,11 @@ stages put it back:
    around its axis keeps the skin on it), so the 3D fit can be off along the surface by
    most of the original offset. The texture decides: the tracker's own registration of the
    atlas against the first plate (:class:`~usdskin.mesh_registration.MeshRegistrar`, the
-   corrective step of every frame), started from the 3D-aligned skin, coarse to fine over a
-   few plate resolutions for reach, and lifted back to the body. Vertices the camera does
-   not see are carried by the rigid motion that best fits the seen ones, back on the body.
+   corrective step of every frame), started from the 3D-aligned skin and from it shifted by
+   the best image translation, coarse to fine over a few plate resolutions for reach, and
+   lifted back to the body; the result that agrees best with the plate is kept, unless the
+   3D fit agrees better still. Vertices the camera does not see are carried by the rigid
+   motion that best fits the seen ones, back on the body.
 
 Nothing here imports ``pxr``; :mod:`usdskin.pipeline` decides when to align and records
 what was done.
