@@ -21,7 +21,7 @@ import pytest
 from pxr import Usd, UsdGeom, Vt
 
 from usdskin.body_surface import BodySurface
-from usdskin.errors import ShotError
+from usdskin.errors import ShotError, UsageError
 from usdskin.layer_writer import ALIGNMENT_KEY
 from usdskin.pipeline import track_shot
 from usdskin.reference_alignment import align_in_plate, align_to_body, fit_rigid
@@ -79,6 +79,13 @@ def test_reference_offset_moves_only_the_reference(shots):
     assert motion.angle_deg == pytest.approx(3.0, abs=1e-3)
     assert np.linalg.norm(b.mean(axis=0) - a.mean(axis=0)) * MM == pytest.approx(1.5, abs=1e-3)
     np.testing.assert_allclose(motion.apply(a), b, atol=1e-5)
+
+
+@pytest.mark.parametrize("offset", [(-1.0, 3.0), (1.5, 200.0), (1.5,)])
+def test_a_bad_reference_offset_is_a_usage_error(offset, tmp_path):
+    with pytest.raises(UsageError, match="reference offset"):
+        make_shot(tmp_path, **SHOT, reference_offset=offset)
+    assert not os.listdir(tmp_path)  # refused before anything is written
 
 
 # ------------------------------------------------------------------ the two stages

@@ -6,9 +6,10 @@ stages put it back:
 
 1. **On the body, in 3D** (:func:`align_to_body`): a rigid ICP against the body's surface
    (closest points, then the small rotation and translation that best bring the skin onto
-   their tangent planes, damped), until the motion a pass adds is negligible. Its residual (the worst distance of
-   the rigidly moved skin from the body) says whether the reference *can* lie on this body:
-   a reference of another shape, or one ICP pulled into a wrong fit, stays far from it.
+   their tangent planes, damped), until the motion a pass adds is negligible. Its residual
+   (the worst distance of the rigidly moved skin from the body) says whether the reference
+   *can* lie on this body: a reference of another shape, or one ICP pulled into a wrong
+   fit, stays far from it.
 2. **Along the body, in the first plate** (:func:`align_in_plate`): the body's own shape
    leaves the slide along it undetermined (a limb is nearly a tube: a rigid motion along or
    around its axis keeps the skin on it), so the 3D fit can be off along the surface by
