@@ -29,8 +29,11 @@ def test_numerical_core_never_imports_pxr():
 def test_only_the_reader_and_writer_author_or_read_usd():
     """One module reads USD, one writes it; the pipeline connects them (and the generator
     of synthetic shots writes its own shots). The writer's time samples may go to value
-    clips, written by clips.py: the write path's second half, allowed deliberately."""
-    allowed = {"shot_reader.py", "layer_writer.py", "clips.py", "schema.py", "shot_writer.py"}
+    clips, written by clips.py: the write path's second half, allowed deliberately; and a
+    body bound to a skeleton is skinned by skinned_body.py with UsdSkel's own queries: the
+    read path's second half, allowed deliberately too."""
+    allowed = {"shot_reader.py", "layer_writer.py", "clips.py", "schema.py", "shot_writer.py",
+               "skinned_body.py"}
     offenders = []
     for folder, _, files in os.walk(os.path.join(ROOT, "usdskin")):
         for f in files:

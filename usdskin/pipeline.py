@@ -175,6 +175,8 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)
     rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
+    if req.body_deformation:
+        log.info("%s: body %s: %s", req.prim_path, req.body_path, req.body_deformation)
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
     _check_on_body(reader, req, body0, rest)
     texture = _texture(req, cameras[first], rest, req.plates.read(first))

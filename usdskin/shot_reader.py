@@ -21,6 +21,7 @@ from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
 from .plates import _TOKEN, PlateSequence
+from .skinned_body import SkinnedBody, check_deformers
 
 API = "SkinTrackingAPI"
 ASPECT_TOLERANCE = 1e-3
@@ -127,6 +128,8 @@ class Request:
     landmark_vertices: np.ndarray | None = None
     #: the configuration's flow scale was chosen from the plate size (none was given)
     flow_scale_chosen: bool = False
+    #: how the body's points are deformed beyond USD's composition ("" for a point cache)
+    body_deformation: str = ""
 
 
 class ShotReader:
@@ -135,6 +138,8 @@ class ShotReader:
     def __init__(self, path: str) -> None:
         self.path = path
         self.stage = open_stage(path)
+        #: body path -> its UsdSkel evaluation, or None for a point cache (read once)
+        self._skinned: dict[str, SkinnedBody | None] = {}
 
     # --------------------------------------------------------------- requests
     def read_request(self, prim: Usd.Prim, overrides: dict[str, object] | None = None) -> Request:
@@ -177,6 +182,8 @@ class ShotReader:
             texture_source=source,
             landmark_vertices=landmarks,
             flow_scale_chosen=chosen,
+            body_deformation=self._skinned[str(body.GetPath())].describe()
+            if self._skinned.get(str(body.GetPath())) else "",
         )
 
     def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
@@ -311,6 +318,8 @@ class ShotReader:
         first = pts_attr.Get(Usd.TimeCode(frames[0]))
         if first is None or len(first) == 0:
             raise ShotError(f"{where}: body mesh has no points at frame {frames[0]}")
+        skinned = SkinnedBody(body, frames, where) if check_deformers(body, where) else None
+        self._skinned[str(body.GetPath())] = skinned
         counts_attr, idx_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
         counts = np.array(counts_attr.Get(Usd.TimeCode(frames[0])) or [], np.int64)
         indices = np.array(idx_attr.Get(Usd.TimeCode(frames[0])) or [], np.int64)
@@ -420,21 +429,30 @@ class ShotReader:
         )
 
     def body_points(self, req: Request, frame: int) -> np.ndarray:
-        """World-space body points ``(Nb, 3)`` at ``frame``."""
-        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(req.body_path))
+        """World-space body points ``(Nb, 3)`` at ``frame`` (skinned by UsdSkel when bound)."""
+        return self._body_world(req.body_path, frame, req.body_point_count)
+
+    def _body_world(self, body_path: str, frame: int, count: int) -> np.ndarray:
+        """World points of the body at ``frame``: its composed points, or UsdSkel's skinning
+        of them (:mod:`.skinned_body`) when the body is bound to a skeleton."""
+        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path))
         t = Usd.TimeCode(frame)
-        pts = mesh.GetPointsAttr().Get(t)
-        where = f"{self.path}: body {req.body_path}"
-        if pts is None or len(pts) != req.body_point_count:
-            n = 0 if pts is None else len(pts)
-            raise ShotError(
-                f"{where}: has {n} points at frame {frame}, {req.body_point_count} at the first frame "
-                "(topology changed)"
-            )
-        p = np.array(pts, np.float64)
+        where = f"{self.path}: body {body_path}"
+        skinned = self._skinned.get(body_path)
+        if skinned is not None:
+            p, to_world = skinned.points(frame)
+        else:
+            pts = mesh.GetPointsAttr().Get(t)
+            if pts is None or len(pts) != count:
+                n = 0 if pts is None else len(pts)
+                raise ShotError(
+                    f"{where}: has {n} points at frame {frame}, {count} at the first frame "
+                    "(topology changed)"
+                )
+            p, to_world = np.array(pts, np.float64), mesh.ComputeLocalToWorldTransform(t)
         if not np.all(np.isfinite(p)):
             raise ShotError(f"{where}: NaN or infinite points at frame {frame}")
-        m = gf_to_np(mesh.ComputeLocalToWorldTransform(t))
+        m = gf_to_np(to_world)
         return p @ m[:3, :3].T + m[:3, 3]
 
     def skin_to_world(self, req: Request, frame: int) -> np.ndarray:
@@ -561,12 +579,10 @@ class ResultReader(ShotReader):
         return out
 
     def body_world(self, body_path: str, frame: int) -> np.ndarray:
-        """World-space points ``(Nb, 3)`` of the body mesh at ``frame``."""
-        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path))
-        t = Usd.TimeCode(frame)
-        p = np.array(mesh.GetPointsAttr().Get(t), np.float64)
-        m = gf_to_np(mesh.ComputeLocalToWorldTransform(t))
-        return p @ m[:3, :3].T + m[:3, 3]
+        """World-space points ``(Nb, 3)`` of the body mesh at ``frame`` (skinned when bound;
+        :meth:`tracked` reads the body first)."""
+        pts = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path)).GetPointsAttr().Get(Usd.TimeCode(frame))
+        return self._body_world(body_path, frame, 0 if pts is None else len(pts))
 
     def points_world(self, prim_path: str, frame: int) -> tuple[np.ndarray, np.ndarray | None]:
         """World points ``(N, 3)`` and per-vertex visibility ``(N,)`` (or None) at ``frame``."""

@@ -24,6 +24,7 @@ from .params import (
     PLATE_FORMATS,
     RENDERERS,
     SCENES,
+    SKINNING_METHODS,
     ST_INTERPOLATIONS,
     TEXTURES,
     SceneParams,
@@ -82,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="about this many reference skin vertices (e.g. 50000 for the speed benchmark)")
     ap.add_argument("--eyelashes", action=argparse.BooleanOptionalAction, default=None,
                     help="eye-region, ray caster: eyelashes over the eyelid margins, re-drawn every frame")
+    ap.add_argument("--skel-body", choices=SKINNING_METHODS,
+                    help="write the body as a UsdSkel rig skinned this way instead of a point cache "
+                         "(tube scenes)")
     ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
 
@@ -89,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
 _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_compression", "renderer",
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
-         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "name")
+         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "skel_body",
+         "name")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,9 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes")
+                "motion_cycles", "eyelashes", "skel_body")
+#: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
+SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,10 @@ class SceneParams:
     one ramp from the first pose to the last, else this many flex-and-return cycles (a
     half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
     ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
-    random every frame around the eyelid margins (:mod:`.eyelid_margins`).
+    random every frame around the eyelid margins (:mod:`.eyelid_margins`). skel_body:
+    ``None`` writes the body as a point cache; a skinning method of
+    :data:`SKINNING_METHODS` writes it as a UsdSkel rig skinned that way (tube scenes; plates
+    and truth are those of the analytic body, which the rig reproduces, :mod:`.rig`).
     """
 
     scene: str = "finger"
@@ -88,6 +93,7 @@ class SceneParams:
     skin_vertices: int | None = None
     motion_cycles: float | None = None
     eyelashes: bool = False
+    skel_body: str | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -125,6 +131,10 @@ class SceneParams:
              f"skin vertices must be in 16..2000000, got {self.skin_vertices}"),
             (self.motion_cycles is None or 0.5 <= self.motion_cycles <= 1000,
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
+            (self.skel_body is None or (self.skel_body in SKINNING_METHODS
+                                        and self.scene != "eye-region"),
+             f"skel body {self.skel_body!r} needs a tube scene and one of "
+             f"{', '.join(SKINNING_METHODS)}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
         ]

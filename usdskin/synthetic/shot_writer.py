@@ -11,6 +11,12 @@ Layout (``<Group>`` is ``Finger``, ``Arm``, ``Hand`` or ``Face``)::
       /Looks/BodyMaterial   UsdPreviewSurface, constant colour
       /Camera               perspective, xformOp:transform (time-sampled with camera motion)
 
+With ``skel_body`` the body is a UsdSkel rig (:mod:`.rig`) instead of a point cache:
+``<Group>`` is a ``SkelRoot``, ``<Group>/Skeleton`` a joint chain along the tube driven by
+``<Group>/Skeleton/Animation`` (time-sampled translations, rotations, scales), and
+``Body`` holds the rest points with ``SkelBindingAPI`` (two joints a point, the skinning
+method asked for).
+
 The ``SkinTrackingAPI`` request is authored with ``AddAppliedSchema`` and explicitly
 typed attributes, so the layer is the same whether or not the schema plugin is
 registered in this process. Asset paths are relative to the layer.
@@ -19,9 +25,10 @@ registered in this process. Asset paths are relative to the layer.
 from __future__ import annotations
 
 import numpy as np
-from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 from ..errors import OutputError
+from .rig import joint_frames, make_rig, quaternions, rest_points
 from .scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
@@ -131,6 +138,40 @@ def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
         op.Set(Gf.Matrix4d(c0.camera_to_world.T.tolist()))
 
 
+def _skel_body(stage: Usd.Stage, scene: SceneBase, paths: dict[str, str], body: UsdGeom.Mesh) -> None:
+    """Author the body as a UsdSkel rig: skeleton, animation and the body's binding."""
+    rig = make_rig(scene)
+    skel = UsdSkel.Skeleton.Define(stage, f"{paths['group']}/Skeleton")
+    joints = Vt.TokenArray(rig.names)
+    skel.CreateJointsAttr(joints)
+    bind = rig.bind
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in bind]))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in rig.local(bind)]))
+    anim = UsdSkel.Animation.Define(stage, f"{paths['group']}/Skeleton/Animation")
+    anim.CreateJointsAttr(joints)
+    t_attr, r_attr, s_attr = (anim.CreateTranslationsAttr(), anim.CreateRotationsAttr(),
+                              anim.CreateScalesAttr())
+    s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * len(rig.names)))
+    for k, tc in enumerate(scene.time_codes):
+        local = rig.local(joint_frames(scene, rig, k))
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(local[:, :3, 3], np.float32)),
+                   Usd.TimeCode(tc))
+        q = quaternions(local[:, :3, :3])
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z)) for w, x, y, z in q]),
+                   Usd.TimeCode(tc))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    rest = rest_points(scene)
+    body.CreatePointsAttr(_points(rest))
+    body.CreateExtentAttr(_extent(rest))
+    binding = UsdSkel.BindingAPI.Apply(body.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    n = rig.indices.shape[1]
+    binding.CreateJointIndicesPrimvar(False, n).Set(Vt.IntArray.FromNumpy(rig.indices.reshape(-1)))
+    binding.CreateJointWeightsPrimvar(False, n).Set(Vt.FloatArray.FromNumpy(rig.weights.reshape(-1)))
+    binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    binding.CreateSkinningMethodAttr(scene.params.skel_body)
+
+
 def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[str, str]:
     """Write the shot layer to ``path``; ``plates``, ``texture`` relative to it; prim paths."""
     p = scene.params
@@ -145,7 +186,8 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
     world = UsdGeom.Xform.Define(stage, "/World")
     Usd.ModelAPI(world.GetPrim()).SetKind(Kind.Tokens.assembly)
     stage.SetDefaultPrim(world.GetPrim())
-    group = UsdGeom.Xform.Define(stage, paths["group"])
+    group_schema = UsdSkel.Root if p.skel_body else UsdGeom.Xform
+    group = group_schema.Define(stage, paths["group"])
     Usd.ModelAPI(group.GetPrim()).SetKind(Kind.Tokens.component)
     group.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Vec3d(*scene.parent_translate))
     group.AddRotateYOp(UsdGeom.XformOp.PrecisionDouble).Set(scene.parent_rotate_y_deg)
@@ -158,11 +200,14 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
     body.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
     body.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     body.CreateDisplayColorAttr([Gf.Vec3f(*BODY_RGB)])
-    pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
-    for k, tc in enumerate(scene.time_codes):
-        v = scene.body_local(k)
-        pts_attr.Set(_points(v), Usd.TimeCode(tc))
-        ext_attr.Set(_extent(v), Usd.TimeCode(tc))
+    if p.skel_body:
+        _skel_body(stage, scene, paths, body)
+    else:
+        pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
+        for k, tc in enumerate(scene.time_codes):
+            v = scene.body_local(k)
+            pts_attr.Set(_points(v), Usd.TimeCode(tc))
+            ext_attr.Set(_extent(v), Usd.TimeCode(tc))
     UsdShade.MaterialBindingAPI.Apply(body.GetPrim()).Bind(body_mat)
 
     skin = UsdGeom.Mesh.Define(stage, paths["skin"])
