@@ -28,7 +28,7 @@ from conftest import BODY, FIRST_FRAME, LAST_FRAME, REFERENCE, SHOT_PARAMS, Cli,
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from test_cli import ShotCopy, assert_one_line_error, assert_same
 
-from usdskin.errors import EXIT_SHOT
+from usdskin.errors import EXIT_SHOT, UsageError
 from usdskin.evaluation import evaluate_layer
 from usdskin.pipeline import track_shot
 from usdskin.shot_reader import ShotReader, find_requests, gf_to_np
@@ -248,6 +248,13 @@ def test_blend_shapes_then_skinning(shot, tmp_path):
 def skel_shot(tmp_path_factory):
     """The session shot's parameters with the body written as a UsdSkel rig."""
     return make_shot(tmp_path_factory.mktemp("skel"), skel_body="classicLinear", **SHOT_PARAMS)
+
+
+def test_a_skel_body_needs_a_tube_scene_and_a_known_method(tmp_path):
+    for bad in (dict(scene="eye-region", skel_body="classicLinear"), dict(skel_body="linear")):
+        with pytest.raises(UsageError, match="skel body"):
+            make_shot(tmp_path, **{**SHOT_PARAMS, **bad})
+    assert not os.listdir(tmp_path)
 
 
 def test_the_rig_is_the_rendered_body(shot, skel_shot):
