@@ -31,10 +31,10 @@ WEIGHT_SUM_TOLERANCE = 1e-3
 #: Applied schemas on a body that usdskin reads past: none of them moves its points.
 _INERT_SCHEMAS = {"MaterialBindingAPI", "CollectionAPI", "GeomModelAPI", "MotionAPI",
                   "PrimvarsAPI", "VisibilityAPI", "XformCommonAPI", "SkelBindingAPI",
-                  "CoordSysAPI", "NodeDefAPI", "ShadowAPI", "LightListAPI"}
+                  "CoordSysAPI", "NodeDefAPI", "ShadowAPI", "LightListAPI", "SkinTrackingAPI"}
 #: Words that name a deformation in an applied schema's name (case ignored).
 _DEFORMER_WORDS = ("deform", "skin", "skel", "blendshape", "cloth", "muscle", "simulat",
-                   "softbody", "physx", "physics")
+                   "softbody")
 
 
 def _binding_properties(prim: Usd.Prim) -> list[str]:
