@@ -1,6 +1,7 @@
 """A body mesh deformed by a UsdSkel skeleton, evaluated with OpenUSD's own skinning.
 
-The shot reader's second half for the body (SHOT_FORMAT.md, "The body"): a body mesh
+The shot reader's second half for the body (SHOT_FORMAT.md, ``skinTracking:body``;
+docs/studio-shots.md, "UsdSkel bodies"): a body mesh
 bound to a skeleton (``SkelBindingAPI`` under a ``SkelRoot``) is skinned at every frame
 by ``UsdSkel`` itself (``UsdSkel.Cache`` -> ``SkeletonQuery`` for the skinning
 transforms, ``SkinningQuery.ComputeSkinnedPoints`` for linear or dual-quaternion
@@ -12,8 +13,8 @@ skinning method, joint indices out of range, weights that do not sum to one, a b
 outside a ``SkelRoot``, a deformer usdskin does not evaluate. A body is never read as its
 rest pose by accident.
 
-Every check reads the binding's primvars before UsdSkel does, so that UsdSkel's own
-warnings (printed straight to the process's stderr) never appear beside the one error
+The binding's primvars are checked before UsdSkel reads them, so that UsdSkel's own
+warnings (printed straight to the process's stderr) do not appear beside the one error
 line.
 """
 
@@ -164,6 +165,7 @@ class SkinnedBody:
         anim_query = self.skel_query.GetAnimQuery()
         if not anim_query:
             return
+        self.animation_path = str(anim_query.GetPrim().GetPath())
         for name, samples in (("joint transforms", anim_query.GetJointTransformTimeSamples()),
                               ("blend shape weights", anim_query.GetBlendShapeWeightTimeSamples())):
             if samples and (samples[0] > frames[0] or samples[-1] < frames[-1]):
