@@ -209,9 +209,10 @@ def test_two_joints_blend_linearly_or_by_dual_quaternions(shot, tmp_path, method
 
 
 def test_blend_shapes_then_skinning(shot, tmp_path):
-    """A blend shape on ten points, weighted 0 -> 1 over the shot, applied before a joint
-    translation."""
+    """A blend shape on ten points with an in-between at weight 0.5, weighted 0 -> 1 over
+    the shot, applied before a joint translation: piecewise linear through the in-between."""
     offset = np.array([0.0, 0.4, -0.2])
+    half = np.array([0.3, 0.0, 0.1])
     expected = {}
 
     def edit(stage):
@@ -228,6 +229,9 @@ def test_blend_shapes_then_skinning(shot, tmp_path):
         shape = UsdSkel.BlendShape.Define(stage, f"{BODY}/Bulge")
         shape.CreateOffsetsAttr(Vt.Vec3fArray([Gf.Vec3f(*offset)] * 10))
         shape.CreatePointIndicesAttr(Vt.IntArray(list(range(10))))
+        between = shape.CreateInbetween("half")
+        between.SetWeight(0.5)
+        between.SetOffsets(Vt.Vec3fArray([Gf.Vec3f(*half)] * 10))
         rig.binding.CreateBlendShapesAttr(["bulge"])
         rig.binding.CreateBlendShapeTargetsRel().SetTargets([shape.GetPath()])
         rig.anim.CreateBlendShapesAttr(["bulge"])
@@ -235,7 +239,7 @@ def test_blend_shapes_then_skinning(shot, tmp_path):
             w = (f - FIRST_FRAME) / (LAST_FRAME - FIRST_FRAME)
             rig.anim.CreateBlendShapeWeightsAttr().Set(Vt.FloatArray([w]), f)
             p = rig.rest.copy()
-            p[:10] += w * offset
+            p[:10] += 2 * w * half if w <= 0.5 else half + (2 * w - 1) * (offset - half)
             expected[f] = _apply(rig.skel_to_world(f) @ move(f)[0], p)
 
     got = _body_points(_copy(shot, tmp_path, edit))

@@ -25,7 +25,7 @@ from pxr import Usd, UsdGeom, UsdSkel
 
 from .errors import ShotError
 
-#: ``skel:skinningMethod`` values evaluated (UsdSkel's own two).
+#: ``primvars:skel:skinningMethod`` values evaluated (UsdSkel's own two).
 SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 #: Largest distance of a point's weight sum from 1 (UsdSkel does not normalise weights).
 WEIGHT_SUM_TOLERANCE = 1e-3
@@ -115,7 +115,7 @@ class SkinnedBody:
                             "UsdSkel leaves it undeformed")
         self.method = str(self.query.GetSkinningMethod())
         if self.query.HasJointInfluences() and self.method not in SKINNING_METHODS:
-            raise ShotError(f"{where}: skel:skinningMethod is {self.method!r}; usdskin evaluates "
+            raise ShotError(f"{where}: primvars:skel:skinningMethod is {self.method!r}; usdskin evaluates "
                             f"{' and '.join(SKINNING_METHODS)}")
         self.n_joints = self._joint_count(skel)
         self.n_points = len(UsdGeom.Mesh(prim).GetPointsAttr().Get(Usd.TimeCode(frames[0])) or [])
