@@ -4,13 +4,16 @@ Optical flow wants display-encoded grey, like the 8-bit video it was designed on
 EXR (and other float) plates are scene-linear and are encoded with the sRGB transfer
 function (values clipped to [0, 1]); 8- and 16-bit formats are display-encoded already
 and are used as they are. A file whose ``oiio:ColorSpace`` metadata names a linear space
-is treated as linear whatever its format.
+is treated as linear whatever its format. An image in a space the shot or the file names
+(a camera log, ACEScct, ACEScg) is first converted to linear Rec.709 by
+:mod:`usdskin.colour`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
@@ -18,18 +21,30 @@ import OpenImageIO as oiio
 
 from .errors import MediaError
 
+if TYPE_CHECKING:
+    from .colour import ColourSpace
+
 _LINEAR_FORMATS = {"openexr", "hdr", "rla", "softimage"}
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
-def _is_linear(fmt: str, spec: oiio.ImageSpec) -> bool:
-    cs = str(spec.getattribute("oiio:ColorSpace") or "").lower()
+def tag_linear(tag: str) -> bool | None:
+    """Whether an ``oiio:ColorSpace`` tag names a linear (True) or a display-encoded (False)
+    space by its name alone, or None when the name says neither."""
+    cs = tag.lower()
     if cs:
         # OIIO 3 names an sRGB PNG "srgb_rec709_scene": test the encodings first
         if "srgb" in cs or "gamma" in cs or cs in ("rec709", "g22_rec709", "g18_rec709"):
             return False
         if "linear" in cs or cs.startswith("lin_") or cs in ("acescg", "aces2065-1", "scene_linear"):
             return True
+    return None
+
+
+def _is_linear(fmt: str, spec: oiio.ImageSpec) -> bool:
+    named = tag_linear(str(spec.getattribute("oiio:ColorSpace") or ""))
+    if named is not None:
+        return named
     return fmt in _LINEAR_FORMATS or spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
 
 
@@ -250,6 +265,27 @@ def _half_grey(bits, table, luma, out):  # pragma: no cover - compiled
             out[i, j] = min(max(acc, np.float32(0.0)), np.float32(1.0))
 
 
+@numba.njit(cache=True, nogil=True)
+def _half_rgb(bits, out):  # pragma: no cover - compiled
+    """R, G, B half bits ``out (H, W, 3)`` uint16 of ``bits`` (float32 pixels that are half
+    values, viewed as uint32); a one-channel image is grey in all three."""
+    h, w, c = bits.shape
+    for i in range(h):
+        for j in range(w):
+            for k in range(3):
+                out[i, j, k] = _half_bits(bits[i, j, k if c >= 3 else 0])
+
+
+def half_rgb(pixels: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` float16 of ``(H, W, C)`` float32 pixels whose values are half floats (a
+    half file read to float), exactly; compiled, without Python's lock (numpy's cast to
+    float16 takes 3x as long and keeps the lock)."""
+    bits = np.ascontiguousarray(pixels, np.float32).view(np.uint32)
+    out = np.empty((*pixels.shape[:2], 3), np.uint16)
+    _half_rgb(bits, out)
+    return out.view(np.float16)
+
+
 @numba.njit(cache=True)
 def _encode_all(values, linear, out):  # pragma: no cover - compiled
     for i in range(values.size):
@@ -271,13 +307,20 @@ def _half_table(linear: bool) -> np.ndarray:
     return _HALF_TABLES[linear]
 
 
-def read_grey(path: str, what: str = "image") -> np.ndarray:
-    """``read_image`` then ``to_display_grey``, bit for bit.
+def read_grey(path: str, what: str = "image", space: ColourSpace | None = None) -> np.ndarray:
+    """``read_image`` then ``to_display_grey``, bit for bit; ``space``: the image's colour
+    space when one was named (:mod:`usdskin.colour`; a converting one runs its OCIO
+    processor between the two), else the rules above.
 
     A half-float file (the usual EXR plate) has its channels encoded through a table of all
     65,536 half values, indexed by each pixel's half bits: the per-pixel power was more than
     half of the plate decode's time (docs/speed.md)."""
     pixels, linear, half = _read(path, what)
+    if space is not None:
+        if space.convert:
+            pixels, linear = space.apply(_finite(pixels), half)
+            return to_display_grey(_finite(pixels), linear)
+        linear = space.linear
     if not half:
         return to_display_grey(_finite(pixels), linear)
     out = np.empty(pixels.shape[:2], np.float32)

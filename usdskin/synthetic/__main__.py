@@ -86,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--skel-body", choices=SKINNING_METHODS,
                     help="write the body as a UsdSkel rig skinned this way instead of a point cache "
                          "(tube scenes)")
+    ap.add_argument("--plates-color-space", metavar="NAME",
+                    help="exr: plates in this OpenColorIO space ('ARRI LogC3 (EI800)', ACEScct, ...)")
     ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
 
@@ -94,7 +96,7 @@ _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_comp
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
          "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "skel_body",
-         "name")
+         "name", "plates_color_space")
 
 
 def main(argv: list[str] | None = None) -> int:

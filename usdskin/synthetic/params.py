@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes", "skel_body")
+                "motion_cycles", "eyelashes", "skel_body", "plates_color_space")
 #: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
 SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
@@ -64,6 +64,9 @@ class SceneParams:
     ``None`` writes the body as a point cache; a skinning method of
     :data:`SKINNING_METHODS` writes it as a UsdSkel rig skinned that way (tube scenes; plates
     and truth are those of the analytic body, which the rig reproduces, :mod:`.rig`).
+    plates_color_space: ``exr`` only: write the plates in this OpenColorIO colour space (for
+    example ``ARRI LogC3 (EI800)`` or ``ACEScct``), converted from the rendered linear Rec.709
+    through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.colour`).
     """
 
     scene: str = "finger"
@@ -94,6 +97,7 @@ class SceneParams:
     motion_cycles: float | None = None
     eyelashes: bool = False
     skel_body: str | None = None
+    plates_color_space: str | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -137,6 +141,8 @@ class SceneParams:
              f"{', '.join(SKINNING_METHODS)}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
+            (self.plates_color_space is None or self.plate_format == "exr",
+             "a plates colour space needs plate format exr"),
         ]
         for ok, message in checks:
             if not ok:
