@@ -184,6 +184,8 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)
     rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
+    if req.body_deformation:
+        log.info("%s: body %s: %s", req.prim_path, req.body_path, req.body_deformation)
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
     reference, aligned = rest, _align_to_body(reader, req, body0, rest)
     if aligned is not None:
@@ -226,7 +228,7 @@ def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: Stage
     """Track ``frames`` in order, reading plates ahead; ``start``: the first of them is the
     request's first frame (the rest pose), else the tracker continues from its state."""
     req = run.req
-    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame)
+    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame, space=req.plates.space)
     stream = plates.iter_read_ahead(times=times)  # decode time on the read-ahead thread
     for k in range(len(frames)):
         f, plate = next(stream)
@@ -448,7 +450,7 @@ def _align_in_plate(reader: ShotReader, req: Request, reference: np.ndarray, ali
 
 def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) -> Texture:
     if req.texture_asset is not None:
-        return load_texture(req.texture_asset.absolute)
+        return load_texture(req.texture_asset.absolute, req.texture_space)
     tris = req.skin.triangulation.triangles
     uv, depth = camera.project(rest)
     front = facing_triangles(uv, tris, np.ones(len(uv), bool))  # the tracker's own paint test
