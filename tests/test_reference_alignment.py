@@ -116,7 +116,7 @@ def test_the_plate_stage_finds_a_slide_the_body_leaves_free(shots):
     axis = np.linalg.eigh(v.T @ v)[1][:, -1]  # the finger's long axis
     tri, bary, _ = body_coordinates(body, true + axis * 1.0 / MM)  # 1 mm along it, on the body
     slid = body.points_at(tri, bary)
-    texture = load_texture(req.texture_asset.absolute)
+    texture = load_texture(req.texture_asset.absolute, req.texture_space)
     fine = refine_skin(slid, req.skin.triangulation.triangles, texture.st_to_texel(req.skin.corner_st),
                        cam.project(slid)[0], body, req.config.refine_edge)
     skin = SkinMesh(fine.points, fine.triangles, fine.corner_texel, cam.project(fine.points)[0])
