@@ -6,10 +6,17 @@ Layout (``<Group>`` is ``Finger``, ``Arm``, ``Hand`` or ``Face``)::
       /<Group>              Xform, kind component, static translate + rotateY (double)
         /Body               Mesh, triangles, time-sampled points and extent
         /Skin               Mesh, the reference skin: default-time points on the body at
-                            the first frame, tris and quads, primvars:st, SkinTrackingAPI
+                            the first frame (or off it by ``reference_offset``), tris and
+                            quads, primvars:st, SkinTrackingAPI
       /Looks/SkinMaterial   UsdPreviewSurface <- UsdUVTexture <- UsdPrimvarReader_float2
       /Looks/BodyMaterial   UsdPreviewSurface, constant colour
       /Camera               perspective, xformOp:transform (time-sampled with camera motion)
+
+With ``skel_body`` the body is a UsdSkel rig (:mod:`.rig`) instead of a point cache:
+``<Group>`` is a ``SkelRoot``, ``<Group>/Skeleton`` a joint chain along the tube driven by
+``<Group>/Skeleton/Animation`` (time-sampled translations, rotations, scales), and
+``Body`` holds the rest points with ``SkelBindingAPI`` (two joints a point, the skinning
+method asked for).
 
 The ``SkinTrackingAPI`` request is authored with ``AddAppliedSchema`` and explicitly
 typed attributes, so the layer is the same whether or not the schema plugin is
@@ -19,13 +26,19 @@ registered in this process. Asset paths are relative to the layer.
 from __future__ import annotations
 
 import numpy as np
-from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 from ..errors import OutputError
+from .rig import joint_frames, make_rig, quaternions, rest_points
 from .scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
 BODY_RGB = (0.62, 0.42, 0.34)
+#: ``reference_offset``'s directions in the group's frame: the translation's, and the axis of the
+#: rotation about the skin's centroid. Neither is a body axis, so the offset moves the skin off the
+#: body and along it at once, as a scan placed by hand would be.
+OFFSET_DIRECTION = (1.0, 2.0, 2.0)
+OFFSET_AXIS = (2.0, -1.0, 2.0)
 
 
 _GROUPS = {"finger": "Finger", "forearm": "Arm", "finger-flexing": "Finger", "hand-grasping": "Hand",
@@ -51,6 +64,19 @@ def _extent(points: np.ndarray) -> Vt.Vec3fArray:
 
 def _points(points: np.ndarray) -> Vt.Vec3fArray:
     return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32))
+
+
+def offset_reference(local: np.ndarray, mm: float, degrees: float) -> np.ndarray:
+    """The reference skin's points ``local (N, 3)`` (the group's frame, cm) moved rigidly:
+    rotated by ``degrees`` about :data:`OFFSET_AXIS` through their centroid, then translated
+    by ``mm`` along :data:`OFFSET_DIRECTION`."""
+    axis = np.asarray(OFFSET_AXIS) / np.linalg.norm(OFFSET_AXIS)
+    a = np.radians(degrees)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    rot = np.eye(3) + np.sin(a) * k + (1.0 - np.cos(a)) * (k @ k)  # Rodrigues
+    centre = local.mean(axis=0)
+    step = np.asarray(OFFSET_DIRECTION) / np.linalg.norm(OFFSET_DIRECTION) * (mm / 10.0)
+    return (local - centre) @ rot.T + centre + step
 
 
 def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdShade.Material]:
@@ -133,6 +159,40 @@ def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
         op.Set(Gf.Matrix4d(c0.camera_to_world.T.tolist()))
 
 
+def _skel_body(stage: Usd.Stage, scene: SceneBase, paths: dict[str, str], body: UsdGeom.Mesh) -> None:
+    """Author the body as a UsdSkel rig: skeleton, animation and the body's binding."""
+    rig = make_rig(scene)
+    skel = UsdSkel.Skeleton.Define(stage, f"{paths['group']}/Skeleton")
+    joints = Vt.TokenArray(rig.names)
+    skel.CreateJointsAttr(joints)
+    bind = rig.bind
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in bind]))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in rig.local(bind)]))
+    anim = UsdSkel.Animation.Define(stage, f"{paths['group']}/Skeleton/Animation")
+    anim.CreateJointsAttr(joints)
+    t_attr, r_attr, s_attr = (anim.CreateTranslationsAttr(), anim.CreateRotationsAttr(),
+                              anim.CreateScalesAttr())
+    s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * len(rig.names)))
+    for k, tc in enumerate(scene.time_codes):
+        local = rig.local(joint_frames(scene, rig, k))
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(local[:, :3, 3], np.float32)),
+                   Usd.TimeCode(tc))
+        q = quaternions(local[:, :3, :3])
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z)) for w, x, y, z in q]),
+                   Usd.TimeCode(tc))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    rest = rest_points(scene)
+    body.CreatePointsAttr(_points(rest))
+    body.CreateExtentAttr(_extent(rest))
+    binding = UsdSkel.BindingAPI.Apply(body.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    n = rig.indices.shape[1]
+    binding.CreateJointIndicesPrimvar(False, n).Set(Vt.IntArray.FromNumpy(rig.indices.reshape(-1)))
+    binding.CreateJointWeightsPrimvar(False, n).Set(Vt.FloatArray.FromNumpy(rig.weights.reshape(-1)))
+    binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    binding.CreateSkinningMethodAttr(scene.params.skel_body)
+
+
 def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[str, str]:
     """Write the shot layer to ``path``; ``plates``, ``texture`` relative to it; prim paths."""
     p = scene.params
@@ -147,7 +207,8 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
     world = UsdGeom.Xform.Define(stage, "/World")
     Usd.ModelAPI(world.GetPrim()).SetKind(Kind.Tokens.assembly)
     stage.SetDefaultPrim(world.GetPrim())
-    group = UsdGeom.Xform.Define(stage, paths["group"])
+    group_schema = UsdSkel.Root if p.skel_body else UsdGeom.Xform
+    group = group_schema.Define(stage, paths["group"])
     Usd.ModelAPI(group.GetPrim()).SetKind(Kind.Tokens.component)
     group.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Vec3d(*scene.parent_translate))
     group.AddRotateYOp(UsdGeom.XformOp.PrecisionDouble).Set(scene.parent_rotate_y_deg)
@@ -160,17 +221,22 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
     body.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
     body.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     body.CreateDisplayColorAttr([Gf.Vec3f(*BODY_RGB)])
-    pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
-    for k, tc in enumerate(scene.time_codes):
-        v = scene.body_local(k)
-        pts_attr.Set(_points(v), Usd.TimeCode(tc))
-        ext_attr.Set(_extent(v), Usd.TimeCode(tc))
+    if p.skel_body:
+        _skel_body(stage, scene, paths, body)
+    else:
+        pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
+        for k, tc in enumerate(scene.time_codes):
+            v = scene.body_local(k)
+            pts_attr.Set(_points(v), Usd.TimeCode(tc))
+            ext_attr.Set(_extent(v), Usd.TimeCode(tc))
     UsdShade.MaterialBindingAPI.Apply(body.GetPrim()).Bind(body_mat)
 
     skin = UsdGeom.Mesh.Define(stage, paths["skin"])
     x0, _ = scene.skin_world(0)
     mp_inv = np.linalg.inv(scene.parent_matrix)
     local = x0 @ mp_inv[:3, :3].T + mp_inv[:3, 3]
+    if p.reference_offset is not None:
+        local = offset_reference(local, *p.reference_offset)
     skin.CreatePointsAttr(_points(local))
     skin.CreateExtentAttr(_extent(local))
     skin.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(scene.skin_face_counts))
