@@ -69,6 +69,7 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for s in sessions:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
+        assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
     r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -214,6 +215,8 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     assert track["parameterSpace"]["taskParameterDefinitions"][2]["range"] == [
         "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
+    [environment] = t["jobEnvironments"]
+    assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
@@ -329,3 +332,24 @@ def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -
     track_shot(SHOT, moved, overrides=flow, vectors=cache)
     shifted = np.asarray(_attr(moved, "points").Get(1005))
     assert not np.array_equal(np.asarray(points[live].Get(1005)), shifted)
+
+
+def _cache_files(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_warm_compiles_every_kernel_a_track_calls(tmp_path: Path) -> None:
+    """``usdskin warm`` into an empty numba cache, then the bundled example tracked with it:
+    the track compiles nothing (it would write the kernel to the cache), so a farm worker's
+    first task starts at full speed after the job environment's enter action."""
+    cache = tmp_path / "numba"
+    env = {"NUMBA_CACHE_DIR": str(cache)}
+    r = run_script("warm", "--jobs", 2, env=env)
+    assert r.code == 0 and "kernels compiled or loaded" in r.err, r.err
+    warmed = _cache_files(cache)
+    assert any(name.endswith(".nbc") for name in warmed)
+    r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
+    assert r.code == 0, r.err
+    assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
+    again = run_script("warm", env=env)  # a warm worker's enter action only loads
+    assert again.code == 0 and _cache_files(cache) == warmed

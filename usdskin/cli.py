@@ -186,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     fl = sub.add_parser("flows", help="list the optical-flow backends")
     fl.add_argument("-v", "--verbose", action="store_true")
+
+    w = sub.add_parser("warm", help="compile the tracker's kernels into numba's cache, on every core")
+    w.add_argument("-j", "--jobs", type=int, metavar="N", help="processes (default: one per core)")
+    w.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
@@ -518,6 +522,19 @@ def _cmd_flows(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_warm(args: argparse.Namespace) -> int:
+    import time
+
+    from .kernel_cache import warm
+
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be 1 or more, got {args.jobs}")
+    start = time.perf_counter()
+    count, cpu = warm(args.jobs)
+    log.info("%d kernels compiled or loaded in %.1f s (%.1f s CPU)", count, time.perf_counter() - start, cpu)
+    return EXIT_OK
+
+
 def _cmd_landmarks(args: argparse.Namespace) -> int:
     from .landmarks import commands
 
@@ -558,6 +575,7 @@ _COMMANDS = {
     "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,
     "flows": _cmd_flows,
+    "warm": _cmd_warm,
 }
 
 

@@ -4,6 +4,10 @@ The job bundle (``JOBDIR/template.yaml`` and ``JOBDIR/parameter_values.yaml``, t
 ``deadline bundle submit`` takes) has two steps, and every command in it is a ``usdskin``
 subcommand, so a worker needs nothing but the installed package:
 
+``Usdskin`` (a job environment)
+    entered once per worker session: ``usdskin warm`` compiles the tracker's numba kernels
+    into numba's cache on all the worker's cores (:mod:`usdskin.kernel_cache`), so a fresh
+    worker's first task does not compile them one by one.
 ``Vectors`` (only with ``--prediction flow``)
     one task per chunk: ``usdskin vectors SHOT --chunk A:B -o JOBDIR/WORK/vectors``, the
     predictive flow as EXR motion vectors that the Track tasks read.
@@ -162,6 +166,14 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
             {"name": "Usdskin", "type": "STRING", "default": "usdskin",
              "description": "The usdskin command on the workers."},
         ],
+        "jobEnvironments": [{
+            "name": "Usdskin",
+            "description": "Once per worker session, before its first task: compile the tracker's kernels "
+                           "into numba's cache on every core (usdskin warm), so that no task compiles them "
+                           "one after another. A studio may replace it with its own activation (a venv, "
+                           "rez or conda environment) that also runs usdskin warm.",
+            "script": {"actions": {"onEnter": {"command": "{{Param.Usdskin}}", "args": ["warm"]}}},
+        }],
         "steps": [
             {
                 "name": "Track",
