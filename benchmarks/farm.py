@@ -7,6 +7,12 @@
     # peak RSS of `usdskin track` over the first 100 frames and over all 1000
     python benchmarks/farm.py memory --shot OUT/mem1000
 
+    # start-up: an empty numba cache, the same after `usdskin warm`, a warm cache
+    python benchmarks/farm.py cold [--shot SHOT --frames A:B]
+
+    # chunked runs at lead-ins 2, 4, 8 against the single process (the bundled example)
+    python benchmarks/farm.py lead-in
+
 A shot folder holds ``shot/shot.usda`` and ``truth/`` as the generator writes them, e.g.
 ``python -m usdskin.synthetic --preset long --frames 200 --renderer raycast --out OUT/long200``
 (docs/farm.md has the exact commands behind the published figures).
@@ -138,6 +144,59 @@ def cmd_memory(args: argparse.Namespace) -> None:
     print(f"summary: peak RSS {n1} frames / {n0} frames = {r1 / r0:.3f} (target <= 1.10)")
 
 
+def cmd_cold(args: argparse.Namespace) -> None:
+    """A run with an empty numba cache, the same after ``usdskin warm``, and a warm run, side by side."""
+    work = tempfile.mkdtemp(prefix="usdskin-cold-bench-", dir=args.work)
+    usdskin = _tool("usdskin")
+    track = [usdskin, "track", args.shot, "-o", os.path.join(work, "out.usda"), "-q"]
+    if args.frames:
+        track += ["--frames", args.frames]
+    warm = [usdskin, "warm", *(["--jobs", str(args.jobs)] if args.jobs else [])]
+    rows = []
+    for label, cache, steps in (("cold: track, empty cache", "a", [track]),
+                                ("cold: warm, then track", "b", [warm, track]),
+                                ("warm: track again", "b", [track])):
+        env = {**os.environ, "NUMBA_CACHE_DIR": os.path.join(work, cache)}
+        times = [_run(argv, env=env)[:2] for argv in steps]
+        rows.append((label, [t[0] for t in times], [t[1] for t in times]))
+    warm_wall, warm_cpu = rows[-1][1][0], rows[-1][2][0]
+    print("run                         wall s (steps)          CPU s (steps)         over warm: wall  CPU")
+    for label, walls, cpus in rows:
+        steps = " + ".join(f"{w:.1f}" for w in walls), " + ".join(f"{c:.1f}" for c in cpus)
+        print(f"{label:27s} {sum(walls):6.1f} ({steps[0]:12s}) {sum(cpus):6.1f} ({steps[1]:12s})"
+              f"     {sum(walls) - warm_wall:+6.1f} {sum(cpus) - warm_cpu:+6.1f}", flush=True)
+
+
+def cmd_lead_in(args: argparse.Namespace) -> None:
+    """Each lead-in of ``--lead-ins``: the shot's chunks tracked one after another and
+    assembled, its per-frame 2D RMSE against truth beside the single process's."""
+    truth = args.truth
+    work = tempfile.mkdtemp(prefix="usdskin-leadin-bench-", dir=args.work)
+    usdskin = _tool("usdskin")
+    single = os.path.join(work, "single.usda")
+    _run([usdskin, "track", args.shot, "-o", single, "-q"])
+    ref = _rmse(single, truth, os.path.join(work, "single.json"))
+    first, last = ref[0][0], ref[-1][0]
+    starts = [a for a in range(first, last + 1, args.chunk)][1:]
+    print(f"lead-in  worst |diff| px  at frame  worst in a chunk's first {args.chunk} frames   mean px "
+          f"(single {sum(x for _, x in ref) / len(ref):.3f})  chunk CPU s", flush=True)
+    for k in args.lead_ins:
+        clips = os.path.join(work, f"clips{k}")
+        cpu = 0.0
+        for a in range(first, last + 1, args.chunk):
+            b = min(a + args.chunk - 1, last)
+            cpu += _run([usdskin, "track", args.shot, "--chunk", f"{a}:{b}", "--clip-dir", clips,
+                         "--lead-in", str(k), "-q"])[1]
+        out = os.path.join(work, f"farm{k}.usda")
+        _run([usdskin, "assemble", args.shot, "--clip-dir", clips, "-o", out, "--lead-in", str(k)])
+        got = _rmse(out, truth, os.path.join(work, f"farm{k}.json"))
+        diffs = [(abs(y - x), f) for (f, x), (_, y) in zip(ref, got, strict=True)]
+        worst, at = max(diffs)
+        restart = max(d for d, f in diffs if any(s <= f < s + args.chunk for s in starts))
+        print(f"{k:7d}  {worst:13.3f}  {at:9d}  {restart:41.3f}   {sum(y for _, y in got) / len(got):7.3f}"
+              f"  {cpu:24.1f}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -154,8 +213,21 @@ def main(argv: list[str] | None = None) -> None:
     m.add_argument("--clip-frames", type=int, default=100)
     m.add_argument("--checkpoint-every", type=int, default=25)
     m.add_argument("--work", default=None)
+    example = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "studio_examples",
+                           "finger")
+    c = sub.add_parser("cold", help="start-up with an empty numba cache, after `usdskin warm`, and warm")
+    c.add_argument("--shot", default=os.path.join(example, "shot", "shot.usda"), help="a shot layer")
+    c.add_argument("--frames", default=None, metavar="A:B", help="frames to track (default: all)")
+    c.add_argument("--jobs", type=int, default=None, help="usdskin warm --jobs (default: one per core)")
+    c.add_argument("--work", default=None)
+    li = sub.add_parser("lead-in", help="chunked runs' 2D RMSE at several lead-ins beside the single run")
+    li.add_argument("--shot", default=os.path.join(example, "shot", "shot.usda"), help="a shot layer")
+    li.add_argument("--truth", default=os.path.join(example, "truth"), help="its truth folder")
+    li.add_argument("--chunk", type=int, default=6)
+    li.add_argument("--lead-ins", type=int, nargs="+", default=[2, 4, 8])
+    li.add_argument("--work", default=None)
     args = ap.parse_args(argv)
-    {"job": cmd_job, "memory": cmd_memory}[args.cmd](args)
+    {"job": cmd_job, "memory": cmd_memory, "cold": cmd_cold, "lead-in": cmd_lead_in}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -70,7 +70,9 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
         assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
-    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
+    # the Assemble session with a kernel cache of its own, empty: its environment compiles into it
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies",
+                        "-p", f"KernelCache={jobdir.parent / 'kernels'}"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
     return jobdir
@@ -217,6 +219,7 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
     [environment] = t["jobEnvironments"]
     assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
+    assert environment["variables"] == {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"}
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
@@ -338,18 +341,16 @@ def _cache_files(folder: Path) -> set[str]:
     return {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
 
 
-def test_warm_compiles_every_kernel_a_track_calls(tmp_path: Path) -> None:
-    """``usdskin warm`` into an empty numba cache, then the bundled example tracked with it:
-    the track compiles nothing (it would write the kernel to the cache), so a farm worker's
-    first task starts at full speed after the job environment's enter action."""
-    cache = tmp_path / "numba"
+def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> None:
+    """The job's Assemble session entered its environment with an empty ``KernelCache``:
+    ``usdskin warm`` filled it; the bundled example tracked with that cache compiles nothing
+    (it would write the kernel to the cache), so a worker's first task starts at full speed."""
+    cache = job.parent / "kernels"
     env = {"NUMBA_CACHE_DIR": str(cache)}
-    r = run_script("warm", "--jobs", 2, env=env)
-    assert r.code == 0 and "kernels compiled or loaded" in r.err, r.err
     warmed = _cache_files(cache)
     assert any(name.endswith(".nbc") for name in warmed)
     r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
     assert r.code == 0, r.err
     assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
-    again = run_script("warm", env=env)  # a warm worker's enter action only loads
-    assert again.code == 0 and _cache_files(cache) == warmed
+    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
+    assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed

@@ -7,7 +7,9 @@ subcommand, so a worker needs nothing but the installed package:
 ``Usdskin`` (a job environment)
     entered once per worker session: ``usdskin warm`` compiles the tracker's numba kernels
     into numba's cache on all the worker's cores (:mod:`usdskin.kernel_cache`), so a fresh
-    worker's first task does not compile them one by one.
+    worker's first task does not compile them one by one; with the ``KernelCache`` job
+    parameter (a folder on shared storage) the cache is the farm's, compiled by the first
+    worker of the first job and only loaded by every later one.
 ``Vectors`` (only with ``--prediction flow``)
     one task per chunk: ``usdskin vectors SHOT --chunk A:B -o JOBDIR/WORK/vectors``, the
     predictive flow as EXR motion vectors that the Track tasks read.
@@ -165,6 +167,10 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
              "default": ".", "description": "Folder of the clips and outputs (default: the bundle's)."},
             {"name": "Usdskin", "type": "STRING", "default": "usdskin",
              "description": "The usdskin command on the workers."},
+            {"name": "KernelCache", "type": "STRING", "default": "",
+             "description": "A folder every worker can write, where the compiled kernels are kept "
+                            "(NUMBA_CACHE_DIR) so that only the first worker of a farm compiles them; "
+                            "empty: numba's own (beside the installed sources, or the user's cache)."},
         ],
         "jobEnvironments": [{
             "name": "Usdskin",
@@ -172,6 +178,7 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
                            "into numba's cache on every core (usdskin warm), so that no task compiles them "
                            "one after another. A studio may replace it with its own activation (a venv, "
                            "rez or conda environment) that also runs usdskin warm.",
+            "variables": {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"},
             "script": {"actions": {"onEnter": {"command": "{{Param.Usdskin}}", "args": ["warm"]}}},
         }],
         "steps": [
