@@ -10,7 +10,7 @@ import shlex
 import shutil
 
 import pytest
-from conftest import Cli, Tracked
+from conftest import Cli, Tracked, run_script
 from test_cli import assert_one_line_error
 
 from usdskin.errors import EXIT_OK, EXIT_OUTPUT, EXIT_USAGE, UsageError
@@ -79,3 +79,8 @@ def test_the_printed_openjd_hint_is_shell_quoted(cli: Cli, tracked: Tracked, tmp
     argv = shlex.split(command)
     assert argv[:2] == ["openjd", "run"] and argv[2] == str(job / "template.yaml"), argv
     assert os.path.isfile(argv[2])
+
+
+def test_warm_refuses_no_jobs_in_one_line() -> None:
+    r = run_script("warm", "--jobs", 0)
+    assert r.code == 2 and len(r.err.strip().splitlines()) == 1 and "--jobs" in r.err, r.err

@@ -6,10 +6,10 @@ README) before its first frames are tracked at full speed. This module compiles 
 that a default ``usdskin track`` calls, with the argument types it calls them with
 (:data:`KERNELS`), spread over the machine's cores in separate processes; each compiled kernel
 is written to numba's cache (``NUMBA_CACHE_DIR`` when set, else beside the installed sources
-or in the user's cache folder), where the next run loads it in milliseconds. A kernel already
-in the cache is only loaded. A farm job runs it once per worker session, in its environment's
-enter action (:mod:`usdskin.farm`). Kernels a run uses beyond the list (another predictor, a
-refinement pass) still compile on their first call, as before.
+or in the user's cache folder), where the next run loads it in milliseconds (all 25: 0.33 s
+CPU, most of it LLVM's start). A kernel already in the cache is only loaded. A farm job runs
+it once per worker session, in its environment's enter action (:mod:`usdskin.farm`). Kernels
+a run uses beyond the list (another predictor, a refinement pass) compile on their first call.
 
 ``tests/test_farm.py`` checks the list: after ``usdskin warm`` into an empty cache, tracking
 the bundled example writes nothing more to it (regenerate the list with :func:`used_kernels`
@@ -114,7 +114,7 @@ def used_kernels() -> list[tuple[str, str, str]]:
         for name, obj in sorted(vars(sys.modules[module]).items()):
             if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == module:
                 for sig in obj.signatures:
-                    parts = [f"{codes[t.dtype]}[{t.ndim}{'r' if t.readonly else ''}]"
+                    parts = [f"{codes[t.dtype]}[{t.ndim}{'' if t.mutable else 'r'}]"
                              if isinstance(t, types.Array) else codes[t] for t in sig]
                     found.append((module.removeprefix("usdskin."), name, " ".join(parts)))
     return found
