@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(tube scenes)")
     ap.add_argument("--plates-color-space", metavar="NAME",
                     help="exr: plates in this OpenColorIO space ('ARRI LogC3 (EI800)', ACEScct, ...)")
+    ap.add_argument("--reference-offset", type=float, nargs=2, metavar=("MM", "DEG"),
+                    help="write the reference skin off the body by a rigid motion of MM mm and DEG degrees "
+                         "(a scan registered by hand); plates and truth stay those of the skin on the body")
     ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
 
@@ -96,7 +99,7 @@ _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_comp
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
          "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "skel_body",
-         "name", "plates_color_space")
+         "name", "plates_color_space", "reference_offset")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes", "skel_body", "plates_color_space")
+                "motion_cycles", "eyelashes", "skel_body", "plates_color_space", "reference_offset")
 #: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
 SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
@@ -67,6 +67,9 @@ class SceneParams:
     plates_color_space: ``exr`` only: write the plates in this OpenColorIO colour space (for
     example ``ARRI LogC3 (EI800)`` or ``ACEScct``), converted from the rendered linear Rec.709
     through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.colour`).
+    reference_offset: ``(mm, degrees)``: the shot layer's reference skin is written off the
+    body by this rigid motion, as a scan registered by hand would be (the plates and the truth
+    are those of the skin on the body; :func:`.shot_writer.offset_reference`); ``None``: on it.
     """
 
     scene: str = "finger"
@@ -98,6 +101,7 @@ class SceneParams:
     eyelashes: bool = False
     skel_body: str | None = None
     plates_color_space: str | None = None
+    reference_offset: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -143,6 +147,11 @@ class SceneParams:
              "eyelashes need scene eye-region and renderer raycast"),
             (self.plates_color_space is None or self.plate_format == "exr",
              "a plates colour space needs plate format exr"),
+            (self.reference_offset is None
+             or (len(self.reference_offset) == 2 and 0.0 <= self.reference_offset[0] <= 100.0
+                 and 0.0 <= self.reference_offset[1] <= 180.0),
+             f"reference offset must be a distance in [0, 100] mm and an angle in [0, 180] degrees, "
+             f"got {self.reference_offset}"),
         ]
         for ok, message in checks:
             if not ok:
