@@ -22,9 +22,11 @@ from pxr import Sdf, Usd
 
 from usdskin.assemble import assemble_shot
 from usdskin.clips import read_clip_info
+from usdskin.config import PRESETS, preset_eq5_solver
 from usdskin.evaluation import evaluate
 from usdskin.farm import build_template, chunks, validate, work_names
 from usdskin.pipeline import track_chunk, track_shot
+from usdskin.run_record import DEFAULT_LEAD_IN, read_requests, run_fingerprint
 from usdskin.timing import StageTimes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -354,3 +356,27 @@ def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> 
     assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
     again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
     assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed
+
+
+def test_farm_tasks_with_the_paper_preset_track_as_track_does(shot, tmp_path: Path) -> None:
+    """``--preset paper`` picks the paper's Eq. 5 solver for ``track``, for a farm task and for
+    ``assemble`` alike: the chunk's clip carries the fingerprint of a run with that solver, and
+    the stitched layer holds the single run's points."""
+    single, farmed, clips = tmp_path / "single.usda", tmp_path / "farmed.usda", tmp_path / "clips"
+    r = run_script("track", shot.shot, "-o", single, "--preset", "paper", "-q")
+    assert r.code == 0, r.err
+    r = run_script("track", shot.shot, "--chunk", "1001:1005", "--clip-dir", clips, "--preset", "paper")
+    assert r.code == 0, r.err
+    reader, (req,) = read_requests(shot.shot, None, dict(PRESETS["paper"]))
+    info = read_clip_info(str(next(clips.glob("*.usdc"))))
+    assert info is not None
+    assert info.fingerprint == run_fingerprint(reader, req, preset_eq5_solver("paper"), DEFAULT_LEAD_IN)
+    assert info.fingerprint != run_fingerprint(reader, req, preset_eq5_solver("default"), DEFAULT_LEAD_IN)
+    r = run_script("assemble", shot.shot, "--clip-dir", clips, "-o", farmed, "--preset", "paper")
+    assert r.code == 0, r.err
+    a, b = Usd.Stage.Open(str(single)), Usd.Stage.Open(str(farmed))
+    tracked = "/World/Finger/Skin_tracked"
+    for f in range(1001, 1006):
+        pa = np.asarray(a.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
+        pb = np.asarray(b.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
+        assert np.array_equal(pa, pb), f

@@ -16,7 +16,7 @@ import sys
 from collections.abc import Sequence
 
 from ._version import __version__
-from .config import PRESETS
+from .config import PRESETS, preset_eq5_solver
 from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
 from .run_files import WRITTEN, uninterruptible_now
 
@@ -397,7 +397,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
                              "--preview or --clip-frames")
         done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
                            lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
-                           vectors=args.vectors)
+                           eq5_solver=preset_eq5_solver(args.preset), vectors=args.vectors)
         for c in done:
             how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
             print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
@@ -419,7 +419,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         on_frame=on_frame,
         checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
         resume=args.resume,
-        eq5_solver="bfgs" if args.preset == "paper" else "gauss-newton",
+        eq5_solver=preset_eq5_solver(args.preset),
         clip_frames=args.clip_frames,
         vectors=args.vectors,
     )
@@ -461,7 +461,7 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
     summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
                             overrides=_overrides(args),
                             lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
-                            sublayer=not args.no_sublayer)
+                            sublayer=not args.no_sublayer, eq5_solver=preset_eq5_solver(args.preset))
     for r in summary.requests:
         print(f"{r.output_prim}: {r.frames} frames stitched")
     print(f"wrote {summary.output}")

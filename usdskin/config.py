@@ -37,6 +37,14 @@ PRESETS: dict[str, dict[str, object]] = {
 }
 
 
+def preset_eq5_solver(preset: str) -> str:
+    """The Eq. 5 solver of ``preset``: the paper's per-vertex quasi-Newton (``bfgs``) for
+    ``paper``, Gauss-Newton otherwise. Every command that tracks or fingerprints a run
+    (``track``, a farm task, ``assemble``) asks this one function, so a farm job tracks
+    exactly as ``usdskin track`` does with the same preset."""
+    return "bfgs" if preset == "paper" else "gauss-newton"
+
+
 @dataclass(frozen=True)
 class TrackingConfig:
     """Settings of one tracking run.
