@@ -13,7 +13,7 @@ NUMERICAL_CORE = [
     "usdskin.body_view", "usdskin.banded", "usdskin.control_grid", "usdskin.slide_momentum",
     "usdskin.body_map", "usdskin.drift_correction", "usdskin.mesh_registration", "usdskin.tracker",
     "usdskin.flow", "usdskin.plates", "usdskin.texture", "usdskin.image_io", "usdskin.config",
-    "usdskin.frame_quality", "usdskin.checkpoint", "usdskin.timing",
+    "usdskin.frame_quality", "usdskin.checkpoint", "usdskin.timing", "usdskin.lens",
 ]
 
 

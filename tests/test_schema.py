@@ -56,6 +56,8 @@ FALLBACKS = {
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
     "skinTracking:texture": None,
+    "skinTracking:undistortMap": None,
+    "skinTracking:lensDistortion": None,
     "skinTracking:version": None,
     "skinTracking:confidence": None,
     "skinTracking:landmarks:vertexIndices": None,
@@ -72,6 +74,7 @@ ALLOWED_TOKENS = {
     "skinTracking:textureSource": ["attribute", "material", "baked"],
     "skinTracking:prediction": ["body", "flow"],
     "skinTracking:correction": ["mesh", "flow"],
+    "skinTracking:lensDistortion": ["opencvPinhole", "opencvFisheye", "stmap"],
 }
 
 

@@ -38,13 +38,15 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055).astype(np.float32)
 
 
-def read_image(path: str, what: str = "image") -> tuple[np.ndarray, bool]:
+def read_image(path: str, what: str = "image", finite: bool = True) -> tuple[np.ndarray, bool]:
     """Read ``path`` as float32 ``(H, W, C)``; returns ``(pixels, is_scene_linear)``.
 
     Missing, unreadable, truncated or corrupt files raise :class:`MediaError` naming the file.
+    ``finite``: NaN and infinities replaced (:func:`_finite`); False keeps them, for data
+    that must be refused rather than repaired (an STMap).
     """
     pixels, linear, _ = _read(path, what)
-    return _finite(pixels), linear
+    return (_finite(pixels) if finite else pixels), linear
 
 
 def _finite(pixels: np.ndarray) -> np.ndarray:

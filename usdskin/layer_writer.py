@@ -92,6 +92,10 @@ class Provenance:
     flow_params: dict[str, object]
     #: the vertices bound to eyelid-margin control points, when a landmarks model was used
     landmark_vertices: np.ndarray | None = None
+    #: the plates' lens distortion as used (:attr:`usdskin.lens.PlateLens.record`), or None
+    lens: dict[str, object] | None = None
+    #: the STMap that gave it (``skinTracking:undistortMap``), or None
+    undistort_map: Asset | None = None
 
 
 @dataclass
@@ -239,6 +243,15 @@ class SkinLayerWriter:
         if texture is not None:
             attr("texture", t.Asset, Sdf.AssetPath(relative_asset(texture.absolute, self.out_dir)))
         attr("textureSource", t.Token, prov.texture_source)
+        if prov.lens is not None:
+            # the model, and every value used as a key path customData {usdskin: {lens: {...}}}
+            lens = attr("lensDistortion", t.Token, str(prov.lens["model"]))
+            values = {k: Vt.IntArray(list(v)) if isinstance(v, list) else _plain(v)
+                      for k, v in prov.lens.items()}
+            lens.SetCustomDataByKey("usdskin:lens", values)
+        if prov.undistort_map is not None:
+            stmap = relative_asset(prov.undistort_map.absolute, self.out_dir)
+            attr("undistortMap", t.Asset, Sdf.AssetPath(stmap))
         flow = attr("flow", t.Token, config.flow)
         if prov.flow_params:
             # a key path: customData {usdskin: {params: {...}}}, read back with GetCustomDataByKey

@@ -42,7 +42,6 @@ from .layer_writer import (
     default_output_path,
     local_points,
 )
-from .plates import PlateSequence
 from .raster import facing_triangles
 from .refine import refine_skin
 from .run_record import (
@@ -187,7 +186,8 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     backend = flow_backend(cfg)
     cache = None
     if vectors is not None and cfg.prediction == "flow" and backend.dense:
-        cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)))
+        cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)),
+                                     req.plates.lens)
     elif vectors is not None:
         log.info("%s: the motion-vector cache serves only the flow predictor of a dense backend; "
                  "not used (prediction %s, flow %s)", req.prim_path, cfg.prediction, cfg.flow)
@@ -208,7 +208,7 @@ def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: Stage
     """Track ``frames`` in order, reading plates ahead; ``start``: the first of them is the
     request's first frame (the rest pose), else the tracker continues from its state."""
     req = run.req
-    plates = PlateSequence(req.plates.pattern, frames, per_frame=req.plates.per_frame)
+    plates = req.plates.subset(frames)
     stream = plates.iter_read_ahead(times=times)  # decode time on the read-ahead thread
     for k in range(len(frames)):
         f, plate = next(stream)
@@ -405,7 +405,8 @@ def shot_vectors(
         req.plates.check()
         wanted = req.frames if chunk is None else chunk_frames(req, chunk)
         d, r = compute_vectors(backend, req.frames, req.plates.read,
-                               lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted)
+                               lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted,
+                               req.plates.lens)
         done, reused = done + d, reused + r
     return done, reused
 

@@ -3,7 +3,8 @@
 Frame tokens (SHOT_FORMAT.md): ``####`` is the frame zero-padded to the number of ``#``;
 ``%04d`` (printf) and ``$F4`` (Houdini) mean the same; ``$F`` is unpadded. Plates are
 decoded on a background thread a few frames ahead of the tracker, so disk and EXR
-decompression overlap with the flow computation.
+decompression overlap with the flow computation. A sequence shot through a distorting
+lens (:mod:`usdskin.lens`) reads as the ideal pinhole image the shot's camera describes.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 from .errors import MediaError
 from .image_io import image_size, read_grey
+from .lens import PlateLens
 from .timing import StageTimes
 
 _TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
@@ -44,10 +46,12 @@ def frame_path(pattern: str, frame: int) -> str:
 
 class PlateSequence:
     """The plates of ``frames``: from ``pattern`` (an absolute path with a frame token), or
-    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``)."""
+    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``). With a ``lens``,
+    :meth:`read` undistorts each plate (:meth:`read_original` does not)."""
 
     def __init__(
         self, pattern: str | None, frames: list[int], per_frame: dict[int, str] | None = None,
+        lens: PlateLens | None = None,
     ) -> None:
         if per_frame is None:
             if pattern is None or not has_frame_token(pattern):
@@ -59,6 +63,14 @@ class PlateSequence:
         self.pattern = pattern
         self.per_frame = per_frame
         self.frames = list(frames)
+        self.lens = lens
+
+    def subset(self, frames: list[int]) -> PlateSequence:
+        """The same plates (and lens) for ``frames`` only."""
+        return PlateSequence(self.pattern, frames, per_frame=self.per_frame, lens=self.lens)
+
+    def with_lens(self, lens: PlateLens | None) -> PlateSequence:
+        return PlateSequence(self.pattern, self.frames, per_frame=self.per_frame, lens=lens)
 
     def path(self, frame: int) -> str:
         if self.per_frame is not None:
@@ -91,7 +103,12 @@ class PlateSequence:
         return size
 
     def read(self, frame: int) -> np.ndarray:
-        """Display-encoded grey plate ``(H, W)`` float32."""
+        """Display-encoded grey plate ``(H, W)`` float32, undistorted when there is a lens."""
+        plate = self.read_original(frame)
+        return plate if self.lens is None else self.lens.at(frame).undistort(plate)
+
+    def read_original(self, frame: int) -> np.ndarray:
+        """The plate file's own pixels, display-encoded grey ``(H, W)`` float32."""
         return read_grey(self.path(frame), f"plate of frame {frame}")
 
     def iter_read_ahead(

@@ -1,7 +1,8 @@
 """QC images for people who would rather look than read.
 
 For every drawn frame: the plate, the tracked mesh's edges over it (green where the
-vertex was tracked from the plate, orange where it followed the body), and the slide of
+vertex was tracked from the plate, orange where it followed the body; through the
+plates' lens distortion, so they overlay the plates as shot), and the slide of
 a sparse set of vertices as yellow strokes from where the body alone would have carried
 them (the first frame's skin glued to the body) to where the tracker put them, so
 sliding reads at a glance. One contact sheet tiles a dozen frames of the shot.
@@ -51,7 +52,10 @@ def write_preview(result: str, out_dir: str, every: int = 1) -> str:
             corners = reader.body_world(tr.body_path, f)[tr.body_triangles[anchor_tri]]
             glued = np.einsum("nk,nkc->nc", anchor_bary, corners)
             glued_uv, _ = cam.project(glued)
-            plate = tr.plates.read(f)
+            if tr.plates.lens is not None:  # drawn over the plate as shot: re-distorted
+                lens = tr.plates.lens.at(f)
+                uv, glued_uv = lens.to_plate(uv), lens.to_plate(glued_uv)
+            plate = tr.plates.read_original(f)
             img = _draw(plate, uv, vis, tr.edges, glued_uv, pick)
             write_image(os.path.join(out_dir, f"{name}.{f:04d}.png"), img / 255.0)
             if drawn.index(f) in tiles:

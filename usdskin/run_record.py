@@ -95,8 +95,10 @@ def provenance(req: Request) -> Provenance:
     """What the applied schema records of the run that tracked ``req``."""
     # a landmarks model is used whenever one is given (see pipeline._landmark_constraint)
     bound = req.landmark_vertices if req.config.landmarks_model is not None else None
+    lens = req.plates.lens.record if req.plates.lens is not None else None
     return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
-                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound)
+                      req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound,
+                      lens, req.undistort_map)
 
 
 def flow_backend(cfg: TrackingConfig) -> FlowBackend:
@@ -117,6 +119,9 @@ def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer:
             "frames": [r.frames[0], r.frames[-1]],
             "points": len(r.skin.points_local),
             "texture": [tex, file_stat(tex) if tex else None],
+            "lens": r.plates.lens.record if r.plates.lens is not None else None,
+            "undistort map": [file_stat(p) for p in sorted(set(r.plates.lens.lenses.values()))]
+            if r.undistort_map is not None and r.plates.lens is not None else None,
         }
     return {
         "shot": os.path.abspath(reader.path),

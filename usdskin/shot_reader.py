@@ -3,12 +3,15 @@
 A request is a ``UsdGeomMesh`` with ``SkinTrackingAPI`` applied. From it and the prims its
 relationships name, this module reads the reference skin (topology, ``primvars:st``), the
 body (world-space points per frame), the camera (lens and transform per frame), the
-plates (``skinTracking:plates`` or the camera's ``UsdGeomBackPlateAPI`` image) and the
-texture (the attribute, else the bound ``UsdPreviewSurface``'s ``UsdUVTexture``).
+plates (``skinTracking:plates`` or the camera's ``UsdGeomBackPlateAPI`` image), the
+plates' lens distortion (``skinTracking:undistortMap``, else an OpenCV calibration on the
+camera in the ``OmniLensDistortionOpenCv*API`` convention) and the texture (the
+attribute, else the bound ``UsdPreviewSurface``'s ``UsdUVTexture``).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from dataclasses import dataclass
@@ -19,10 +22,17 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
 from .camera import PinholeCamera
 from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
+from .image_io import image_size, read_image
+from .lens import COEFFICIENTS, FISHEYE, PINHOLE, STMAP, Calibration, LensMap, PlateLens, lens_disagreement
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
-from .plates import _TOKEN, PlateSequence
+from .plates import _TOKEN, PlateSequence, frame_path, has_frame_token
+
+log = logging.getLogger("usdskin")
 
 API = "SkinTrackingAPI"
+#: The lens-distortion convention read from the camera (whether or not its schema is registered).
+LENS_NAMESPACE = "omni:lensdistortion"
+LENS_APIS = {"OmniLensDistortionOpenCvPinholeAPI": PINHOLE, "OmniLensDistortionOpenCvFisheyeAPI": FISHEYE}
 ASPECT_TOLERANCE = 1e-3
 #: Longest frame range tracked in one run, and widest frame-number padding of a plate path.
 MAX_FRAMES = 1_000_000
@@ -127,6 +137,8 @@ class Request:
     landmark_vertices: np.ndarray | None = None
     #: the configuration's flow scale was chosen from the plate size (none was given)
     flow_scale_chosen: bool = False
+    #: the STMap authored as ``skinTracking:undistortMap`` (when it gave the lens)
+    undistort_map: Asset | None = None
 
 
 class ShotReader:
@@ -153,6 +165,8 @@ class ShotReader:
         skin = self._skin(prim, frames[0], where)
         body_tris, body_n = self._body_topology(body, frames)
         plates, plates_asset = self._plates(prim, camera, frames, where)
+        lens, stmap = self._lens(prim, str(camera.GetPath()), frames, plates, where)
+        plates = plates.with_lens(lens)
         # an automatic flow scale is chosen, and recorded, from the first plate's header
         chosen = config.flow_scale == AUTO_FLOW_SCALE
         if chosen:
@@ -177,6 +191,7 @@ class ShotReader:
             texture_source=source,
             landmark_vertices=landmarks,
             flow_scale_chosen=chosen,
+            undistort_map=stmap,
         )
 
     def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
@@ -372,6 +387,128 @@ class ShotReader:
                             return asset, "material"
         return None, "baked"
 
+    # ------------------------------------------------------------------ lens
+    def _lens(self, prim: Usd.Prim, camera_path: str, frames: list[int], plates: PlateSequence,
+              where: str) -> tuple[PlateLens | None, Asset | None]:
+        """The plates' lens: the request's STMap, else the camera's calibration, else none.
+
+        Everything a bad lens can get wrong is checked here, before a frame is tracked:
+        the STMap's files and sizes, the calibration's values, its ``imageSize`` against
+        the plates (scaled when the aspect matches) and its intrinsics against the
+        camera's lens attributes (:data:`usdskin.lens.LENS_AGREEMENT`).
+        """
+        attr = prim.GetAttribute("skinTracking:undistortMap")
+        cam_prim = self.stage.GetPrimAtPath(camera_path)
+        if attr and attr.HasAuthoredValue():
+            asset = anchored_asset(attr, Usd.TimeCode.Default())
+            if asset is None:
+                raise ShotError(f"{where}: skinTracking:undistortMap is empty")
+            lens = self._stmap(asset, frames, plates.first_size(), where)
+            if self._calibration(cam_prim, frames[0]) is not None:
+                log.info("%s: the plates are undistorted by skinTracking:undistortMap; the lens calibration "
+                         "on %s is not used", prim.GetPath(), camera_path)
+            return lens, asset
+        cals = {f: self._calibration(cam_prim, f) for f in frames}
+        if all(c is None for c in cals.values()):
+            return None, None
+        size = plates.first_size()
+        keys: dict[int, object] = {}
+        first = cals[frames[0]]
+        assert first is not None
+        for f, cal in cals.items():
+            at = f"{self.path}: camera {camera_path}: {LENS_NAMESPACE}:{first.model} at frame {f}"
+            if cal is None:
+                raise ShotError(f"{at}: no lens calibration (it is authored at frame {frames[0]})")
+            problem = cal.problem()
+            if problem:
+                raise ShotError(f"{at}: {problem}")
+            iw, ih = cal.image_size
+            if (iw, ih) != tuple(size) and abs((size[0] / size[1]) / (iw / ih) - 1.0) > ASPECT_TOLERANCE:
+                raise ShotError(f"{at}: imageSize {iw} x {ih} (aspect {iw / ih:.4f}) contradicts the "
+                                f"{size[0]} x {size[1]} plates (aspect {size[0] / size[1]:.4f})")
+            cam = self.camera(camera_path, f, size)
+            scaled = cal.at_size(size)
+            disagree = lens_disagreement(scaled, cam)
+            if disagree:
+                raise ShotError(f"{at}: {disagree}")
+            keys[f] = (scaled, cam.focal_length, cam.horizontal_aperture, cam.vertical_aperture,
+                       cam.horizontal_aperture_offset, cam.vertical_aperture_offset, cam.width, cam.height)
+        if first.image_size != tuple(size):
+            log.info("%s: the lens calibration of %s is for %d x %d plates; scaled to the %d x %d plates",
+                     prim.GetPath(), camera_path, *first.image_size, *size)
+        record = dict(source=f"{camera_path} {LENS_NAMESPACE}:{first.model}", **first.record())
+        if len({k for k in keys.values()}) > 1:
+            record["animated"] = True
+
+        def build(key: tuple) -> LensMap:
+            cal, f, ha, va, oh, ov, w, h = key
+            return LensMap.from_calibration(cal, PinholeCamera(np.eye(4), f, ha, va, oh, ov, w, h))
+
+        return PlateLens(keys, build, record), None
+
+    def _calibration(self, camera: Usd.Prim, frame: int) -> Calibration | None:
+        """The OpenCV calibration on ``camera`` at ``frame``, or None where none is authored.
+
+        Read by attribute name, so an unregistered ``OmniLensDistortionOpenCv*API`` reads
+        the same; the model is ``omni:lensdistortion:model``, else the applied API's."""
+        t = Usd.TimeCode(frame)
+        where = f"{self.path}: camera {camera.GetPath()}"
+        model_attr = camera.GetAttribute(f"{LENS_NAMESPACE}:model")
+        model = model_attr.Get(t) if model_attr and model_attr.HasValue() else None
+        applied = [LENS_APIS[a] for a in (*camera.GetAppliedSchemas(), *_listed_api_schemas(camera))
+                   if a in LENS_APIS]
+        if not model:
+            if applied:
+                model = applied[0]
+            elif any(a.GetName().startswith(f"{LENS_NAMESPACE}:") and a.HasAuthoredValue()
+                     for a in camera.GetAttributes()):
+                raise ShotError(f"{where}: lens distortion attributes but no {LENS_NAMESPACE}:model")
+            else:
+                return None
+        model = str(model)
+        if model not in COEFFICIENTS:
+            raise ShotError(f"{where}: {LENS_NAMESPACE}:model is {model!r}; usdskin reads "
+                            f"{PINHOLE!r} and {FISHEYE!r} (or author skinTracking:undistortMap)")
+
+        def get(name: str, required: bool) -> object:
+            a = camera.GetAttribute(f"{LENS_NAMESPACE}:{model}:{name}")
+            value = a.Get(t) if a and a.HasValue() else None
+            if value is None and required:
+                raise ShotError(f"{where}: {model} lens calibration has no {LENS_NAMESPACE}:{model}:{name}")
+            return value
+
+        intr = [float(get(n, True)) for n in ("fx", "fy", "cx", "cy")]  # type: ignore[arg-type]
+        coeffs = tuple((n, float(get(n, False) or 0.0)) for n in COEFFICIENTS[model])  # type: ignore[arg-type]
+        size = get("imageSize", True)
+        try:
+            iw, ih = (int(v) for v in size)  # type: ignore[union-attr]
+        except (TypeError, ValueError):
+            raise ShotError(f"{where}: {LENS_NAMESPACE}:{model}:imageSize is {size!r}, not an int2") from None
+        return Calibration(model, *intr, coeffs, (iw, ih))
+
+    def _stmap(self, asset: Asset, frames: list[int], size: tuple[int, int], where: str) -> PlateLens:
+        """The STMap lens: one file, or one per frame through a frame token; every file
+        exists and has the plates' size (headers read now), a single file is read now."""
+        _check_frame_padding(asset.authored, where)
+        paths = {f: frame_path(asset.absolute, f) if has_frame_token(asset.absolute) else asset.absolute
+                 for f in frames}
+        for f in frames if len(set(paths.values())) > 1 else frames[:1]:
+            what = f"{where}: skinTracking:undistortMap of frame {f}"
+            got = image_size(paths[f], what)
+            if got != tuple(size):
+                raise MediaError(f"{what} is {got[0]} x {got[1]}, the plates {size[0]} x {size[1]}: "
+                                 f"{paths[f]}")
+        record: dict[str, object] = dict(source="skinTracking:undistortMap", model=STMAP, map=asset.authored)
+
+        def build(path: str) -> LensMap:
+            return LensMap.from_stmap(read_stmap(path, f"{where}: skinTracking:undistortMap"), size,
+                                      record)
+
+        lens = PlateLens(paths, build, record)
+        if len(set(paths.values())) == 1:
+            lens.at(frames[0])  # a bad single map fails before tracking starts
+        return lens
+
     # ------------------------------------------------------------- per frame
     def camera(self, camera_path: str, frame: int, size: tuple[int, int]) -> PinholeCamera:
         """The camera at ``frame`` imaged onto plates of ``size`` (checks the aspect)."""
@@ -458,6 +595,17 @@ class ShotReader:
         return sorted(paths)
 
 
+def read_stmap(path: str, what: str) -> np.ndarray:
+    """An STMap's first two channels ``(H, W, 2)``, every value finite."""
+    pixels, _ = read_image(path, what, finite=False)
+    if pixels.shape[2] < 2:
+        raise MediaError(f"{what} has {pixels.shape[2]} channel; an STMap needs two (s, t): {path}")
+    st = pixels[..., :2]
+    if not np.all(np.isfinite(st)):
+        raise MediaError(f"{what} holds NaN or infinite values: {path}")
+    return st
+
+
 def _invertible(m: np.ndarray) -> bool:
     """A finite 4×4 whose linear part can be inverted (no zero scale)."""
     if not np.all(np.isfinite(m)):
@@ -541,6 +689,8 @@ class ResultReader(ShotReader):
             camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
             body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
             plates, _ = self._plates(prim, camera, frames, where)
+            lens, _ = self._lens(prim, str(camera.GetPath()), frames, plates, where)
+            plates = plates.with_lens(lens)
             body_tris, _ = self._body_topology(body, frames)
             out.append(
                 TrackedResult(

@@ -17,6 +17,10 @@ like Nuke's motion vectors (``VectorGenerator``, SmartVectors), in plate pixels:
 convention (:mod:`usdskin.flow.base`, ``v`` down). Metadata ``usdskin:flow`` holds the
 backend and its parameters and ``usdskin:plates`` the size and mtime of the plates used;
 an entry whose metadata does not match the run is computed again, not trusted.
+
+Plates shot through a distorting lens (:mod:`usdskin.lens`) are tracked undistorted; their
+vectors are still written on the plate's grid in plate pixels, so that they line up with
+the plates in a compositor, and are mapped back to the undistorted image when read.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..image_io import read_channels, write_channels
+from ..lens import PlateLens
 from .base import FlowBackend
 
 FORWARD = ("forward.u", "forward.v")
@@ -50,10 +55,16 @@ def _from_channels(ch: dict[str, np.ndarray], names: tuple[str, str]) -> np.ndar
     return np.stack([ch[names[0]], -ch[names[1]]], axis=-1).astype(np.float32)
 
 
+def _to_plate(lens: PlateLens | None, flow: np.ndarray, f: int, g: int) -> np.ndarray:
+    return flow if lens is None else lens.at(f).flow_to_plate(flow, lens.at(g))
+
+
 def compute_vectors(backend: FlowBackend, frames: list[int], read: Callable[[int], np.ndarray],
-                    stat: Callable[[int], object], folder: str, wanted: list[int]) -> tuple[int, int]:
+                    stat: Callable[[int], object], folder: str, wanted: list[int],
+                    lens: PlateLens | None = None) -> tuple[int, int]:
     """Write the cache entries of ``wanted`` frames (of the shot's ``frames``); returns
-    ``(computed, reused)``. ``read(f)`` gives the grey plate, ``stat(f)`` its file stat."""
+    ``(computed, reused)``. ``read(f)`` gives the grey plate (undistorted through ``lens``
+    when there is one: the flow is then mapped to plate pixels), ``stat(f)`` its file stat."""
     os.makedirs(folder, exist_ok=True)
     key = flow_key(backend)
     done = reused = 0
@@ -79,9 +90,11 @@ def compute_vectors(backend: FlowBackend, frames: list[int], read: Callable[[int
             continue
         channels: dict[str, np.ndarray] = {}
         if nxt is not None:
-            channels.update(_to_channels(backend.compute(plate(f), plate(nxt)), FORWARD))
+            flow = _to_plate(lens, backend.compute(plate(f), plate(nxt)), f, nxt)
+            channels.update(_to_channels(flow, FORWARD))
         if prv is not None:
-            channels.update(_to_channels(backend.compute(plate(f), plate(prv)), BACKWARD))
+            flow = _to_plate(lens, backend.compute(plate(f), plate(prv)), f, prv)
+            channels.update(_to_channels(flow, BACKWARD))
         write_channels(path, channels, {"usdskin:flow": key, "usdskin:plates": plates})
         done += 1
     return done, reused
@@ -93,13 +106,15 @@ class CachedFlow(FlowBackend):
     The pipeline :meth:`bind`\\ s each plate array to its frame; :meth:`compute` between the
     plates of two neighbouring frames reads the entry (checked against the backend and
     the plates' stats), anything else (a synthesized image, a missing entry) is computed
-    by ``inner``. :attr:`hits` and :attr:`misses` count the answers.
+    by ``inner``. :attr:`hits` and :attr:`misses` count the answers. With a ``lens`` the
+    entries (plate pixels) are mapped to the undistorted images the tracker works on.
     """
 
     def __init__(self, inner: FlowBackend, folder: str, frames: list[int],
-                 stat: Callable[[int], object]) -> None:
+                 stat: Callable[[int], object], lens: PlateLens | None = None) -> None:
         super().__init__()
         self.inner, self.folder, self.frames, self.stat = inner, folder, frames, stat
+        self.lens = lens
         self.name, self.dense, self.uses_initial = inner.name, inner.dense, inner.uses_initial
         self._key = flow_key(inner)
         self._bound: list[tuple[int, np.ndarray]] = []
@@ -127,6 +142,8 @@ class CachedFlow(FlowBackend):
                     flow = _from_channels(got[0], names)
                     if flow.shape[:2] == reference.shape:
                         self.hits += 1
+                        if self.lens is not None:
+                            flow = self.lens.at(fr).flow_from_plate(flow, self.lens.at(fm))
                         return flow
         self.misses += 1
         return self.inner.compute(reference, moving, initial)

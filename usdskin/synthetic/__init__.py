@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 from ..errors import OutputError, UsageError
 from .presets import PRESETS, preset_params
-from .render import PlateRenderer, write_plate
+from .render import PlateRenderer, write_plate, write_stmap
 from .scene import SCENES, Scene, SceneParams, make_scene
 from .skin_texture import make_skin_texture, write_texture
 from .truth import Truth, compute_truth, frames_record, write_truth
@@ -151,7 +151,13 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
 
     shot_path = os.path.join(shot_dir, "shot.usda")
     plates_rel = f"./plates/{p.name}.####.{ext}"
-    write_shot(shot_path, scene, plates_rel, f"./textures/{tex_name}")
+    stmap_rel = None
+    if p.lens_stmap:
+        from .render import stmap
+
+        stmap_rel = f"./lens/{p.name}_stmap.exr"
+        write_stmap(os.path.join(shot_dir, stmap_rel), stmap(scene))
+    write_shot(shot_path, scene, plates_rel, f"./textures/{tex_name}", stmap_rel)
     truth = compute_truth(scene)
     rel = dict(shot_layer="../shot/shot.usda", plates=f"../shot/plates/{p.name}.####.{ext}",
                texture=f"../shot/textures/{tex_name}")

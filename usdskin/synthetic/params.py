@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes")
+                "motion_cycles", "eyelashes", "lens_k1", "lens_stmap")
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,12 @@ class SceneParams:
     half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
     ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
     random every frame around the eyelid margins (:mod:`.eyelid_margins`).
+
+    lens_k1: the plates are shot through a lens with OpenCV's radial ``k1`` (negative:
+    barrel), its intrinsics the camera's, and the calibration is authored on the camera
+    (``OmniLensDistortionOpenCvPinholeAPI``); 0: a pinhole. lens_stmap: also write the
+    lens as a Nuke-style STMap (``shot/lens/<name>_stmap.exr``) and author it as the
+    request's ``skinTracking:undistortMap``. Ray caster only.
     """
 
     scene: str = "finger"
@@ -88,6 +94,8 @@ class SceneParams:
     skin_vertices: int | None = None
     motion_cycles: float | None = None
     eyelashes: bool = False
+    lens_k1: float = 0.0
+    lens_stmap: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -127,6 +135,10 @@ class SceneParams:
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
+            (-1.0 <= self.lens_k1 <= 1.0, f"lens k1 must be in [-1, 1], got {self.lens_k1}"),
+            ((self.lens_k1 == 0 and not self.lens_stmap) or self.renderer == "raycast",
+             "lens distortion needs renderer raycast"),
+            (not self.lens_stmap or self.lens_k1 != 0, "an STMap needs a lens k1 other than 0"),
         ]
         for ok, message in checks:
             if not ok:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 
+import cv2
 import numpy as np
 import OpenImageIO as oiio
 import trimesh
@@ -26,6 +27,7 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from ..camera import PinholeCamera
 from ..errors import OutputError
+from ..lens import PINHOLE, Calibration, LensMap, pinhole_matrix
 from .scene_base import SceneBase
 from .skin_texture import srgb_to_linear
 from .tube import vertex_normals
@@ -67,6 +69,38 @@ def camera_rays(cam: PinholeCamera, uv: np.ndarray) -> tuple[np.ndarray, np.ndar
     rot = cam.camera_to_world[:3, :3]
     d = x[:, None] * rot[:, 0] + y[:, None] * rot[:, 1] - rot[:, 2]
     return np.broadcast_to(cam.center, d.shape), d
+
+
+def lens_calibration(scene: SceneBase) -> Calibration | None:
+    """The lens the plates are shot through (``lens_k1``; intrinsics the camera's), or None."""
+    p = scene.params
+    if p.lens_k1 == 0:
+        return None
+    k = pinhole_matrix(scene.camera(0))
+    coeffs = tuple((n, float(p.lens_k1) if n == "k1" else 0.0)
+                   for n in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4"))
+    return Calibration(PINHOLE, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), coeffs,
+                       (p.width, p.height))
+
+
+def stmap(scene: SceneBase) -> np.ndarray:
+    """The lens as a Nuke STMap ``(H, W, 2)``: per undistorted pixel its normalised plate
+    position ``(s, t)``, ``t`` up."""
+    cal = lens_calibration(scene)
+    assert cal is not None
+    m = LensMap.from_calibration(cal, scene.camera(0))
+    w, h = cal.image_size
+    return np.stack([(m.map_x + 0.5) / w, 1.0 - (m.map_y + 0.5) / h], axis=-1).astype(np.float32)
+
+
+def plate_to_pinhole(cal: Calibration, camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:
+    """Plate positions ``uv (N, 2)`` (top-left corner origin) through the lens ``cal`` to
+    the pinhole image of ``camera``: OpenCV's iterative undistortion, run to convergence."""
+    pts = (np.asarray(uv, np.float64) - 0.5).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    out = cv2.undistortPoints(pts, cal.matrix(), cal.distortion(), R=None, P=pinhole_matrix(camera),
+                              criteria=crit)
+    return out.reshape(-1, 2) + 0.5
 
 
 def _solve_hits(o: np.ndarray, d: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -118,6 +152,7 @@ class PlateRenderer:
         self.corner_params = scene.shape.face_corner_params()
         self.albedo = srgb_to_linear(texture.astype(np.float64) / 255.0).astype(np.float32)
         self.light = light_direction(scene)
+        self.lens = lens_calibration(scene)
 
     def radiance(self, k: int) -> np.ndarray:
         """Noise-free scene-linear image ``(H, W, 3)`` float64 of frame ``k``."""
@@ -138,7 +173,7 @@ class PlateRenderer:
             rr, cc, si, sj = np.meshgrid(np.arange(r0, r1), np.arange(w), sub, sub, indexing="ij")
             jitter = rng.uniform(0.0, 1.0 / kk, size=rr.shape + (2,))
             uv = np.stack([cc + sj + jitter[..., 0], rr + si + jitter[..., 1]], -1).reshape(-1, 2)
-            o, d = camera_rays(cam, uv)
+            o, d = camera_rays(cam, uv if self.lens is None else plate_to_pinhole(self.lens, cam, uv))
             tri = caster.intersects_first(o, d)
             hit = tri >= 0
             colour = np.empty((len(uv), 3))
@@ -208,3 +243,20 @@ def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip"
     out.close()
     if not ok:
         raise OutputError(f"cannot write plate {path}: {out.geterror()}")
+
+
+def write_stmap(path: str, st: np.ndarray) -> None:
+    """Write an STMap ``(H, W, 2)`` as a float EXR with channels R, G (s, t)."""
+    h, w, _ = st.shape
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise OutputError(f"cannot write STMap {path}: {oiio.geterror()}")
+    spec = oiio.ImageSpec(w, h, 2, "float")
+    spec.channelnames = ("R", "G")
+    spec.attribute("compression", "zip")
+    spec.attribute("DateTime", "")
+    ok = out.open(path, spec) and out.write_image(np.ascontiguousarray(st, np.float32))
+    out.close()
+    if not ok:
+        raise OutputError(f"cannot write STMap {path}: {out.geterror()}")

@@ -83,7 +83,8 @@ def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdSh
     return skin, body
 
 
-def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -> None:
+def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str,
+             undistort_map: str | None = None) -> None:
     """Author the SkinTrackingAPI request with explicit types (the schema may be unknown)."""
     prim.AddAppliedSchema("SkinTrackingAPI")
     prim.CreateRelationship("skinTracking:body", custom=False).SetTargets([paths["body"]])
@@ -99,6 +100,27 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str) -
         ("bodyMap", names.Token, "raycast"),
     ):
         prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
+    if undistort_map is not None:
+        prim.CreateAttribute("skinTracking:undistortMap", names.Asset, False, uniform).Set(
+            Sdf.AssetPath(undistort_map))
+
+
+def _lens(cam: UsdGeom.Camera, scene: SceneBase) -> None:
+    """The plates' lens calibration, in the ``OmniLensDistortionOpenCvPinholeAPI`` convention."""
+    from .render import lens_calibration
+
+    cal = lens_calibration(scene)
+    if cal is None:
+        return
+    prim = cam.GetPrim()
+    prim.AddAppliedSchema("OmniLensDistortionOpenCvPinholeAPI")
+    ns = "omni:lensdistortion"
+    prim.CreateAttribute(f"{ns}:model", Sdf.ValueTypeNames.Token, False, Sdf.VariabilityUniform).Set(
+        cal.model)
+    for name, value in (("fx", cal.fx), ("fy", cal.fy), ("cx", cal.cx), ("cy", cal.cy), *cal.coefficients):
+        prim.CreateAttribute(f"{ns}:{cal.model}:{name}", Sdf.ValueTypeNames.Float).Set(float(value))
+    size = prim.CreateAttribute(f"{ns}:{cal.model}:imageSize", Sdf.ValueTypeNames.Int2)
+    size.Set(Gf.Vec2i(*cal.image_size))
 
 
 def _landmark_binding(prim: Usd.Prim, scene: SceneBase) -> None:
@@ -129,10 +151,13 @@ def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
             op.Set(Gf.Matrix4d(scene.camera_to_world(k).T.tolist()), Usd.TimeCode(tc))
     else:
         op.Set(Gf.Matrix4d(c0.camera_to_world.T.tolist()))
+    _lens(cam, scene)
 
 
-def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[str, str]:
-    """Write the shot layer to ``path``; ``plates``, ``texture`` relative to it; prim paths."""
+def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
+               undistort_map: str | None = None) -> dict[str, str]:
+    """Write the shot layer to ``path``; ``plates``, ``texture`` (and the STMap
+    ``undistort_map``) relative to it; prim paths."""
     p = scene.params
     paths = prim_paths(scene)
     stage = Usd.Stage.CreateInMemory()
@@ -186,7 +211,7 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
         pv.Set(Vt.Vec2fArray.FromNumpy(st))
         pv.SetIndices(Vt.IntArray.FromNumpy(scene.skin_face_indices))
     UsdShade.MaterialBindingAPI.Apply(skin.GetPrim()).Bind(skin_mat)
-    _request(skin.GetPrim(), paths, plates, texture)
+    _request(skin.GetPrim(), paths, plates, texture, undistort_map)
     _landmark_binding(skin.GetPrim(), scene)
     _camera(stage, scene, paths["camera"])
     if not stage.GetRootLayer().Export(path):
