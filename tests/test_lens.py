@@ -257,6 +257,88 @@ def test_a_scaled_plate_uses_the_scaled_calibration(barrel, tmp_path) -> None:
     assert np.abs(got - want).max() < 1e-3
 
 
+def _lens_of(shot: str):
+    reader = ResultReader(shot)
+    return reader.read_request(reader.stage.GetPrimAtPath(SKIN)).plates.lens
+
+
+@pytest.mark.parametrize("variant", ["no apiSchemas", "no model attribute"])
+def test_the_calibration_is_read_by_attribute_name(barrel, tmp_path, variant: str) -> None:
+    """The OmniLensDistortion schemas need not be registered: the model token or the
+    applied API's name is enough."""
+    shot = _copy(barrel, tmp_path)
+    _strip_lens(shot)
+    want = _lens_of(shot).at(1001).map_x
+
+    def change(stage: Usd.Stage) -> None:
+        cam = stage.GetPrimAtPath(CAMERA)
+        if variant == "no apiSchemas":
+            cam.ClearMetadata("apiSchemas")
+        else:
+            cam.RemoveProperty("omni:lensdistortion:model")
+
+    ShotCopy(os.path.dirname(os.path.dirname(shot))).edit(change)
+    assert np.array_equal(_lens_of(shot).at(1001).map_x, want)
+
+
+def test_a_fisheye_calibration_on_the_camera(barrel, tmp_path) -> None:
+    shot = _copy(barrel, tmp_path)
+    _strip_lens(shot, calibration_too=True)
+    stage = Usd.Stage.Open(shot)
+    cam = PinholeCamera(np.eye(4), *(float(stage.GetPrimAtPath(CAMERA).GetAttribute(n).Get()) for n in (
+        "focalLength", "horizontalAperture", "verticalAperture", "horizontalApertureOffset",
+        "verticalApertureOffset")), 128, 128)
+    cal = _calibration(cam, FISHEYE, k1=0.04, k2=-0.01, k3=0.002, k4=0.0005)
+
+    def author(stage: Usd.Stage) -> None:
+        prim = stage.GetPrimAtPath(CAMERA)
+        prim.AddAppliedSchema("OmniLensDistortionOpenCvFisheyeAPI")
+        ns = "omni:lensdistortion:opencvFisheye"
+        for name, value in (("fx", cal.fx), ("fy", cal.fy), ("cx", cal.cx), ("cy", cal.cy),
+                            *cal.coefficients):
+            prim.CreateAttribute(f"{ns}:{name}", Sdf.ValueTypeNames.Float).Set(value)
+        prim.CreateAttribute(f"{ns}:imageSize", Sdf.ValueTypeNames.Int2).Set(Gf.Vec2i(128, 128))
+
+    ShotCopy(os.path.dirname(os.path.dirname(shot))).edit(author)
+    lens = _lens_of(shot)
+    assert lens.record["model"] == FISHEYE and lens.record["k4"] == pytest.approx(0.0005)
+    want = LensMap.from_calibration(cal, cam)
+    assert np.abs(lens.at(1003).map_x - want.map_x).max() < 1e-3
+    assert np.abs(lens.at(1003).map_y - want.map_y).max() < 1e-3
+
+
+def test_the_preview_draws_on_the_plate_as_shot(barrel, tmp_path) -> None:
+    """The preview reads the original plate and re-distorts what it draws: its tracked
+    (green) lines lie where the lens puts the tracked points on the plate."""
+    from usdskin.preview import write_preview
+
+    shot = _copy(barrel, tmp_path)
+    out = track_shot(shot, clip_frames=0).output
+    write_preview(out, str(tmp_path / "preview"))
+    inp = oiio.ImageInput.open(str(tmp_path / "preview" / "Skin_tracked.1003.png".replace(
+        "Skin_tracked", "World_Finger_Skin_tracked")))
+    img = inp.read_image(0, 0, 0, 3, oiio.UINT8)
+    inp.close()
+    # a line of the mesh: green (tracked), orange (following the body) or yellow (a slide trail)
+    green = (img[..., 1] > 200) & (img[..., 0] < 120) & (img[..., 2] < 140)
+    line = green | ((img[..., 0] > 200) & (img[..., 2] < 90))
+    reader = ResultReader(out)
+    tr = reader.tracked()[0]
+    pts, _ = reader.points_world(tr.prim_path, 1003)
+    uv, _ = reader.camera(tr.camera_path, 1003, (128, 128)).project(pts)
+    on_plate = tr.plates.lens.at(1003).to_plate(uv)
+
+    # distance (preview pixels, drawn at 2x) from each point to the nearest drawn line pixel
+    far = cv2.distanceTransform((~line).astype(np.uint8), cv2.DIST_L2, 5)
+
+    def distance(points: np.ndarray) -> float:
+        at = np.clip(np.floor(points * 2).astype(int), 0, 255)
+        return float(np.mean(far[at[:, 1], at[:, 0]]))
+
+    assert distance(on_plate) < 0.3, (distance(on_plate), distance(uv))
+    assert distance(on_plate) < 0.5 * distance(uv)
+
+
 def test_vectors_are_in_plate_pixels_and_read_back_undistorted(barrel, tmp_path) -> None:
     """``usdskin vectors`` of a distorted shot writes the tracker's flow (between the
     undistorted plates) on the plate's grid in plate pixels, and the flow predictor

@@ -153,6 +153,7 @@ class PlateRenderer:
         self.albedo = srgb_to_linear(texture.astype(np.float64) / 255.0).astype(np.float32)
         self.light = light_direction(scene)
         self.lens = lens_calibration(scene)
+        self._through_lens: dict[int, np.ndarray] = {}  # row chunk -> its samples' pinhole positions
 
     def radiance(self, k: int) -> np.ndarray:
         """Noise-free scene-linear image ``(H, W, 3)`` float64 of frame ``k``."""
@@ -173,7 +174,12 @@ class PlateRenderer:
             rr, cc, si, sj = np.meshgrid(np.arange(r0, r1), np.arange(w), sub, sub, indexing="ij")
             jitter = rng.uniform(0.0, 1.0 / kk, size=rr.shape + (2,))
             uv = np.stack([cc + sj + jitter[..., 0], rr + si + jitter[..., 1]], -1).reshape(-1, 2)
-            o, d = camera_rays(cam, uv if self.lens is None else plate_to_pinhole(self.lens, cam, uv))
+            ray_uv = uv
+            if self.lens is not None:  # the same samples and intrinsics every frame: undistorted once
+                if r0 not in self._through_lens:
+                    self._through_lens[r0] = plate_to_pinhole(self.lens, cam, uv)
+                ray_uv = self._through_lens[r0]
+            o, d = camera_rays(cam, ray_uv)
             tri = caster.intersects_first(o, d)
             hit = tri >= 0
             colour = np.empty((len(uv), 3))
