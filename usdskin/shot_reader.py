@@ -408,13 +408,12 @@ class ShotReader:
                 log.info("%s: the plates are undistorted by skinTracking:undistortMap; the lens calibration "
                          "on %s is not used", prim.GetPath(), camera_path)
             return lens, asset
-        cals = {f: self._calibration(cam_prim, f) for f in frames}
-        if all(c is None for c in cals.values()):
+        first = self._calibration(cam_prim, frames[0])
+        if first is None:  # no lens attributes (whether a lens is authored does not vary in time)
             return None, None
+        cals = {frames[0]: first, **{f: self._calibration(cam_prim, f) for f in frames[1:]}}
         size = plates.first_size()
         keys: dict[int, object] = {}
-        first = cals[frames[0]]
-        assert first is not None
         for f, cal in cals.items():
             at = f"{self.path}: camera {camera_path}: {LENS_NAMESPACE}:{first.model} at frame {f}"
             if cal is None:
