@@ -392,6 +392,14 @@ def _stmap_nan(c: ShotCopy) -> None:
     out.close()
 
 
+def _stmap_one_channel(c: ShotCopy) -> None:
+    path = os.path.join(c.folder, "lens", "finger-flexing_stmap.exr")
+    out = oiio.ImageOutput.create(path)
+    out.open(path, oiio.ImageSpec(128, 128, 1, "float"))
+    out.write_image(np.zeros((128, 128, 1), np.float32))
+    out.close()
+
+
 BAD = {
     "NaN focal length": (_set("fx", float("nan")), True, EXIT_SHOT,
                          (CAMERA, "fx", "not finite", "frame 1001")),
@@ -407,6 +415,8 @@ BAD = {
                       EXIT_MEDIA, (SKIN, "undistortMap", "not found")),
     "STMap of another size": (_stmap_size, False, EXIT_MEDIA, (SKIN, "undistortMap", "64 x 64", "128 x 128")),
     "STMap with NaN": (_stmap_nan, False, EXIT_MEDIA, (SKIN, "undistortMap", "NaN")),
+    "STMap of one channel": (_stmap_one_channel, False, EXIT_MEDIA,
+                             (SKIN, "undistortMap", "1 channel(s), 2")),
 }
 
 
