@@ -174,6 +174,8 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)
     rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
+    if req.body_deformation:
+        log.info("%s: body %s: %s", req.prim_path, req.body_path, req.body_deformation)
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)
     _check_on_body(reader, req, body0, rest)
     texture = _texture(req, cameras[first], rest, req.plates.read(first))
@@ -366,7 +368,7 @@ def _check_on_body(reader: ShotReader, req: Request, body: BodySurface, rest: np
 
 def _texture(req: Request, camera, rest: np.ndarray, first_plate: np.ndarray) -> Texture:
     if req.texture_asset is not None:
-        return load_texture(req.texture_asset.absolute)
+        return load_texture(req.texture_asset.absolute, req.texture_space)
     tris = req.skin.triangulation.triangles
     uv, depth = camera.project(rest)
     front = facing_triangles(uv, tris, np.ones(len(uv), bool))  # the tracker's own paint test

@@ -16,6 +16,7 @@ import re
 import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +24,9 @@ from .errors import MediaError
 from .image_io import image_size, read_grey
 from .lens import PlateLens
 from .timing import StageTimes
+
+if TYPE_CHECKING:
+    from .colour import ColourSpace
 
 _TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
 
@@ -56,12 +60,13 @@ def frame_path(pattern: str, frame: int) -> str:
 
 class PlateSequence:
     """The plates of ``frames``: from ``pattern`` (an absolute path with a frame token), or
-    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``). With a ``lens``,
-    :meth:`read` undistorts each plate (:meth:`read_original` does not)."""
+    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``); ``space``: their colour
+    space when the shot or the first plate names one (:mod:`usdskin.colour`). With a
+    ``lens``, :meth:`read` undistorts each plate (:meth:`read_original` does not)."""
 
     def __init__(
         self, pattern: str | None, frames: list[int], per_frame: dict[int, str] | None = None,
-        lens: PlateLens | None = None,
+        space: ColourSpace | None = None, lens: PlateLens | None = None,
     ) -> None:
         if per_frame is None:
             if pattern is None or not has_frame_token(pattern):
@@ -73,14 +78,15 @@ class PlateSequence:
         self.pattern = pattern
         self.per_frame = per_frame
         self.frames = list(frames)
+        self.space = space
         self.lens = lens
 
     def subset(self, frames: list[int]) -> PlateSequence:
-        """The same plates (and lens) for ``frames`` only."""
-        return PlateSequence(self.pattern, frames, per_frame=self.per_frame, lens=self.lens)
+        """The same plates (colour space and lens) for ``frames`` only."""
+        return PlateSequence(self.pattern, frames, per_frame=self.per_frame, space=self.space, lens=self.lens)
 
     def with_lens(self, lens: PlateLens | None) -> PlateSequence:
-        return PlateSequence(self.pattern, self.frames, per_frame=self.per_frame, lens=lens)
+        return PlateSequence(self.pattern, self.frames, per_frame=self.per_frame, space=self.space, lens=lens)
 
     def path(self, frame: int) -> str:
         if self.per_frame is not None:
@@ -119,7 +125,7 @@ class PlateSequence:
 
     def read_original(self, frame: int) -> np.ndarray:
         """The plate file's own pixels, display-encoded grey ``(H, W)`` float32."""
-        return read_grey(self.path(frame), f"plate of frame {frame}")
+        return read_grey(self.path(frame), f"plate of frame {frame}", self.space)
 
     def iter_read_ahead(
         self, read_ahead: int = 3, times: StageTimes | None = None

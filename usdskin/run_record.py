@@ -98,7 +98,8 @@ def provenance(req: Request) -> Provenance:
     lens = req.plates.lens.record if req.plates.lens is not None else None
     return Provenance(req.config, req.frames, req.body_path, req.camera_path, req.plates_asset,
                       req.texture_asset, req.texture_source, get_backend(req.config.flow).params(), bound,
-                      lens, req.undistort_map)
+                      plates_space=req.plates.space, texture_space=req.texture_space,
+                      lens=lens, undistort_map=req.undistort_map)
 
 
 def flow_backend(cfg: TrackingConfig) -> FlowBackend:
@@ -123,6 +124,10 @@ def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer:
             "undistort map": [file_stat(p) for p in sorted(set(r.plates.lens.lenses.values()))]
             if r.undistort_map is not None and r.plates.lens is not None else None,
         }
+        named = (("plates", r.plates.space), ("texture", r.texture_space))
+        spaces = {k: dataclasses.asdict(s) for k, s in named if s is not None}
+        if spaces:  # a changed $OCIO changes the pixels the tracker reads
+            reqs[r.prim_path]["colour spaces"] = spaces
     return {
         "shot": os.path.abspath(reader.path),
         "shot layers": {p: sha256_file(p) for p in reader.layer_files()},

@@ -11,6 +11,12 @@ Layout (``<Group>`` is ``Finger``, ``Arm``, ``Hand`` or ``Face``)::
       /Looks/BodyMaterial   UsdPreviewSurface, constant colour
       /Camera               perspective, xformOp:transform (time-sampled with camera motion)
 
+With ``skel_body`` the body is a UsdSkel rig (:mod:`.rig`) instead of a point cache:
+``<Group>`` is a ``SkelRoot``, ``<Group>/Skeleton`` a joint chain along the tube driven by
+``<Group>/Skeleton/Animation`` (time-sampled translations, rotations, scales), and
+``Body`` holds the rest points with ``SkelBindingAPI`` (two joints a point, the skinning
+method asked for).
+
 The ``SkinTrackingAPI`` request is authored with ``AddAppliedSchema`` and explicitly
 typed attributes, so the layer is the same whether or not the schema plugin is
 registered in this process. Asset paths are relative to the layer.
@@ -19,9 +25,10 @@ registered in this process. Asset paths are relative to the layer.
 from __future__ import annotations
 
 import numpy as np
-from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 from ..errors import OutputError
+from .rig import joint_frames, make_rig, quaternions, rest_points
 from .scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
@@ -83,7 +90,7 @@ def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdSh
     return skin, body
 
 
-def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str,
+def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, space: str | None,
              undistort_map: str | None = None) -> None:
     """Author the SkinTrackingAPI request with explicit types (the schema may be unknown)."""
     prim.AddAppliedSchema("SkinTrackingAPI")
@@ -100,6 +107,8 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str,
         ("bodyMap", names.Token, "raycast"),
     ):
         prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
+    if space is not None:
+        prim.CreateAttribute("skinTracking:platesColorSpace", names.String, False, uniform).Set(space)
     if undistort_map is not None:
         prim.CreateAttribute("skinTracking:undistortMap", names.Asset, False, uniform).Set(
             Sdf.AssetPath(undistort_map))
@@ -154,6 +163,40 @@ def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
     _lens(cam, scene)
 
 
+def _skel_body(stage: Usd.Stage, scene: SceneBase, paths: dict[str, str], body: UsdGeom.Mesh) -> None:
+    """Author the body as a UsdSkel rig: skeleton, animation and the body's binding."""
+    rig = make_rig(scene)
+    skel = UsdSkel.Skeleton.Define(stage, f"{paths['group']}/Skeleton")
+    joints = Vt.TokenArray(rig.names)
+    skel.CreateJointsAttr(joints)
+    bind = rig.bind
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in bind]))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in rig.local(bind)]))
+    anim = UsdSkel.Animation.Define(stage, f"{paths['group']}/Skeleton/Animation")
+    anim.CreateJointsAttr(joints)
+    t_attr, r_attr, s_attr = (anim.CreateTranslationsAttr(), anim.CreateRotationsAttr(),
+                              anim.CreateScalesAttr())
+    s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * len(rig.names)))
+    for k, tc in enumerate(scene.time_codes):
+        local = rig.local(joint_frames(scene, rig, k))
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(local[:, :3, 3], np.float32)),
+                   Usd.TimeCode(tc))
+        q = quaternions(local[:, :3, :3])
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z)) for w, x, y, z in q]),
+                   Usd.TimeCode(tc))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    rest = rest_points(scene)
+    body.CreatePointsAttr(_points(rest))
+    body.CreateExtentAttr(_extent(rest))
+    binding = UsdSkel.BindingAPI.Apply(body.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    n = rig.indices.shape[1]
+    binding.CreateJointIndicesPrimvar(False, n).Set(Vt.IntArray.FromNumpy(rig.indices.reshape(-1)))
+    binding.CreateJointWeightsPrimvar(False, n).Set(Vt.FloatArray.FromNumpy(rig.weights.reshape(-1)))
+    binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    binding.CreateSkinningMethodAttr(scene.params.skel_body)
+
+
 def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
                undistort_map: str | None = None) -> dict[str, str]:
     """Write the shot layer to ``path``; ``plates``, ``texture`` (and the STMap
@@ -170,7 +213,8 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
     world = UsdGeom.Xform.Define(stage, "/World")
     Usd.ModelAPI(world.GetPrim()).SetKind(Kind.Tokens.assembly)
     stage.SetDefaultPrim(world.GetPrim())
-    group = UsdGeom.Xform.Define(stage, paths["group"])
+    group_schema = UsdSkel.Root if p.skel_body else UsdGeom.Xform
+    group = group_schema.Define(stage, paths["group"])
     Usd.ModelAPI(group.GetPrim()).SetKind(Kind.Tokens.component)
     group.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Vec3d(*scene.parent_translate))
     group.AddRotateYOp(UsdGeom.XformOp.PrecisionDouble).Set(scene.parent_rotate_y_deg)
@@ -183,11 +227,14 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
     body.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
     body.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     body.CreateDisplayColorAttr([Gf.Vec3f(*BODY_RGB)])
-    pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
-    for k, tc in enumerate(scene.time_codes):
-        v = scene.body_local(k)
-        pts_attr.Set(_points(v), Usd.TimeCode(tc))
-        ext_attr.Set(_extent(v), Usd.TimeCode(tc))
+    if p.skel_body:
+        _skel_body(stage, scene, paths, body)
+    else:
+        pts_attr, ext_attr = body.CreatePointsAttr(), body.CreateExtentAttr()
+        for k, tc in enumerate(scene.time_codes):
+            v = scene.body_local(k)
+            pts_attr.Set(_points(v), Usd.TimeCode(tc))
+            ext_attr.Set(_extent(v), Usd.TimeCode(tc))
     UsdShade.MaterialBindingAPI.Apply(body.GetPrim()).Bind(body_mat)
 
     skin = UsdGeom.Mesh.Define(stage, paths["skin"])
@@ -211,7 +258,7 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
         pv.Set(Vt.Vec2fArray.FromNumpy(st))
         pv.SetIndices(Vt.IntArray.FromNumpy(scene.skin_face_indices))
     UsdShade.MaterialBindingAPI.Apply(skin.GetPrim()).Bind(skin_mat)
-    _request(skin.GetPrim(), paths, plates, texture, undistort_map)
+    _request(skin.GetPrim(), paths, plates, texture, p.plates_color_space, undistort_map)
     _landmark_binding(skin.GetPrim(), scene)
     _camera(stage, scene, paths["camera"])
     if not stage.GetRootLayer().Export(path):
