@@ -19,10 +19,11 @@ import numpy as np
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 
 from ._version import __version__
-from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
+from .clips import FrameSample, discard_staged, export_layer, frame_values, move_staged, reanchor, stitch
 from .colour import ColourSpace
 from .config import TrackingConfig
 from .errors import OutputError
+from .run_files import WRITTEN, remove_if_empty, temp_path, uninterruptible
 from .shot_reader import API, Asset, usd_diagnostics
 
 log = logging.getLogger("usdskin")
@@ -158,6 +159,7 @@ class SkinLayerWriter:
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         self._clipped: list[str] = []  # prims whose samples are in value clips
         self.staged: list[tuple[str, str]] = []  # (staged, final) clip paths, moved at commit
+        self.made_folders: list[str] = []  # clip folders this run made: removed on failure if left empty
         self._copy_stage_metadata()
 
     def _copy_stage_metadata(self) -> None:
@@ -385,14 +387,14 @@ class SkinLayerWriter:
         self.layer.subLayerPaths.clear()
         if self.sublayer:
             self.layer.subLayerPaths.append(relative_asset(self.shot_path, self.out_dir))
-        base, ext = os.path.splitext(self.out_path)
-        tmp = os.path.join(self.out_dir, f".{os.path.basename(base)}.tmp-{os.getpid()}{ext}")
+        tmp = temp_path(self.out_path)
         try:
-            if not self.layer.Export(tmp):
-                raise OutputError(f"cannot write output {self.out_path}")
-            move_staged(self.staged)
-            self.staged = []
-            os.replace(tmp, self.out_path)
+            export_layer(self.layer, tmp, self.out_path)
+            with uninterruptible():
+                move_staged(self.staged)
+                self.staged = []
+                os.replace(tmp, self.out_path)
+                WRITTEN.append(self.out_path)
         except OSError as exc:
             raise OutputError(f"cannot write output {self.out_path}: {exc.strerror or exc}") from None
         finally:
@@ -405,6 +407,8 @@ class SkinLayerWriter:
         """A failed run: remove the clips staged for this output (nothing else was written)."""
         discard_staged(self.staged)
         self.staged = []
+        for folder in reversed(self.made_folders):
+            remove_if_empty(folder)
 
 
 def _alignment_record(record: dict[str, object]) -> dict[str, object]:
