@@ -63,6 +63,34 @@ def read_image(path: str, what: str = "image") -> tuple[np.ndarray, bool]:
     return _finite(pixels), linear
 
 
+def read_data(path: str, what: str, count: int) -> np.ndarray:
+    """The first ``count`` channels of an image that holds data, not a picture (an STMap):
+    float32 ``(H, W, count)`` as stored, framed to the display window like a plate, with
+    no colour handling and every NaN kept (data is refused, not repaired)."""
+    inp = _open(path, what)
+    try:
+        spec = inp.spec()
+        if spec.nchannels < count:
+            raise MediaError(f"{what} has {spec.nchannels} channel(s), {count} needed: {path}")
+        _check_memory(spec, list(range(count)), path, what)
+        pixels = inp.read_image(0, 0, 0, count, oiio.FLOAT)
+        if pixels is None or inp.has_error:
+            raise MediaError(f"{what} truncated or corrupt: {path}: {_last_error(inp)}")
+    finally:
+        inp.close()
+    return _frame(np.asarray(pixels, np.float32).reshape(spec.height, spec.width, count), spec)
+
+
+def data_size(path: str, what: str) -> tuple[int, int]:
+    """``(width, height)`` of a data image's frame (its display window), from its header."""
+    inp = _open(path, what)
+    try:
+        spec = inp.spec()
+        return int(spec.full_width), int(spec.full_height)
+    finally:
+        inp.close()
+
+
 def _finite(pixels: np.ndarray) -> np.ndarray:
     """NaN as 0, +inf as 1, -inf as 0 (a renderer's stray sample must not poison the flow)."""
     if np.all(np.isfinite(pixels)):

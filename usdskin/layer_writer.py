@@ -123,6 +123,10 @@ class Provenance:
     #: what the registration step did to a reference off the body
     #: (:meth:`usdskin.reference_alignment.ReferenceAlignment.record`), else ``None``
     reference_alignment: dict[str, object] | None = None
+    #: the plates' lens distortion as used (:attr:`usdskin.lens.PlateLens.record`), or None
+    lens: dict[str, object] | None = None
+    #: the STMap that gave it (``skinTracking:undistortMap``), or None
+    undistort_map: Asset | None = None
 
 
 @dataclass
@@ -295,6 +299,15 @@ class SkinLayerWriter:
         if texture is not None:
             attr("texture", t.Asset, Sdf.AssetPath(relative_asset(texture.absolute, self.out_dir)))
         attr("textureSource", t.Token, prov.texture_source)
+        if prov.lens is not None:
+            # the model, and every value used as a key path customData {usdskin: {lens: {...}}}
+            lens = attr("lensDistortion", t.Token, str(prov.lens["model"]))
+            values = {k: Vt.IntArray(list(v)) if isinstance(v, list) else _plain(v)
+                      for k, v in prov.lens.items()}
+            lens.SetCustomDataByKey("usdskin:lens", values)
+        if prov.undistort_map is not None:
+            stmap = relative_asset(prov.undistort_map.absolute, self.out_dir)
+            attr("undistortMap", t.Asset, Sdf.AssetPath(stmap))
         spaces = (("platesColorSpace", prov.plates_space), ("textureColorSpace", prov.texture_space))
         for name, space in spaces:
             if space is not None:

@@ -83,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="about this many reference skin vertices (e.g. 50000 for the speed benchmark)")
     ap.add_argument("--eyelashes", action=argparse.BooleanOptionalAction, default=None,
                     help="eye-region, ray caster: eyelashes over the eyelid margins, re-drawn every frame")
+    ap.add_argument("--lens-k1", type=float,
+                    help="plates through a lens with this OpenCV radial k1 (negative: barrel), "
+                         "the calibration on the camera")
+    ap.add_argument("--lens-stmap", action=argparse.BooleanOptionalAction, default=None,
+                    help="also write the lens as an STMap, the request's skinTracking:undistortMap")
     ap.add_argument("--skel-body", choices=SKINNING_METHODS,
                     help="write the body as a UsdSkel rig skinned this way instead of a point cache "
                          "(tube scenes)")
@@ -99,7 +104,7 @@ _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_comp
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
          "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "skel_body",
-         "name", "plates_color_space", "reference_offset")
+         "name", "plates_color_space", "reference_offset", "lens_k1", "lens_stmap")
 
 
 def main(argv: list[str] | None = None) -> int:
