@@ -155,7 +155,11 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
     truth = compute_truth(scene)
     rel = dict(shot_layer="../shot/shot.usda", plates=f"../shot/plates/{p.name}.####.{ext}",
                texture=f"../shot/textures/{tex_name}")
-    record = frames_record(scene, truth, rel, _DESCRIPTIONS[p.scene], render, prim_paths(scene))
+    description = _DESCRIPTIONS[p.scene]
+    if p.lid_slide_mm is not None:
+        description += (f" This blink is fast: the upper lid's slide window spans the globe from "
+                        f"cheek to brow and carries the skin down by up to {p.lid_slide_mm:g} mm.")
+    record = frames_record(scene, truth, rel, description, render, prim_paths(scene))
     write_truth(truth_dir, truth, record)
     if p.scene == "eye-region":
         from .eyelid_margins import write_margin_truth

@@ -82,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="about this many reference skin vertices (e.g. 50000 for the speed benchmark)")
     ap.add_argument("--eyelashes", action=argparse.BooleanOptionalAction, default=None,
                     help="eye-region, ray caster: eyelashes over the eyelid margins, re-drawn every frame")
+    ap.add_argument("--lid-slide-mm", type=float,
+                    help="eye-region: the upper lid's largest slide, mm (a fast blink)")
+    ap.add_argument("--view-scale", type=float,
+                    help="factor on the camera's distance (1: the scene's framing)")
     ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
 
@@ -89,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
 _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_compression", "renderer",
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
-         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "name")
+         "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes",
+         "lid_slide_mm", "view_scale", "name")
 
 
 def main(argv: list[str] | None = None) -> int:

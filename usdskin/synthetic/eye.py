@@ -8,9 +8,12 @@ body mesh is the regular grid of that chart, rounded to float32 like the tube's.
 
 During a blink the upper-lid skin slides down over the globe (about 2 mm at the lid's
 centre, less towards the corners, drifting a little towards the nose) and the lower-lid
-skin slides up (under 1 mm). The slide is two :class:`~.slide.SkinSlide` windows along
-``y`` with a non-periodic first coordinate, so it inverts in closed form like the
-tubes'. Numpy only; conventions are :mod:`.scene_base`'s.
+skin slides up (under 1 mm). A fast blink (``lid_slide_mm``) slides the upper lid further,
+over a window that spans the globe from cheek to brow (5.7 cm), so that all of the skin
+moves down and the lower lid's own slide comes on top of it: 9.6 mm at the centre
+compresses the skin at most 3-fold at the cheek and stretches it 1.7-fold at the brow.
+The slide is two :class:`~.slide.SkinSlide` windows along ``y`` with a non-periodic first
+coordinate, so it inverts in closed form like the tubes'. Numpy only; conventions are :mod:`.scene_base`'s.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ _PRESET = dict(
     socket_depth=0.75, socket_size=(1.55, 1.05), brow=0.45, blend=0.08,
     skin_x=(-1.9, 1.9), skin_y=(-1.5, 1.8), cell=0.12,
     upper=dict(window=(-0.7, 2.1), stretch=-0.22, drift=0.03),
+    upper_wide=(-2.4, 3.3),
     lower=dict(window=(-1.9, -0.75), stretch=0.25),
     blink=(0.1, 0.9), view_box=(3.0, 1.8),
     parent_translate=(2.0, 15.0, 1.0), parent_rotate_y_deg=-12.0,
@@ -154,9 +158,13 @@ class EyeScene(SceneBase):
         self.shape = HeightfieldShape(*pre["half_extent"], int(n_x), int(n_y), self.height)
         sc = params.slide_scale
         up, lo = pre["upper"], pre["lower"]
-        self.slide = EyelidSlide(
-            _window(up["window"], jit(up["stretch"]) * sc, jit(up["drift"]) * sc),
-            _window(lo["window"], jit(lo["stretch"]) * sc))
+        window, stretch, drift = up["window"], jit(up["stretch"]) * sc, jit(up["drift"]) * sc
+        if params.lid_slide_mm is not None:
+            # the largest slide of a window is |stretch| span / 4 (at its centre, x = 0)
+            window = pre["upper_wide"]
+            stretch = -0.4 * params.lid_slide_mm / (window[1] - window[0]) * sc
+        self.slide = EyelidSlide(_window(window, stretch, drift),
+                                 _window(lo["window"], jit(lo["stretch"]) * sc))
         self.parent_translate = tuple(float(v) for v in pre["parent_translate"])
         self.parent_rotate_y_deg = float(pre["parent_rotate_y_deg"])
         ext = (pre["skin_x"][1] - pre["skin_x"][0], pre["skin_y"][1] - pre["skin_y"][0])

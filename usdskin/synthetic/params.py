@@ -24,7 +24,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes")
+                "motion_cycles", "eyelashes", "lid_slide_mm", "view_scale")
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,12 @@ class SceneParams:
     half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
     ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
     random every frame around the eyelid margins (:mod:`.eyelid_margins`).
+    lid_slide_mm: ``eye-region`` only: the upper lid's largest slide on the chart (mm, at
+    full closure; ``None`` for the scene's ~1.5 mm). The lid's slide window then spans the
+    globe from cheek to brow, so a fast blink of up to 12 mm keeps the skin's compression
+    moderate (:mod:`.eye`). view_scale: factor on the camera's distance from what it
+    frames (1 = the scene's framing; 1.33 shows about 1.33 times as much, at 1.33 times
+    the mm per px).
     """
 
     scene: str = "finger"
@@ -88,6 +94,8 @@ class SceneParams:
     skin_vertices: int | None = None
     motion_cycles: float | None = None
     eyelashes: bool = False
+    lid_slide_mm: float | None = None
+    view_scale: float = 1.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -127,6 +135,11 @@ class SceneParams:
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
+            (self.lid_slide_mm is None or (self.scene == "eye-region" and self.lid_slide_mm > 0
+                                           and self.lid_slide_mm * self.slide_scale <= 12.0),
+             f"lid slide needs scene eye-region and lid slide x slide scale in (0, 12] mm, got "
+             f"{self.lid_slide_mm} mm x {self.slide_scale} for scene {self.scene}"),
+            (0.25 <= self.view_scale <= 4.0, f"view scale must be in [0.25, 4], got {self.view_scale}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -43,6 +43,24 @@ PRESETS: dict[str, tuple[dict, str]] = {
         "the finger-flexing scene over 240 frames: four and a half flex-and-return cycles, "
         "to measure drift (frame 25 and the last frame are both near full flexion)",
     ),
+    "eye-blink-fast": (
+        dict(scene="eye-region", width=1024, height=768, frames=24, lid_slide_mm=9.6,
+             view_scale=1.33, name="eye-blink-fast", **_OUTSIDE),
+        "the eye region with a fast blink: the upper-lid skin slides 9.6 mm down over the fixed "
+        "globe and back within 19 frames, up to ~16 px a frame at ~0.1 mm per px; 1024 x 768",
+    ),
+    "finger-far": (
+        dict(scene="finger-flexing", width=1024, height=1024, frames=25, slide_scale=2.0,
+             name="finger-far", **_OUTSIDE),
+        "the finger-flexing scene with twice its slide (~6 mm): the accumulated slide passes "
+        "30 px (RMS) by the last frame",
+    ),
+    "oscillation": (
+        dict(scene="finger-flexing", width=512, height=512, frames=240, motion_cycles=10,
+             body_motion_scale=0.0, slide_scale=1.2, name="oscillation", **_OUTSIDE),
+        "the finger-flexing skin sliding ~3 mm back and forth ten times over the still, "
+        "straight finger, 240 frames at 512 x 512 (frame 25 and the last are both at rest)",
+    ),
 }
 
 

@@ -239,7 +239,7 @@ class SceneBase:
         pre = self._pre
         az = math.radians(pre["camera_azimuth_deg"])
         el = math.radians(pre["camera_elevation_deg"])
-        dist = self._distance
+        dist = self._distance * self.params.view_scale
         if self.params.camera_motion:
             d_az, d_el, dolly = pre.get("camera_orbit", (10.0, 5.0, 0.08))
             m = float(ease(k / (self.params.frames - 1)))
