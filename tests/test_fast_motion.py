@@ -8,11 +8,14 @@ with fewer frames per cycle. One tiny shot is written and read back through its 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from usdskin.errors import UsageError
-from usdskin.synthetic import SceneParams, make_scene, make_shot, preset_params
+from usdskin.synthetic import SceneParams, make_scene, preset_params
+from usdskin.synthetic.__main__ import main as synthetic_main
 from usdskin.synthetic.slide_stats import count_cycles, main, slide_stats, slide_stats_of_folder
 from usdskin.synthetic.truth import compute_truth, skin_mm_per_px
 
@@ -100,13 +103,21 @@ def test_oscillation_goes_back_and_forth_ten_times_over_a_still_body():
 
 
 def test_slide_stats_of_a_written_shot_and_its_command(tmp_path, capsys):
-    files = make_shot(tmp_path / "blink", preset="eye-blink-fast", width=128, height=96, frames=6,
-                      renderer="raycast", texture_source="procedural", supersample=1,
-                      body_resolution=(40, 30), skin_vertices=150, texture_width=256)
-    s = slide_stats_of_folder(files.truth)
+    out = tmp_path / "blink"
+    assert synthetic_main(["--preset", "eye-blink-fast", "--out", str(out), "--width", "128",
+                           "--height", "96", "--frames", "6", "--renderer", "raycast", "--texture",
+                           "procedural", "--fast", "--body-resolution", "40", "30",
+                           "--skin-vertices", "150", "--texture-width", "256"]) == 0
+    capsys.readouterr()
+    with open(out / "truth" / "frames.json") as fh:
+        meta = json.load(fh)
+    g = meta["generator"]["params"]
+    assert (g["lid_slide_mm"], g["view_scale"], g["name"]) == (9.6, 1.33, "eye-blink-fast")
+    assert "fast" in meta["description"]
+    s = slide_stats_of_folder(str(out / "truth"))
     assert s.step_max_px.shape == (6,) and s.step_max_px[0] == 0.0
     assert s.cycles == 1 and s.slide_max_px.max() > 5.0  # ~100 px at 1024 / 8
-    assert main([files.truth]) == 0
+    assert main([str(out / "truth")]) == 0
     assert "max per-frame slide step" in capsys.readouterr().out
     assert main([str(tmp_path / "nothing")]) == UsageError.exit_code
     assert "not a truth folder" in capsys.readouterr().err
