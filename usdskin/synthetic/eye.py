@@ -13,7 +13,8 @@ over a window that spans the globe from cheek to brow (5.7 cm), so that all of t
 moves down and the lower lid's own slide comes on top of it: 9.6 mm at the centre
 compresses the skin at most 3-fold at the cheek and stretches it 1.7-fold at the brow.
 The slide is two :class:`~.slide.SkinSlide` windows along ``y`` with a non-periodic first
-coordinate, so it inverts in closed form like the tubes'. Numpy only; conventions are :mod:`.scene_base`'s.
+coordinate, so it inverts in closed form like the tubes'. Numpy only; conventions are
+:mod:`.scene_base`'s.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ PRESETS: dict[str, tuple[dict, str]] = {
         dict(scene="eye-region", width=1024, height=768, frames=24, lid_slide_mm=9.6,
              view_scale=1.33, name="eye-blink-fast", **_OUTSIDE),
         "the eye region with a fast blink: the upper-lid skin slides 9.6 mm down over the fixed "
-        "globe and back within 19 frames, up to ~16 px a frame at ~0.1 mm per px; 1024 x 768",
+        "globe and back within about 18 frames, up to ~18 px a frame at ~0.1 mm per px; 1024 x 768",
     ),
     "finger-far": (
         dict(scene="finger-flexing", width=1024, height=1024, frames=25, slide_scale=2.0,
