@@ -1,17 +1,21 @@
 """Plate sequences: frame tokens, existence checks up front, and read-ahead decoding.
 
 Frame tokens (SHOT_FORMAT.md): ``####`` is the frame zero-padded to the number of ``#``;
-``%04d`` (printf) and ``$F4`` (Houdini) mean the same; ``$F`` is unpadded. Plates are
+``%04d`` (printf) and ``$F4`` (Houdini) mean the same; ``$F`` is unpadded. Only the file
+name carries tokens: folders such as ``take#2/``, ``grade_100%d/`` or ``$FX_elements/``
+are taken as they are written. Plates are
 decoded on a background thread a few frames ahead of the tracker, so disk and EXR
 decompression overlap with the flow computation.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,15 +23,24 @@ from .errors import MediaError
 from .image_io import image_size, read_grey
 from .timing import StageTimes
 
+if TYPE_CHECKING:
+    from .colour import ColourSpace
+
 _TOKEN = re.compile(r"#+|%0?(\d*)d|\$F(\d*)")
 
 
+def frame_tokens(pattern: str) -> Iterator[re.Match[str]]:
+    """The frame tokens of ``pattern``'s file name (its folders carry none), matched
+    against the file name alone."""
+    return _TOKEN.finditer(os.path.basename(pattern))
+
+
 def has_frame_token(pattern: str) -> bool:
-    return _TOKEN.search(pattern) is not None
+    return next(frame_tokens(pattern), None) is not None
 
 
 def frame_path(pattern: str, frame: int) -> str:
-    """The file of ``frame`` in ``pattern`` (every token in the pattern is replaced)."""
+    """The file of ``frame`` in ``pattern`` (every token in its file name is replaced)."""
 
     def sub(m: re.Match[str]) -> str:
         tok = m.group(0)
@@ -39,15 +52,18 @@ def frame_path(pattern: str, frame: int) -> str:
             width = int(m.group(2) or 0)
         return f"{frame:0{width}d}" if frame >= 0 else f"-{-frame:0{width}d}"
 
-    return _TOKEN.sub(sub, pattern)
+    folder, name = os.path.split(pattern)
+    return os.path.join(folder, _TOKEN.sub(sub, name))
 
 
 class PlateSequence:
     """The plates of ``frames``: from ``pattern`` (an absolute path with a frame token), or
-    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``)."""
+    from ``per_frame`` paths (a time-sampled ``backPlate:*:image``); ``space``: their colour
+    space when the shot or the first plate names one (:mod:`usdskin.colour`)."""
 
     def __init__(
         self, pattern: str | None, frames: list[int], per_frame: dict[int, str] | None = None,
+        space: ColourSpace | None = None,
     ) -> None:
         if per_frame is None:
             if pattern is None or not has_frame_token(pattern):
@@ -59,6 +75,7 @@ class PlateSequence:
         self.pattern = pattern
         self.per_frame = per_frame
         self.frames = list(frames)
+        self.space = space
 
     def path(self, frame: int) -> str:
         if self.per_frame is not None:
@@ -92,7 +109,7 @@ class PlateSequence:
 
     def read(self, frame: int) -> np.ndarray:
         """Display-encoded grey plate ``(H, W)`` float32."""
-        return read_grey(self.path(frame), f"plate of frame {frame}")
+        return read_grey(self.path(frame), f"plate of frame {frame}", self.space)
 
     def iter_read_ahead(
         self, read_ahead: int = 3, times: StageTimes | None = None
