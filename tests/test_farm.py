@@ -69,7 +69,10 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for s in sessions:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
-    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
+        assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
+    # the Assemble session with a kernel cache of its own, empty: its environment compiles into it
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies",
+                        "-p", f"KernelCache={jobdir.parent / 'kernels'}"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
     return jobdir
@@ -214,6 +217,9 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     assert track["parameterSpace"]["taskParameterDefinitions"][2]["range"] == [
         "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
+    [environment] = t["jobEnvironments"]
+    assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
+    assert environment["variables"] == {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"}
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
@@ -329,3 +335,22 @@ def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -
     track_shot(SHOT, moved, overrides=flow, vectors=cache)
     shifted = np.asarray(_attr(moved, "points").Get(1005))
     assert not np.array_equal(np.asarray(points[live].Get(1005)), shifted)
+
+
+def _cache_files(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> None:
+    """The job's Assemble session entered its environment with an empty ``KernelCache``:
+    ``usdskin warm`` filled it; the bundled example tracked with that cache compiles nothing
+    (it would write the kernel to the cache), so a worker's first task starts at full speed."""
+    cache = job.parent / "kernels"
+    env = {"NUMBA_CACHE_DIR": str(cache)}
+    warmed = _cache_files(cache)
+    assert any(name.endswith(".nbc") for name in warmed)
+    r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
+    assert r.code == 0, r.err
+    assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
+    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
+    assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed

@@ -24,7 +24,10 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes", "plates_color_space", "lid_slide_mm", "view_scale")
+                "motion_cycles", "eyelashes", "skel_body", "plates_color_space", "reference_offset",
+                "lid_slide_mm", "view_scale")
+#: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
+SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
 
 @dataclass(frozen=True)
@@ -58,10 +61,16 @@ class SceneParams:
     one ramp from the first pose to the last, else this many flex-and-return cycles (a
     half cycle ends flexed; for ``eye-region``, this many blinks). eyelashes:
     ``eye-region`` with the ray caster only: draw a margin line and eyelashes re-drawn at
-    random every frame around the eyelid margins (:mod:`.eyelid_margins`).
+    random every frame around the eyelid margins (:mod:`.eyelid_margins`). skel_body:
+    ``None`` writes the body as a point cache; a skinning method of
+    :data:`SKINNING_METHODS` writes it as a UsdSkel rig skinned that way (tube scenes; plates
+    and truth are those of the analytic body, which the rig reproduces, :mod:`.rig`).
     plates_color_space: ``exr`` only: write the plates in this OpenColorIO colour space (for
     example ``ARRI LogC3 (EI800)`` or ``ACEScct``), converted from the rendered linear Rec.709
     through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.colour`).
+    reference_offset: ``(mm, degrees)``: the shot layer's reference skin is written off the
+    body by this rigid motion, as a scan registered by hand would be (the plates and the truth
+    are those of the skin on the body; :func:`.shot_writer.offset_reference`); ``None``: on it.
     lid_slide_mm: ``eye-region`` only: the upper lid's largest slide on the chart (mm, at
     full closure; ``None`` for the scene's ~1.5 mm). The lid's slide window then spans the
     globe from cheek to brow, so a fast blink of up to 12 mm keeps the skin's compression
@@ -97,7 +106,9 @@ class SceneParams:
     skin_vertices: int | None = None
     motion_cycles: float | None = None
     eyelashes: bool = False
+    skel_body: str | None = None
     plates_color_space: str | None = None
+    reference_offset: tuple[float, float] | None = None
     lid_slide_mm: float | None = None
     view_scale: float = 1.0
 
@@ -137,10 +148,19 @@ class SceneParams:
              f"skin vertices must be in 16..2000000, got {self.skin_vertices}"),
             (self.motion_cycles is None or 0.5 <= self.motion_cycles <= 1000,
              f"motion cycles must be in [0.5, 1000], got {self.motion_cycles}"),
+            (self.skel_body is None or (self.skel_body in SKINNING_METHODS
+                                        and self.scene != "eye-region"),
+             f"skel body {self.skel_body!r} needs a tube scene and one of "
+             f"{', '.join(SKINNING_METHODS)}"),
             (not self.eyelashes or (self.scene == "eye-region" and self.renderer == "raycast"),
              "eyelashes need scene eye-region and renderer raycast"),
             (self.plates_color_space is None or self.plate_format == "exr",
              "a plates colour space needs plate format exr"),
+            (self.reference_offset is None
+             or (len(self.reference_offset) == 2 and 0.0 <= self.reference_offset[0] <= 100.0
+                 and 0.0 <= self.reference_offset[1] <= 180.0),
+             f"reference offset must be a distance in [0, 100] mm and an angle in [0, 180] degrees, "
+             f"got {self.reference_offset}"),
             (self.lid_slide_mm is None or (self.scene == "eye-region" and self.lid_slide_mm > 0
                                            and self.lid_slide_mm * self.slide_scale <= 12.0),
              f"lid slide needs scene eye-region and lid slide x slide scale in (0, 12] mm, got "
