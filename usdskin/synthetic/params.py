@@ -25,7 +25,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
                 "motion_cycles", "eyelashes", "skel_body", "plates_color_space", "reference_offset",
-                "lens_k1", "lens_stmap")
+                "lens_k1", "lens_stmap", "lid_slide_mm", "view_scale")
 #: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
 SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
@@ -77,6 +77,12 @@ class SceneParams:
     (``OmniLensDistortionOpenCvPinholeAPI``); 0: a pinhole. lens_stmap: also write the
     lens as a Nuke-style STMap (``shot/lens/<name>_stmap.exr``) and author it as the
     request's ``skinTracking:undistortMap``. Ray caster only.
+    lid_slide_mm: ``eye-region`` only: the upper lid's largest slide on the chart (mm, at
+    full closure; ``None`` for the scene's ~1.5 mm). The lid's slide window then spans the
+    globe from cheek to brow, so a fast blink of up to 12 mm keeps the skin's compression
+    moderate (:mod:`.eye`). view_scale: factor on the camera's distance from what it
+    frames (1 = the scene's framing; 1.33 shows about 1.33 times as much, at 1.33 times
+    the mm per px).
     """
 
     scene: str = "finger"
@@ -111,6 +117,8 @@ class SceneParams:
     reference_offset: tuple[float, float] | None = None
     lens_k1: float = 0.0
     lens_stmap: bool = False
+    lid_slide_mm: float | None = None
+    view_scale: float = 1.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -165,6 +173,11 @@ class SceneParams:
             ((self.lens_k1 == 0 and not self.lens_stmap) or self.renderer == "raycast",
              "lens distortion needs renderer raycast"),
             (not self.lens_stmap or self.lens_k1 != 0, "an STMap needs a lens k1 other than 0"),
+            (self.lid_slide_mm is None or (self.scene == "eye-region" and self.lid_slide_mm > 0
+                                           and self.lid_slide_mm * self.slide_scale <= 12.0),
+             f"lid slide needs scene eye-region and lid slide x slide scale in (0, 12] mm, got "
+             f"{self.lid_slide_mm} mm x {self.slide_scale} for scene {self.scene}"),
+            (0.25 <= self.view_scale <= 4.0, f"view scale must be in [0.25, 4], got {self.view_scale}"),
         ]
         for ok, message in checks:
             if not ok:
