@@ -275,3 +275,5 @@ def write_stmap(path: str, st: np.ndarray) -> None:
     out.close()
     if not ok:
         raise OutputError(f"cannot write STMap {path}: {out.geterror()}")
+    if not ok:
+        raise OutputError(f"cannot write STMap {path}: {out.geterror()}")
