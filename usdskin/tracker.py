@@ -31,6 +31,7 @@ from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
+from .registration_pyramid import capture_levels
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
 from .slide_momentum import SlideMomentum
 from .timing import StageTimes
@@ -208,9 +209,13 @@ class SkinTracker:
                 with times("warp"):
                     return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
 
-            for _ in range(self.config.correction_iterations):
+            # the first iteration starts on the coarse levels: a frame's slide may be far from the
+            # prediction (registration_pyramid.py); the later ones start where it ended
+            first = dataclasses.replace(settings, coarse_levels=capture_levels(*rplate.shape[::-1]))
+            for it in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
-                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible, settings, jac)
+                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible,
+                                                     first if it == 0 else settings, jac)
                 uv_new = uv_new / px_scale
                 # the registration's own time, without the warps it asked for
                 times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
