@@ -19,7 +19,9 @@ bounding box. On a dense skin (the usual case) the unknowns live on an atlas lat
 (:mod:`usdskin.control_grid`): the normal equations are summed per cell in one compiled
 loop and factorised directly once per call, and every later pass is inverse
 compositional: one compiled read of the plate where the slide so far puts each pixel of
-``I*`` and one back-substitution. The last pass also gives the :class:`Fit` the frame
+``I*`` and one back-substitution. With ``coarse_levels`` the lattice is first registered on
+halved images (:mod:`usdskin.registration_pyramid`), so that a slide of many pixels a frame is
+found. The last pass also gives the :class:`Fit` the frame
 guard scores the frame by. On a coarse mesh (one unknown per vertex) the pixel terms are
 summed per triangle (``bincount``) into a sparse pattern fixed by the mesh, later passes
 move the first pass's ``I*`` by the displacement so far (one ``cv2.remap``), and the
