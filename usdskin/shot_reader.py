@@ -20,10 +20,12 @@ import numpy as np
 from pxr import Pcp, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from .camera import PinholeCamera
+from .colour import ColourSpace, plate_space, texture_space
 from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
 from .plates import PlateSequence, frame_tokens
+from .skinned_body import SkinnedBody, check_deformers
 
 API = "SkinTrackingAPI"
 ASPECT_TOLERANCE = 1e-3
@@ -170,6 +172,10 @@ class Request:
     landmark_vertices: np.ndarray | None = None
     #: the configuration's flow scale was chosen from the plate size (none was given)
     flow_scale_chosen: bool = False
+    #: how the body's points are deformed beyond USD's composition ("" for a point cache)
+    body_deformation: str = ""
+    #: the texture's colour space when one is named (``sourceColorSpace`` or the file's tag)
+    texture_space: ColourSpace | None = None
 
 
 class ShotReader:
@@ -178,6 +184,8 @@ class ShotReader:
     def __init__(self, path: str) -> None:
         self.path = path
         self.stage = open_stage(path)
+        #: body path -> its UsdSkel evaluation, or None for a point cache (read once)
+        self._skinned: dict[str, SkinnedBody | None] = {}
 
     # --------------------------------------------------------------- requests
     def read_request(self, prim: Usd.Prim, overrides: dict[str, object] | None = None) -> Request:
@@ -200,7 +208,7 @@ class ShotReader:
         chosen = config.flow_scale == AUTO_FLOW_SCALE
         if chosen:
             config = config.at_plate_size(*plates.first_size())
-        texture, source = self._texture(prim, where)
+        texture, source, texture_colour = self._texture(prim, where)
         landmarks = self._landmark_vertices(prim, len(skin.points_local), where)
         if config.landmarks_model is not None and landmarks is None:
             raise ShotError(f"{where}: a landmarks model is given but skinTracking:landmarks:vertexIndices "
@@ -220,6 +228,9 @@ class ShotReader:
             texture_source=source,
             landmark_vertices=landmarks,
             flow_scale_chosen=chosen,
+            texture_space=texture_colour,
+            body_deformation=self._skinned[str(body.GetPath())].describe()
+            if self._skinned.get(str(body.GetPath())) else "",
         )
 
     def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
@@ -362,6 +373,8 @@ class ShotReader:
         first = pts_attr.Get(Usd.TimeCode(frames[0]))
         if first is None or len(first) == 0:
             raise ShotError(f"{where}: body mesh has no points at frame {frames[0]}")
+        skinned = SkinnedBody(body, frames, where) if check_deformers(body, where) else None
+        self._skinned[str(body.GetPath())] = skinned
         counts_attr, idx_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
         counts = np.array(counts_attr.Get(Usd.TimeCode(frames[0])) or [], np.int64)
         indices = np.array(idx_attr.Get(Usd.TimeCode(frames[0])) or [], np.int64)
@@ -377,6 +390,13 @@ class ShotReader:
 
     # ---------------------------------------------------------------- assets
     def _plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
+        seq, asset = self._plate_files(prim, camera, frames, where)
+        space = prim.GetAttribute("skinTracking:platesColorSpace")
+        authored = str(space.Get() or "") if space and space.HasAuthoredValue() else None
+        seq.space = plate_space(authored, seq.path(frames[0]), where)
+        return seq, asset
+
+    def _plate_files(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
         attr = prim.GetAttribute("skinTracking:plates")
         if attr and attr.HasAuthoredValue():
             asset = anchored_asset(attr, Usd.TimeCode.Default())
@@ -405,13 +425,32 @@ class ShotReader:
             f"on {camera.GetPath()}"
         )
 
-    def _texture(self, prim: Usd.Prim, where: str) -> tuple[Asset | None, str]:
+    def _texture(self, prim: Usd.Prim, where: str) -> tuple[Asset | None, str, ColourSpace | None]:
+        """The texture, where it came from, and its colour space: the ``sourceColorSpace`` of
+        the bound ``UsdUVTexture`` that reads the file (whichever property named it), else
+        the file's own tag (:func:`usdskin.colour.texture_space`)."""
+        shaders = self._uv_textures(prim)
         attr = prim.GetAttribute("skinTracking:texture")
+        asset, source = None, "baked"
         if attr and attr.HasAuthoredValue():
             asset = anchored_asset(attr, Usd.TimeCode.Default())
-            if asset is not None:
-                return asset, "attribute"
+            source = "attribute" if asset is not None else source
+        if asset is None and shaders:
+            asset, source = shaders[0][1], "material"
+        if asset is None:
+            return None, "baked", None
+        shader = next((sh for sh, a in shaders if a.absolute == asset.absolute), None)
+        token = None
+        if shader is not None:
+            inp = shader.GetInput("sourceColorSpace")
+            token = str(inp.Get() or "") if inp and inp.GetAttr().HasAuthoredValue() else None
+        name = f"{self.path}: {shader.GetPath() if shader is not None else prim.GetPath()}"
+        return asset, source, texture_space(token, asset.absolute, name)
+
+    def _uv_textures(self, prim: Usd.Prim) -> list[tuple[UsdShade.Shader, Asset]]:
+        """The ``UsdUVTexture`` shaders of the material bound to ``prim`` that name a file."""
         mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+        found = []
         if mat:
             for p in Usd.PrimRange(mat.GetPrim()):
                 sh = UsdShade.Shader(p)
@@ -420,8 +459,8 @@ class ShotReader:
                     if inp and inp.GetAttr().HasAuthoredValue():
                         asset = anchored_asset(inp.GetAttr(), Usd.TimeCode.Default())
                         if asset is not None:
-                            return asset, "material"
-        return None, "baked"
+                            found.append((sh, asset))
+        return found
 
     # ------------------------------------------------------------- per frame
     def camera(self, camera_path: str, frame: int, size: tuple[int, int]) -> PinholeCamera:
@@ -471,21 +510,30 @@ class ShotReader:
         )
 
     def body_points(self, req: Request, frame: int) -> np.ndarray:
-        """World-space body points ``(Nb, 3)`` at ``frame``."""
-        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(req.body_path))
+        """World-space body points ``(Nb, 3)`` at ``frame`` (skinned by UsdSkel when bound)."""
+        return self._body_world(req.body_path, frame, req.body_point_count)
+
+    def _body_world(self, body_path: str, frame: int, count: int) -> np.ndarray:
+        """World points of the body at ``frame``: its composed points, or UsdSkel's skinning
+        of them (:mod:`.skinned_body`) when the body is bound to a skeleton."""
+        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path))
         t = Usd.TimeCode(frame)
-        pts = mesh.GetPointsAttr().Get(t)
-        where = f"{self.path}: body {req.body_path}"
-        if pts is None or len(pts) != req.body_point_count:
-            n = 0 if pts is None else len(pts)
-            raise ShotError(
-                f"{where}: has {n} points at frame {frame}, {req.body_point_count} at the first frame "
-                "(topology changed)"
-            )
-        p = np.array(pts, np.float64)
+        where = f"{self.path}: body {body_path}"
+        skinned = self._skinned.get(body_path)
+        if skinned is not None:
+            p, to_world = skinned.points(frame)
+        else:
+            pts = mesh.GetPointsAttr().Get(t)
+            if pts is None or len(pts) != count:
+                n = 0 if pts is None else len(pts)
+                raise ShotError(
+                    f"{where}: has {n} points at frame {frame}, {count} at the first frame "
+                    "(topology changed)"
+                )
+            p, to_world = np.array(pts, np.float64), mesh.ComputeLocalToWorldTransform(t)
         if not np.all(np.isfinite(p)):
             raise ShotError(f"{where}: NaN or infinite points at frame {frame}")
-        m = gf_to_np(mesh.ComputeLocalToWorldTransform(t))
+        m = gf_to_np(to_world)
         return p @ m[:3, :3].T + m[:3, 3]
 
     def skin_to_world(self, req: Request, frame: int) -> np.ndarray:
@@ -612,12 +660,10 @@ class ResultReader(ShotReader):
         return out
 
     def body_world(self, body_path: str, frame: int) -> np.ndarray:
-        """World-space points ``(Nb, 3)`` of the body mesh at ``frame``."""
-        mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path))
-        t = Usd.TimeCode(frame)
-        p = np.array(mesh.GetPointsAttr().Get(t), np.float64)
-        m = gf_to_np(mesh.ComputeLocalToWorldTransform(t))
-        return p @ m[:3, :3].T + m[:3, 3]
+        """World-space points ``(Nb, 3)`` of the body mesh at ``frame`` (skinned when bound;
+        :meth:`tracked` reads the body first)."""
+        pts = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path)).GetPointsAttr().Get(Usd.TimeCode(frame))
+        return self._body_world(body_path, frame, 0 if pts is None else len(pts))
 
     def points_world(self, prim_path: str, frame: int) -> tuple[np.ndarray, np.ndarray | None]:
         """World points ``(N, 3)`` and per-vertex visibility ``(N,)`` (or None) at ``frame``."""
