@@ -39,6 +39,7 @@ import cv2
 import numba
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg
 
 from . import registration_pyramid as pyramid
 from .control_grid import BlockPattern, ControlGrid, LatticeSystem
@@ -49,6 +50,9 @@ from .raster import mix_corners, mix_vertices
 MIN_CELLS_ACROSS = 20
 #: Random probes for the trace estimate of the significance test.
 _PROBES = 8
+#: The rest start is kept at a node only where it leaves at most this share of the squared
+#: residual the other starts leave: a slow slide's noise must not pull it back to rest.
+REST_MARGIN = 0.3
 #: Relative residual at which the conjugate-gradient solves stop.
 _CG_TOL = 1e-3
 _CG_MAXITER = 500
@@ -166,6 +170,7 @@ class MeshRegistrar:
     def register(
         self, synthesize: Callable[[np.ndarray], Synthesized], plate: np.ndarray, uv: np.ndarray,
         active: np.ndarray, settings: MeshRegistration, tangent_jacobian: np.ndarray | None = None,
+        rest: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Refine vertex positions ``uv (N, 2)`` so the warped atlas matches ``plate``.
 
@@ -176,6 +181,11 @@ class MeshRegistrar:
         grazing angle, whose image motion says little about its slide, is held by its
         neighbours instead of being flung along the surface. Returns ``(uv (N, 2),
         has_data (N,) bool)``, the second marking vertices with image data under them.
+
+        ``rest (N, 2)``, with ``settings.coarse_levels``: the pixels where the skin would be
+        without any slide (its rest place on the body). The coarsest level then starts from
+        ``uv`` and from ``rest`` too, each lattice node keeping the one it fits better: skin
+        that slid far and returns to rest within a frame (a blink opening) is found from there.
         """
         n = self.n
         uv0 = np.asarray(uv, np.float64)
@@ -224,8 +234,9 @@ class MeshRegistrar:
             ref0 = masked_normalize(image0, mask, settings.normalize_sigma, weight)
             coarse = functools.partial(pyramid.coarse_levels, grid, image0, plate_crop, mask,
                                        levels=levels, sigma=settings.normalize_sigma)
+            back = _node_slide(grid, jac, rest - uv0, active) if rest is not None and levels else None
             return self._register_on_lattice(grid, ref0, mov, pix, tri, beta, jac, uv0, active,
-                                             settings, levels_mean, coarse if levels else None)
+                                             settings, levels_mean, coarse if levels else None, back)
         verts = self.triangles[tri]
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         traces = None  # tr((H+R)⁻¹H) and tr(((H+R)⁻¹H)²), estimated on the first pass
@@ -318,7 +329,7 @@ class MeshRegistrar:
         self, grid: ControlGrid, ref0: np.ndarray, mov: np.ndarray, pix: np.ndarray,
         tri: np.ndarray, beta: np.ndarray, jac: np.ndarray, uv0: np.ndarray, active: np.ndarray,
         settings: MeshRegistration, levels: tuple[float, float],
-        coarse: Callable[..., list[pyramid.Level]] | None = None,
+        coarse: Callable[..., list[pyramid.Level]] | None = None, rest: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`register`'s passes with the slide on the atlas lattice, inverse compositional.
 
@@ -331,7 +342,8 @@ class MeshRegistrar:
         ``coarse(pix=, texel=, pixel_jac=)``, when given, makes the coarse levels
         (:func:`usdskin.registration_pyramid.coarse_levels`): they are registered first, each
         from the slide of the one before, and their slide is the full-resolution passes'
-        start where it lowers the cost there by more than fitting noise would.
+        start where it lowers the cost there by more than fitting noise would. ``rest (K, 2)``:
+        the node slide back to the skin's rest place, the coarsest level's second start.
         """
         n = self.n
         texel = mix_corners(tri, beta, self.corner_texel)
@@ -343,7 +355,8 @@ class MeshRegistrar:
         if coarse is not None:
             for lev in coarse(pix=pix, texel=texel, pixel_jac=pixel_jac):
                 start, _, _ = self._lattice_passes(grid, lev, settings, start, chosen=True)
-        total, r, system = self._lattice_passes(grid, fine, settings, start, chosen=coarse is None)
+        total, r, system = self._lattice_passes(grid, fine, settings, start, chosen=coarse is None,
+                                                also=rest if coarse is not None else None)
         self.last_fit = _fit(fine.template, r, levels)
         uv = uv0.copy()
         add_slide(uv, jac, grid.to_vertices @ total, active)
@@ -352,6 +365,7 @@ class MeshRegistrar:
     @staticmethod
     def _lattice_passes(
         grid: ControlGrid, lev: pyramid.Level, settings: MeshRegistration, start: np.ndarray, chosen: bool,
+        also: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, LatticeSystem]:
         """Gauss-Newton passes on one level from the node slide ``start (K, 2)``.
 
@@ -372,22 +386,53 @@ class MeshRegistrar:
             hz = system.solve(system.data_matrix @ z)
             traces = (float(np.mean(np.sum(z * hz, axis=0))), float(np.mean(np.sum(hz * hz, axis=0))))
         zero = np.zeros((grid.nodes, 2))
-        if not np.any(start) or (not chosen and _reach(grid, lev, start) < pyramid.NEGLIGIBLE_PX):
-            return (*_passes(grid, lev, system, traces, settings, zero, r, rhs), system)
-        r_start, rhs_start = grid.chord_residual(lev.samples, start, lev.pixel_jac, lev.centres, lev.mov,
-                                                 lev.template, lev.grad)
-        far, r_far = _passes(grid, lev, system, traces, settings, start.copy(), r_start, rhs_start)
         if chosen:
-            return far, r_far, system
+            if not np.any(start):
+                return (*_passes(grid, lev, system, traces, settings, zero, r, rhs), system)
+            r_start, rhs_start = grid.chord_residual(lev.samples, start, lev.pixel_jac, lev.centres, lev.mov,
+                                                     lev.template, lev.grad)
+            return (*_passes(grid, lev, system, traces, settings, start.copy(), r_start, rhs_start), system)
+        starts = [(s, margin) for s, margin in ((start, 1.0), (also, REST_MARGIN)) if s is not None
+                  and np.any(s) and _reach(grid, lev, s) >= pyramid.NEGLIGIBLE_PX]
         near, r_near = _passes(grid, lev, system, traces, settings, zero, r, rhs)
-        apart = grid.node_sums(lev.samples, _motion(grid, lev, far - near) - pyramid.NEGLIGIBLE_PX) > 0
-        better = apart & (grid.node_sums(lev.samples, r_near * r_near - r_far * r_far) > 0)
-        if not better.any():
+        if not starts:
             return near, r_near, system
-        total = np.where(better[:, None], far, near)
+        total, cost, moved = near, grid.node_sums(lev.samples, r_near * r_near), False
+        for s, margin in starts:
+            r_s, rhs_s = grid.chord_residual(lev.samples, s, lev.pixel_jac, lev.centres, lev.mov,
+                                             lev.template, lev.grad)
+            if margin < 1.0 and not np.any(grid.node_sums(lev.samples, r_s * r_s) < cost):
+                continue  # the rest start fits no node better than what the others found: not run
+            far, r_far = _passes(grid, lev, system, traces, settings, s.copy(), r_s, rhs_s)
+            apart = grid.node_sums(lev.samples, _motion(grid, lev, far - near) - pyramid.NEGLIGIBLE_PX) > 0
+            far_cost = grid.node_sums(lev.samples, r_far * r_far)
+            better = apart & (far_cost < margin * cost)
+            if better.any():
+                total = np.where(better[:, None], far, total)
+                cost = np.where(better, far_cost, cost)
+                moved = True
+        if not moved:
+            return near, r_near, system
         r, _ = grid.chord_residual(lev.samples, total, lev.pixel_jac, lev.centres, lev.mov, lev.template,
                                    lev.grad)
         return total, r, system
+
+
+def _node_slide(grid: ControlGrid, jac: np.ndarray, shift: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``(K, 2)``: the lattice's node slide that moves the ``active`` vertices by ``shift (N, 2)``
+    pixels as nearly as the lattice can (least squares over the vertices, a slight pull to 0
+    for nodes no vertex reaches); ``jac (N, 2, 2)``: pixels per unit of slide."""
+    a, b, c, d = jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1]
+    det = a * d - b * c
+    ok = active & np.all(np.isfinite(shift), axis=1) & (np.abs(det) > 1e-12)
+    det = np.where(ok, det, 1.0)
+    sx, sy = np.where(ok, shift[:, 0], 0.0), np.where(ok, shift[:, 1], 0.0)
+    slide = np.stack([(d * sx - b * sy) / det, (a * sy - c * sx) / det], axis=1)
+    a_mat = grid.to_vertices[np.flatnonzero(ok)]
+    normal = (a_mat.T @ a_mat).tocsc()
+    ridge = 1e-6 * max(float(normal.diagonal().max(initial=0.0)), 1e-12)
+    normal = normal + ridge * sp.identity(grid.nodes, format="csc")
+    return np.asarray(sp.linalg.spsolve(normal, a_mat.T @ slide[ok]), np.float64).reshape(-1, 2)
 
 
 def _motion(grid: ControlGrid, lev: pyramid.Level, node_slide: np.ndarray, every: int = 1) -> np.ndarray:

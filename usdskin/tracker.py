@@ -134,6 +134,10 @@ class SkinTracker:
         self._visible: np.ndarray | None = None
         self._anchor_tri: np.ndarray | None = None
         self._anchor_bary: np.ndarray | None = None
+        #: the skin's rest place on the body (its body coordinates at the first frame): where a
+        #: frame's registration also starts, for skin that slid and returns (mesh_registration.py)
+        self._rest_tri: np.ndarray | None = None
+        self._rest_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
@@ -154,6 +158,7 @@ class SkinTracker:
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
+        self._rest_tri, self._rest_bary = tri.copy(), bary.copy()
         visible = self._visibility(first.camera, first.body)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
@@ -212,10 +217,15 @@ class SkinTracker:
             # the first iteration starts on the coarse levels: a frame's slide may be far from the
             # prediction (registration_pyramid.py); the later ones start where it ended
             first = dataclasses.replace(settings, coarse_levels=capture_levels(*rplate.shape[::-1]))
+            rest = None
+            if first.coarse_levels and self._rest_tri is not None:
+                with times("body map"):
+                    rest, _ = rcam.project(body.points_at(self._rest_tri, self._rest_bary))
             for it in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
                 uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible,
-                                                     first if it == 0 else settings, jac)
+                                                     first if it == 0 else settings, jac,
+                                                     rest if it == 0 else None)
                 uv_new = uv_new / px_scale
                 # the registration's own time, without the warps it asked for
                 times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
