@@ -28,7 +28,8 @@ own space, exactly as authored), ``visible (K, N)`` bool, ``confidence (K,)`` fl
 ``stats (K, 3)`` float64 (mean and max correction in pixels, fraction of vertices
 tracked) and ``flags (K,)`` int8 (0 a good frame, 1 flagged, 2 flagged and fell back to
 the body). A state holds the arrays of :meth:`usdskin.tracker.SkinTracker.export_state`
-(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``, and with ``skinTracking:slideMomentum``
+(``uv``, ``visible``, ``anchor_tri``, ``anchor_bary``, the skin's rest place on the body
+``rest_tri`` and ``rest_bary``, and with ``skinTracking:slideMomentum``
 on the prior's ``momentum_points``, ``momentum_slide``, ``momentum_motion`` and
 ``momentum_known``), one row per vertex the tracker works on (the reference's first, then
 those of :mod:`usdskin.refine`); the previous plate is read again from disk.
@@ -68,8 +69,9 @@ MANIFEST = "manifest.json"
 #: Default of ``--checkpoint-every``.
 DEFAULT_EVERY = 25
 _STATE_KEYS = ("uv", "visible", "anchor_tri", "anchor_bary")
-#: Saved when the run has them (``slideMomentum`` on; the fingerprint holds the setting).
-_OPTIONAL_STATE_KEYS = MOMENTUM_KEYS
+#: Saved when the run has them (``slideMomentum`` on, the fingerprint holds the setting; the
+#: rest place once the first frame has found it).
+_OPTIONAL_STATE_KEYS = MOMENTUM_KEYS + ("rest_tri", "rest_bary")
 _CHUNK_KEYS = ("frames", "points", "visible", "confidence", "stats", "flags")
 _SMALL_KEYS = ("frames", "confidence", "stats", "flags")
 

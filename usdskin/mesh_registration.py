@@ -39,7 +39,7 @@ import cv2
 import numba
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg
+import scipy.sparse.linalg as spla
 
 from . import registration_pyramid as pyramid
 from .control_grid import BlockPattern, ControlGrid, LatticeSystem
@@ -53,6 +53,8 @@ _PROBES = 8
 #: The rest start is kept at a node only where it leaves at most this share of the squared
 #: residual the other starts leave: a slow slide's noise must not pull it back to rest.
 REST_MARGIN = 0.3
+#: The rest start's passes run only where its start already leaves under this share at some node.
+REST_GATE = 0.5
 #: Relative residual at which the conjugate-gradient solves stop.
 _CG_TOL = 1e-3
 _CG_MAXITER = 500
@@ -401,8 +403,8 @@ class MeshRegistrar:
         for s, margin in starts:
             r_s, rhs_s = grid.chord_residual(lev.samples, s, lev.pixel_jac, lev.centres, lev.mov,
                                              lev.template, lev.grad)
-            if margin < 1.0 and not np.any(grid.node_sums(lev.samples, r_s * r_s) < cost):
-                continue  # the rest start fits no node better than what the others found: not run
+            if margin < 1.0 and not np.any(grid.node_sums(lev.samples, r_s * r_s) < REST_GATE * cost):
+                continue  # the rest start fits no node much better than the others' outcome: not run
             far, r_far = _passes(grid, lev, system, traces, settings, s.copy(), r_s, rhs_s)
             apart = grid.node_sums(lev.samples, _motion(grid, lev, far - near) - pyramid.NEGLIGIBLE_PX) > 0
             far_cost = grid.node_sums(lev.samples, r_far * r_far)
@@ -432,7 +434,7 @@ def _node_slide(grid: ControlGrid, jac: np.ndarray, shift: np.ndarray, active: n
     normal = (a_mat.T @ a_mat).tocsc()
     ridge = 1e-6 * max(float(normal.diagonal().max(initial=0.0)), 1e-12)
     normal = normal + ridge * sp.identity(grid.nodes, format="csc")
-    return np.asarray(sp.linalg.spsolve(normal, a_mat.T @ slide[ok]), np.float64).reshape(-1, 2)
+    return np.asarray(spla.spsolve(normal, a_mat.T @ slide[ok]), np.float64).reshape(-1, 2)
 
 
 def _motion(grid: ControlGrid, lev: pyramid.Level, node_slide: np.ndarray, every: int = 1) -> np.ndarray:

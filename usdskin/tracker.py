@@ -368,6 +368,9 @@ class SkinTracker:
     #: Everything ``step`` carries from one frame to the next, besides the previous plate
     #: (and, with ``slide_momentum``, :class:`SlideMomentum`'s ``momentum_*`` arrays).
     STATE_ARRAYS = ("uv", "visible", "anchor_tri", "anchor_bary")
+    #: The skin's rest place on the body (``rest_tri (N,)``, ``rest_bary (N, 3)``), exported
+    #: once :meth:`start` has found it: the registration's rest start (mesh_registration.py).
+    REST_ARRAYS = ("rest_tri", "rest_bary")
 
     def export_state(self) -> dict[str, np.ndarray]:
         """Copies of the state carried between frames (for checkpoints and fallbacks).
@@ -376,11 +379,14 @@ class SkinTracker:
         body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
         body-surface coordinates; with ``slide_momentum`` on, also the prior's memory
         (``momentum_points``, ``momentum_slide``, ``momentum_motion`` ``(N, 3)``,
-        ``momentum_known`` 0-d bool). The previous plate is not included: it is a plate on
-        disk (:meth:`previous_plate` gives it).
+        ``momentum_known`` 0-d bool); once known, the rest place's :data:`REST_ARRAYS`. The
+        previous plate is not included: it is a plate on disk (:meth:`previous_plate` gives it).
         """
         assert self._uv is not None, "call start() first"
+        rest = {} if self._rest_tri is None else {"rest_tri": np.array(self._rest_tri),
+                                                  "rest_bary": np.array(self._rest_bary)}
         return {
+            **rest,
             "uv": np.array(self._uv),
             "visible": np.array(self._visible),
             "anchor_tri": np.array(self._anchor_tri),
@@ -397,6 +403,8 @@ class SkinTracker:
         shapes = {"uv": (n, 2), "visible": (n,), "anchor_tri": (n,), "anchor_bary": (n, 3)}
         if MOMENTUM_KEYS[0] in state:
             shapes.update(zip(MOMENTUM_KEYS, ((n, 3), (n, 3), (n, 3), ()), strict=True))
+        if "rest_tri" in state:
+            shapes.update(rest_tri=(n,), rest_bary=(n, 3))
         for key, shape in shapes.items():
             if key not in state or np.shape(state[key]) != shape:
                 raise ValueError(f"tracker state {key!r} must have shape {shape}")
@@ -405,6 +413,8 @@ class SkinTracker:
         self._visible = np.array(state["visible"], bool)
         self._anchor_tri = np.array(state["anchor_tri"])
         self._anchor_bary = np.array(state["anchor_bary"])
+        if "rest_tri" in state:
+            self._rest_tri, self._rest_bary = np.array(state["rest_tri"]), np.array(state["rest_bary"])
         self.momentum.load(state)
         self._prev_plate = prev_plate
 
