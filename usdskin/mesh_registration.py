@@ -376,7 +376,12 @@ class MeshRegistrar:
         and each node keeps the outcome whose pixels (weighted as the node weighs them) it fits
         with the smaller sum of squared residuals: the prediction's wherever the skin is still
         or slides no further than the full resolution sees, the coarse start where it found a
-        slide the full resolution alone does not reach.
+        slide the full resolution alone does not reach. ``also`` (the node slide back to the
+        skin's rest place) is a third start, run only where its start leaves some node under
+        :data:`REST_GATE` of the squared residual the others ended with, and kept at a node only
+        under :data:`REST_MARGIN` of it: skin back at rest after a fast slide (a blink's lid)
+        that the prediction and the coarse levels leave behind, while a slow slide's noise does
+        not pull skin back to rest.
         Returns ``(node slide (K, 2), residual (M,) where it ended, the level's system)``.
         """
         r = lev.template - lev.mov.ravel()[_flat(lev.centres, lev.mov.shape[1])]
