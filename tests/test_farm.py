@@ -22,9 +22,11 @@ from pxr import Sdf, Usd
 
 from usdskin.assemble import assemble_shot
 from usdskin.clips import read_clip_info
+from usdskin.config import PRESETS, preset_eq5_solver
 from usdskin.evaluation import evaluate
 from usdskin.farm import build_template, chunks, validate, work_names
 from usdskin.pipeline import track_chunk, track_shot
+from usdskin.run_record import DEFAULT_LEAD_IN, read_requests, run_fingerprint
 from usdskin.timing import StageTimes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,7 +71,10 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for s in sessions:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
-    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
+        assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
+    # the Assemble session with a kernel cache of its own, empty: its environment compiles into it
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies",
+                        "-p", f"KernelCache={jobdir.parent / 'kernels'}"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
     return jobdir
@@ -214,6 +219,9 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     assert track["parameterSpace"]["taskParameterDefinitions"][2]["range"] == [
         "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
+    [environment] = t["jobEnvironments"]
+    assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
+    assert environment["variables"] == {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"}
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
@@ -329,3 +337,46 @@ def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -
     track_shot(SHOT, moved, overrides=flow, vectors=cache)
     shifted = np.asarray(_attr(moved, "points").Get(1005))
     assert not np.array_equal(np.asarray(points[live].Get(1005)), shifted)
+
+
+def _cache_files(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> None:
+    """The job's Assemble session entered its environment with an empty ``KernelCache``:
+    ``usdskin warm`` filled it; the bundled example tracked with that cache compiles nothing
+    (it would write the kernel to the cache), so a worker's first task starts at full speed."""
+    cache = job.parent / "kernels"
+    env = {"NUMBA_CACHE_DIR": str(cache)}
+    warmed = _cache_files(cache)
+    assert any(name.endswith(".nbc") for name in warmed)
+    r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
+    assert r.code == 0, r.err
+    assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
+    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
+    assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed
+
+
+def test_farm_tasks_with_the_paper_preset_track_as_track_does(shot, tmp_path: Path) -> None:
+    """``--preset paper`` picks the paper's Eq. 5 solver for ``track``, for a farm task and for
+    ``assemble`` alike: the chunk's clip carries the fingerprint of a run with that solver, and
+    the stitched layer holds the single run's points."""
+    single, farmed, clips = tmp_path / "single.usda", tmp_path / "farmed.usda", tmp_path / "clips"
+    r = run_script("track", shot.shot, "-o", single, "--preset", "paper", "-q")
+    assert r.code == 0, r.err
+    r = run_script("track", shot.shot, "--chunk", "1001:1005", "--clip-dir", clips, "--preset", "paper")
+    assert r.code == 0, r.err
+    reader, (req,) = read_requests(shot.shot, None, dict(PRESETS["paper"]))
+    info = read_clip_info(str(next(clips.glob("*.usdc"))))
+    assert info is not None
+    assert info.fingerprint == run_fingerprint(reader, req, preset_eq5_solver("paper"), DEFAULT_LEAD_IN)
+    assert info.fingerprint != run_fingerprint(reader, req, preset_eq5_solver("default"), DEFAULT_LEAD_IN)
+    r = run_script("assemble", shot.shot, "--clip-dir", clips, "-o", farmed, "--preset", "paper")
+    assert r.code == 0, r.err
+    a, b = Usd.Stage.Open(str(single)), Usd.Stage.Open(str(farmed))
+    tracked = "/World/Finger/Skin_tracked"
+    for f in range(1001, 1006):
+        pa = np.asarray(a.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
+        pb = np.asarray(b.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
+        assert np.array_equal(pa, pb), f

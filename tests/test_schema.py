@@ -58,6 +58,8 @@ FALLBACKS = {
     "skinTracking:platesColorSpace": None,
     "skinTracking:textureColorSpace": None,
     "skinTracking:texture": None,
+    "skinTracking:undistortMap": None,
+    "skinTracking:lensDistortion": None,
     "skinTracking:version": None,
     "skinTracking:confidence": None,
     "skinTracking:landmarks:vertexIndices": None,
@@ -74,6 +76,7 @@ ALLOWED_TOKENS = {
     "skinTracking:textureSource": ["attribute", "material", "baked"],
     "skinTracking:prediction": ["body", "flow"],
     "skinTracking:correction": ["mesh", "flow"],
+    "skinTracking:lensDistortion": ["opencvPinhole", "opencvFisheye", "stmap"],
 }
 
 

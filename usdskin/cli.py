@@ -16,8 +16,9 @@ import sys
 from collections.abc import Sequence
 
 from ._version import __version__
-from .config import PRESETS
+from .config import PRESETS, preset_eq5_solver
 from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
+from .run_files import WRITTEN, uninterruptible_now
 
 log = logging.getLogger("usdskin")
 
@@ -186,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     fl = sub.add_parser("flows", help="list the optical-flow backends")
     fl.add_argument("-v", "--verbose", action="store_true")
+
+    w = sub.add_parser("warm", help="compile the tracker's kernels into numba's cache, on every core")
+    w.add_argument("-j", "--jobs", type=int, metavar="N", help="processes (default: one per core)")
+    w.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
@@ -228,17 +233,27 @@ def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
         p.add_argument("-v", "--verbose", action="store_true")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit code (never raises for user errors)."""
-    args_list = list(sys.argv[1:] if argv is None else argv)
-    verbose = "-v" in args_list or "--verbose" in args_list
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="usdskin: %(message)s",
-        stream=sys.stderr,
-        force=True,
-    )
+def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> int:
+    """Run the command line; returns the exit code (never raises for user errors).
+
+    ``handle_signals`` (the console script's): SIGINT and SIGTERM end the run like Ctrl-C
+    (:func:`interrupt`), installed inside the same ``try`` that turns ``KeyboardInterrupt``
+    into exit 130, so that no moment of start-up lets one through as a traceback.
+    """
+    verbose = False
+    WRITTEN.clear()
     try:
+        if handle_signals:
+            signal.signal(signal.SIGINT, interrupt)
+            signal.signal(signal.SIGTERM, interrupt)
+        args_list = list(sys.argv[1:] if argv is None else argv)
+        verbose = "-v" in args_list or "--verbose" in args_list
+        logging.basicConfig(
+            level=logging.DEBUG if verbose else logging.INFO,
+            format="usdskin: %(message)s",
+            stream=sys.stderr,
+            force=True,
+        )
         args = build_parser().parse_args(args_list)
         if args.command is None:
             build_parser().print_help(sys.stderr)
@@ -252,7 +267,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"usdskin: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print("usdskin: interrupted; no output was written", file=sys.stderr)
+        if WRITTEN:  # it came as the run was finishing, its output already in place
+            print(f"usdskin: interrupted after writing {WRITTEN[-1]}", file=sys.stderr)
+        else:
+            print("usdskin: interrupted; no output was written", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # a bug: say so in one line unless asked for more
         if verbose:
@@ -270,6 +288,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 #: carries on with a half-built object: the run then died of a segmentation fault (exit -11)
 #: instead of ending with the one-line message, in 2 of 8 runs of tests/test_signals.py.
 _NATIVE_LOADERS = (f"{os.sep}numba{os.sep}", f"{os.sep}llvmlite{os.sep}")
+#: Nor inside an import: libraries guard optional imports with ``except BaseException``
+#: (trimesh turns a failed import into a placeholder that raises when used) and USD's module
+#: loader reports a failed import as a warning and goes on, so a ``KeyboardInterrupt`` raised
+#: there was swallowed and the run went on to write its output (exit 0), or half-imported
+#: modules failed later; Python runs every import, nested ones too, in these frames.
+_IMPORT_MACHINERY = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
 
 #: Seconds between tries to deliver an interrupt that had to wait.
 INTERRUPT_RETRY_S = 0.02
@@ -284,11 +308,24 @@ def in_native_loader(frame) -> bool:
     return False
 
 
+def must_wait(frame) -> bool:
+    """Whether an interrupt arriving in ``frame`` must wait: inside numba's loader, inside an
+    import, or while a run renames its files into place (:func:`usdskin.run_files.uninterruptible`)."""
+    if uninterruptible_now():
+        return True
+    while frame is not None:
+        name = frame.f_code.co_filename
+        if name in _IMPORT_MACHINERY or any(part in name for part in _NATIVE_LOADERS):
+            return True
+        frame = frame.f_back
+    return False
+
+
 def interrupt(signum: int, frame) -> None:
-    """SIGINT and SIGTERM handler: end the run like Ctrl-C (``KeyboardInterrupt``), except inside
-    numba's loader, where the signal is sent again in :data:`INTERRUPT_RETRY_S` seconds (and
-    again, until the loader has returned)."""
-    if in_native_loader(frame):
+    """SIGINT and SIGTERM handler: end the run like Ctrl-C (``KeyboardInterrupt``), except where
+    it :func:`must_wait`; there the signal is sent again in :data:`INTERRUPT_RETRY_S` seconds
+    (and again, until it is out)."""
+    if must_wait(frame):
         import threading
 
         retry = threading.Timer(INTERRUPT_RETRY_S, os.kill, (os.getpid(), signum))
@@ -300,10 +337,15 @@ def interrupt(signum: int, frame) -> None:
 
 def main_entry() -> None:
     """Console-script entry: SIGINT and SIGTERM end the run like Ctrl-C, cleaning up temporary
-    files (:func:`interrupt`)."""
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
-    code = main()
+    files (:func:`interrupt`); once the command has returned they are ignored, so that a signal
+    in the last moments cannot turn a finished run into a traceback or a kill."""
+    try:
+        code = main(handle_signals=True)
+    except KeyboardInterrupt:  # between main's own handlers and here
+        print("usdskin: interrupted", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if code == EXIT_INTERRUPTED:
         # Native libraries interrupted mid-call (interrupt() keeps the signal out of numba's
         # loader, but not out of every library) can leave half-built objects that complain from
@@ -355,7 +397,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
                              "--preview or --clip-frames")
         done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
                            lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
-                           vectors=args.vectors)
+                           eq5_solver=preset_eq5_solver(args.preset), vectors=args.vectors)
         for c in done:
             how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
             print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
@@ -377,7 +419,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         on_frame=on_frame,
         checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
         resume=args.resume,
-        eq5_solver="bfgs" if args.preset == "paper" else "gauss-newton",
+        eq5_solver=preset_eq5_solver(args.preset),
         clip_frames=args.clip_frames,
         vectors=args.vectors,
     )
@@ -419,7 +461,7 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
     summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
                             overrides=_overrides(args),
                             lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
-                            sublayer=not args.no_sublayer)
+                            sublayer=not args.no_sublayer, eq5_solver=preset_eq5_solver(args.preset))
     for r in summary.requests:
         print(f"{r.output_prim}: {r.frames} frames stitched")
     print(f"wrote {summary.output}")
@@ -518,6 +560,19 @@ def _cmd_flows(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_warm(args: argparse.Namespace) -> int:
+    import time
+
+    from .kernel_cache import warm
+
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be 1 or more, got {args.jobs}")
+    start = time.perf_counter()
+    count, cpu = warm(args.jobs)
+    log.info("%d kernels compiled or loaded in %.1f s (%.1f s CPU)", count, time.perf_counter() - start, cpu)
+    return EXIT_OK
+
+
 def _cmd_landmarks(args: argparse.Namespace) -> int:
     from .landmarks import commands
 
@@ -558,6 +613,7 @@ _COMMANDS = {
     "eval": _cmd_eval,
     "plugin-path": _cmd_plugin_path,
     "flows": _cmd_flows,
+    "warm": _cmd_warm,
 }
 
 

@@ -19,13 +19,18 @@ import numpy as np
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 
 from ._version import __version__
-from .clips import FrameSample, discard_staged, frame_values, move_staged, reanchor, stitch
+from .clips import FrameSample, discard_staged, export_layer, frame_values, move_staged, reanchor, stitch
 from .colour import ColourSpace
 from .config import TrackingConfig
 from .errors import OutputError
+from .run_files import WRITTEN, remove_if_empty, temp_path, uninterruptible
 from .shot_reader import API, Asset, usd_diagnostics
 
 log = logging.getLogger("usdskin")
+
+#: The output prim's ``customData`` key under which the registration step's record goes (a
+#: reference that was aligned to the body before tracking; :mod:`usdskin.reference_alignment`).
+ALIGNMENT_KEY = "usdskin:referenceAlignment"
 
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
 _COPIED_ATTRS = (
@@ -115,6 +120,13 @@ class Provenance:
     #: the plates' and the texture's colour spaces, when the shot or the files named them
     plates_space: ColourSpace | None = None
     texture_space: ColourSpace | None = None
+    #: what the registration step did to a reference off the body
+    #: (:meth:`usdskin.reference_alignment.ReferenceAlignment.record`), else ``None``
+    reference_alignment: dict[str, object] | None = None
+    #: the plates' lens distortion as used (:attr:`usdskin.lens.PlateLens.record`), or None
+    lens: dict[str, object] | None = None
+    #: the STMap that gave it (``skinTracking:undistortMap``), or None
+    undistort_map: Asset | None = None
 
 
 @dataclass
@@ -147,6 +159,7 @@ class SkinLayerWriter:
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         self._clipped: list[str] = []  # prims whose samples are in value clips
         self.staged: list[tuple[str, str]] = []  # (staged, final) clip paths, moved at commit
+        self.made_folders: list[str] = []  # clip folders this run made: removed on failure if left empty
         self._copy_stage_metadata()
 
     def _copy_stage_metadata(self) -> None:
@@ -286,6 +299,15 @@ class SkinLayerWriter:
         if texture is not None:
             attr("texture", t.Asset, Sdf.AssetPath(relative_asset(texture.absolute, self.out_dir)))
         attr("textureSource", t.Token, prov.texture_source)
+        if prov.lens is not None:
+            # the model, and every value used as a key path customData {usdskin: {lens: {...}}}
+            lens = attr("lensDistortion", t.Token, str(prov.lens["model"]))
+            values = {k: Vt.IntArray(list(v)) if isinstance(v, list) else _plain(v)
+                      for k, v in prov.lens.items()}
+            lens.SetCustomDataByKey("usdskin:lens", values)
+        if prov.undistort_map is not None:
+            stmap = relative_asset(prov.undistort_map.absolute, self.out_dir)
+            attr("undistortMap", t.Asset, Sdf.AssetPath(stmap))
         spaces = (("platesColorSpace", prov.plates_space), ("textureColorSpace", prov.texture_space))
         for name, space in spaces:
             if space is not None:
@@ -317,6 +339,8 @@ class SkinLayerWriter:
             attr("landmarks:model", t.Asset, Sdf.AssetPath(model))
             attr("landmarks:radius", t.Float, float(config.landmarks_radius))
         attr("version", t.String, __version__)
+        if prov.reference_alignment is not None:
+            out.SetCustomDataByKey(ALIGNMENT_KEY, _alignment_record(prov.reference_alignment))
 
     # ---------------------------------------------------------------- frames
     def write_frame(
@@ -363,14 +387,14 @@ class SkinLayerWriter:
         self.layer.subLayerPaths.clear()
         if self.sublayer:
             self.layer.subLayerPaths.append(relative_asset(self.shot_path, self.out_dir))
-        base, ext = os.path.splitext(self.out_path)
-        tmp = os.path.join(self.out_dir, f".{os.path.basename(base)}.tmp-{os.getpid()}{ext}")
+        tmp = temp_path(self.out_path)
         try:
-            if not self.layer.Export(tmp):
-                raise OutputError(f"cannot write output {self.out_path}")
-            move_staged(self.staged)
-            self.staged = []
-            os.replace(tmp, self.out_path)
+            export_layer(self.layer, tmp, self.out_path)
+            with uninterruptible():
+                move_staged(self.staged)
+                self.staged = []
+                os.replace(tmp, self.out_path)
+                WRITTEN.append(self.out_path)
         except OSError as exc:
             raise OutputError(f"cannot write output {self.out_path}: {exc.strerror or exc}") from None
         finally:
@@ -383,6 +407,22 @@ class SkinLayerWriter:
         """A failed run: remove the clips staged for this output (nothing else was written)."""
         discard_staged(self.staged)
         self.staged = []
+        for folder in reversed(self.made_folders):
+            remove_if_empty(folder)
+
+
+def _alignment_record(record: dict[str, object]) -> dict[str, object]:
+    """The registration step's record as USD values: the 4x4 transform in USD's row-vector
+    convention (``p' = p * M``, as ``xformOp:transform``), vectors as ``double3``."""
+    out: dict[str, object] = {}
+    for key, value in record.items():
+        if isinstance(value, np.ndarray) and value.shape == (4, 4):
+            out[key] = Gf.Matrix4d(value.T.tolist())
+        elif isinstance(value, np.ndarray):
+            out[key] = Gf.Vec3d(*(float(v) for v in value))
+        else:
+            out[key] = _plain(value)
+    return out
 
 
 def _plain(v: object) -> object:

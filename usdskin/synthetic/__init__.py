@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 from ..errors import OutputError, UsageError
 from .presets import PRESETS, preset_params
-from .render import PlateRenderer, write_plate
+from .render import PlateRenderer, write_plate, write_stmap
 from .scene import SCENES, Scene, SceneParams, make_scene
 from .skin_texture import make_skin_texture, write_texture
 from .truth import Truth, compute_truth, frames_record, write_truth
@@ -80,7 +80,7 @@ def _params(params: dict) -> SceneParams:
     unknown = sorted(set(params) - known)
     if unknown:
         raise UsageError(f"unknown shot parameter(s): {', '.join(unknown)}")
-    for key, cast in (("aperture_offset", float), ("body_resolution", int)):
+    for key, cast in (("aperture_offset", float), ("body_resolution", int), ("reference_offset", float)):
         if params.get(key) is not None:
             params = dict(params, **{key: tuple(cast(v) for v in params[key])})
     return SceneParams(**params)
@@ -163,11 +163,21 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
 
     shot_path = os.path.join(shot_dir, "shot.usda")
     plates_rel = f"./plates/{p.name}.####.{ext}"
-    write_shot(shot_path, scene, plates_rel, f"./textures/{tex_name}")
+    stmap_rel = None
+    if p.lens_stmap:
+        from .render import stmap
+
+        stmap_rel = f"./lens/{p.name}_stmap.exr"
+        write_stmap(os.path.join(shot_dir, stmap_rel), stmap(scene))
+    write_shot(shot_path, scene, plates_rel, f"./textures/{tex_name}", stmap_rel)
     truth = compute_truth(scene)
     rel = dict(shot_layer="../shot/shot.usda", plates=f"../shot/plates/{p.name}.####.{ext}",
                texture=f"../shot/textures/{tex_name}")
-    record = frames_record(scene, truth, rel, _DESCRIPTIONS[p.scene], render, prim_paths(scene))
+    description = _DESCRIPTIONS[p.scene]
+    if p.lid_slide_mm is not None:
+        description += (f" This blink is fast: the upper lid's slide window spans the globe from "
+                        f"cheek to brow and carries the skin down by up to {p.lid_slide_mm:g} mm.")
+    record = frames_record(scene, truth, rel, description, render, prim_paths(scene))
     write_truth(truth_dir, truth, record)
     if p.scene == "eye-region":
         from .eyelid_margins import write_margin_truth

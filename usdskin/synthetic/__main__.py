@@ -83,11 +83,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="about this many reference skin vertices (e.g. 50000 for the speed benchmark)")
     ap.add_argument("--eyelashes", action=argparse.BooleanOptionalAction, default=None,
                     help="eye-region, ray caster: eyelashes over the eyelid margins, re-drawn every frame")
+    ap.add_argument("--lens-k1", type=float,
+                    help="plates through a lens with this OpenCV radial k1 (negative: barrel), "
+                         "the calibration on the camera")
+    ap.add_argument("--lens-stmap", action=argparse.BooleanOptionalAction, default=None,
+                    help="also write the lens as an STMap, the request's skinTracking:undistortMap")
     ap.add_argument("--skel-body", choices=SKINNING_METHODS,
                     help="write the body as a UsdSkel rig skinned this way instead of a point cache "
                          "(tube scenes)")
     ap.add_argument("--plates-color-space", metavar="NAME",
                     help="exr: plates in this OpenColorIO space ('ARRI LogC3 (EI800)', ACEScct, ...)")
+    ap.add_argument("--reference-offset", type=float, nargs=2, metavar=("MM", "DEG"),
+                    help="write the reference skin off the body by a rigid motion of MM mm and DEG degrees "
+                         "(a scan registered by hand); plates and truth stay those of the skin on the body")
+    ap.add_argument("--lid-slide-mm", type=float,
+                    help="eye-region: the upper lid's largest slide, mm (a fast blink)")
+    ap.add_argument("--view-scale", type=float,
+                    help="factor on the camera's distance (1: the scene's framing)")
     ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
 
@@ -96,7 +108,8 @@ _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_comp
          "supersample", "spp", "mitsuba_variant", "texture_source", "camera_motion", "slide_scale",
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
          "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "skel_body",
-         "name", "plates_color_space")
+         "name", "plates_color_space", "reference_offset", "lens_k1", "lens_stmap", "lid_slide_mm",
+         "view_scale")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,8 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
-                "motion_cycles", "eyelashes", "skel_body", "plates_color_space")
+                "motion_cycles", "eyelashes", "skel_body", "plates_color_space", "reference_offset",
+                "lens_k1", "lens_stmap", "lid_slide_mm", "view_scale")
 #: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
 SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
@@ -67,6 +68,21 @@ class SceneParams:
     plates_color_space: ``exr`` only: write the plates in this OpenColorIO colour space (for
     example ``ARRI LogC3 (EI800)`` or ``ACEScct``), converted from the rendered linear Rec.709
     through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.colour`).
+    reference_offset: ``(mm, degrees)``: the shot layer's reference skin is written off the
+    body by this rigid motion, as a scan registered by hand would be (the plates and the truth
+    are those of the skin on the body; :func:`.shot_writer.offset_reference`); ``None``: on it.
+
+    lens_k1: the plates are shot through a lens with OpenCV's radial ``k1`` (negative:
+    barrel), its intrinsics the camera's, and the calibration is authored on the camera
+    (``OmniLensDistortionOpenCvPinholeAPI``); 0: a pinhole. lens_stmap: also write the
+    lens as a Nuke-style STMap (``shot/lens/<name>_stmap.exr``) and author it as the
+    request's ``skinTracking:undistortMap``. Ray caster only.
+    lid_slide_mm: ``eye-region`` only: the upper lid's largest slide on the chart (mm, at
+    full closure; ``None`` for the scene's ~1.5 mm). The lid's slide window then spans the
+    globe from cheek to brow, so a fast blink of up to 12 mm keeps the skin's compression
+    moderate (:mod:`.eye`). view_scale: factor on the camera's distance from what it
+    frames (1 = the scene's framing; 1.33 shows about 1.33 times as much, at 1.33 times
+    the mm per px).
     """
 
     scene: str = "finger"
@@ -98,6 +114,11 @@ class SceneParams:
     eyelashes: bool = False
     skel_body: str | None = None
     plates_color_space: str | None = None
+    reference_offset: tuple[float, float] | None = None
+    lens_k1: float = 0.0
+    lens_stmap: bool = False
+    lid_slide_mm: float | None = None
+    view_scale: float = 1.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -143,6 +164,20 @@ class SceneParams:
              "eyelashes need scene eye-region and renderer raycast"),
             (self.plates_color_space is None or self.plate_format == "exr",
              "a plates colour space needs plate format exr"),
+            (self.reference_offset is None
+             or (len(self.reference_offset) == 2 and 0.0 <= self.reference_offset[0] <= 100.0
+                 and 0.0 <= self.reference_offset[1] <= 180.0),
+             f"reference offset must be a distance in [0, 100] mm and an angle in [0, 180] degrees, "
+             f"got {self.reference_offset}"),
+            (-1.0 <= self.lens_k1 <= 1.0, f"lens k1 must be in [-1, 1], got {self.lens_k1}"),
+            ((self.lens_k1 == 0 and not self.lens_stmap) or self.renderer == "raycast",
+             "lens distortion needs renderer raycast"),
+            (not self.lens_stmap or self.lens_k1 != 0, "an STMap needs a lens k1 other than 0"),
+            (self.lid_slide_mm is None or (self.scene == "eye-region" and self.lid_slide_mm > 0
+                                           and self.lid_slide_mm * self.slide_scale <= 12.0),
+             f"lid slide needs scene eye-region and lid slide x slide scale in (0, 12] mm, got "
+             f"{self.lid_slide_mm} mm x {self.slide_scale} for scene {self.scene}"),
+            (0.25 <= self.view_scale <= 4.0, f"view scale must be in [0.25, 4], got {self.view_scale}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -6,7 +6,8 @@ Layout (``<Group>`` is ``Finger``, ``Arm``, ``Hand`` or ``Face``)::
       /<Group>              Xform, kind component, static translate + rotateY (double)
         /Body               Mesh, triangles, time-sampled points and extent
         /Skin               Mesh, the reference skin: default-time points on the body at
-                            the first frame, tris and quads, primvars:st, SkinTrackingAPI
+                            the first frame (or off it by ``reference_offset``), tris and
+                            quads, primvars:st, SkinTrackingAPI
       /Looks/SkinMaterial   UsdPreviewSurface <- UsdUVTexture <- UsdPrimvarReader_float2
       /Looks/BodyMaterial   UsdPreviewSurface, constant colour
       /Camera               perspective, xformOp:transform (time-sampled with camera motion)
@@ -33,6 +34,11 @@ from .scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
 BODY_RGB = (0.62, 0.42, 0.34)
+#: ``reference_offset``'s directions in the group's frame: the translation's, and the axis of the
+#: rotation about the skin's centroid. Neither is a body axis, so the offset moves the skin off the
+#: body and along it at once, as a scan placed by hand would be.
+OFFSET_DIRECTION = (1.0, 2.0, 2.0)
+OFFSET_AXIS = (2.0, -1.0, 2.0)
 
 
 _GROUPS = {"finger": "Finger", "forearm": "Arm", "finger-flexing": "Finger", "hand-grasping": "Hand",
@@ -58,6 +64,19 @@ def _extent(points: np.ndarray) -> Vt.Vec3fArray:
 
 def _points(points: np.ndarray) -> Vt.Vec3fArray:
     return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32))
+
+
+def offset_reference(local: np.ndarray, mm: float, degrees: float) -> np.ndarray:
+    """The reference skin's points ``local (N, 3)`` (the group's frame, cm) moved rigidly:
+    rotated by ``degrees`` about :data:`OFFSET_AXIS` through their centroid, then translated
+    by ``mm`` along :data:`OFFSET_DIRECTION`."""
+    axis = np.asarray(OFFSET_AXIS) / np.linalg.norm(OFFSET_AXIS)
+    a = np.radians(degrees)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    rot = np.eye(3) + np.sin(a) * k + (1.0 - np.cos(a)) * (k @ k)  # Rodrigues
+    centre = local.mean(axis=0)
+    step = np.asarray(OFFSET_DIRECTION) / np.linalg.norm(OFFSET_DIRECTION) * (mm / 10.0)
+    return (local - centre) @ rot.T + centre + step
 
 
 def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdShade.Material]:
@@ -90,7 +109,8 @@ def _materials(stage: Usd.Stage, texture: str) -> tuple[UsdShade.Material, UsdSh
     return skin, body
 
 
-def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, space: str | None) -> None:
+def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, space: str | None,
+             undistort_map: str | None = None) -> None:
     """Author the SkinTrackingAPI request with explicit types (the schema may be unknown)."""
     prim.AddAppliedSchema("SkinTrackingAPI")
     prim.CreateRelationship("skinTracking:body", custom=False).SetTargets([paths["body"]])
@@ -108,6 +128,27 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, s
         prim.CreateAttribute(f"skinTracking:{name}", type_, False, uniform).Set(value)
     if space is not None:
         prim.CreateAttribute("skinTracking:platesColorSpace", names.String, False, uniform).Set(space)
+    if undistort_map is not None:
+        prim.CreateAttribute("skinTracking:undistortMap", names.Asset, False, uniform).Set(
+            Sdf.AssetPath(undistort_map))
+
+
+def _lens(cam: UsdGeom.Camera, scene: SceneBase) -> None:
+    """The plates' lens calibration, in the ``OmniLensDistortionOpenCvPinholeAPI`` convention."""
+    from .render import lens_calibration
+
+    cal = lens_calibration(scene)
+    if cal is None:
+        return
+    prim = cam.GetPrim()
+    prim.AddAppliedSchema("OmniLensDistortionOpenCvPinholeAPI")
+    ns = "omni:lensdistortion"
+    prim.CreateAttribute(f"{ns}:model", Sdf.ValueTypeNames.Token, False, Sdf.VariabilityUniform).Set(
+        cal.model)
+    for name, value in (("fx", cal.fx), ("fy", cal.fy), ("cx", cal.cx), ("cy", cal.cy), *cal.coefficients):
+        prim.CreateAttribute(f"{ns}:{cal.model}:{name}", Sdf.ValueTypeNames.Float).Set(float(value))
+    size = prim.CreateAttribute(f"{ns}:{cal.model}:imageSize", Sdf.ValueTypeNames.Int2)
+    size.Set(Gf.Vec2i(*cal.image_size))
 
 
 def _landmark_binding(prim: Usd.Prim, scene: SceneBase) -> None:
@@ -138,6 +179,7 @@ def _camera(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
             op.Set(Gf.Matrix4d(scene.camera_to_world(k).T.tolist()), Usd.TimeCode(tc))
     else:
         op.Set(Gf.Matrix4d(c0.camera_to_world.T.tolist()))
+    _lens(cam, scene)
 
 
 def _skel_body(stage: Usd.Stage, scene: SceneBase, paths: dict[str, str], body: UsdGeom.Mesh) -> None:
@@ -174,8 +216,10 @@ def _skel_body(stage: Usd.Stage, scene: SceneBase, paths: dict[str, str], body: 
     binding.CreateSkinningMethodAttr(scene.params.skel_body)
 
 
-def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[str, str]:
-    """Write the shot layer to ``path``; ``plates``, ``texture`` relative to it; prim paths."""
+def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
+               undistort_map: str | None = None) -> dict[str, str]:
+    """Write the shot layer to ``path``; ``plates``, ``texture`` (and the STMap
+    ``undistort_map``) relative to it; prim paths."""
     p = scene.params
     paths = prim_paths(scene)
     stage = Usd.Stage.CreateInMemory()
@@ -216,6 +260,8 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
     x0, _ = scene.skin_world(0)
     mp_inv = np.linalg.inv(scene.parent_matrix)
     local = x0 @ mp_inv[:3, :3].T + mp_inv[:3, 3]
+    if p.reference_offset is not None:
+        local = offset_reference(local, *p.reference_offset)
     skin.CreatePointsAttr(_points(local))
     skin.CreateExtentAttr(_extent(local))
     skin.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(scene.skin_face_counts))
@@ -233,7 +279,7 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str) -> dict[s
         pv.Set(Vt.Vec2fArray.FromNumpy(st))
         pv.SetIndices(Vt.IntArray.FromNumpy(scene.skin_face_indices))
     UsdShade.MaterialBindingAPI.Apply(skin.GetPrim()).Bind(skin_mat)
-    _request(skin.GetPrim(), paths, plates, texture, p.plates_color_space)
+    _request(skin.GetPrim(), paths, plates, texture, p.plates_color_space, undistort_map)
     _landmark_binding(skin.GetPrim(), scene)
     _camera(stage, scene, paths["camera"])
     if not stage.GetRootLayer().Export(path):
