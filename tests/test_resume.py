@@ -242,10 +242,9 @@ def test_the_format_is_plain_data(copy: str) -> None:
         assert z["frames"].tolist() == [1004, 1005, 1006] and z["stats"].shape == (3, 3)
         assert np.all((z["confidence"] >= 0) & (z["confidence"] <= 1))
     with np.load(os.path.join(folder, "r0-state-1006.npz"), allow_pickle=False) as z:
-        assert sorted(z.files) == ["anchor_bary", "anchor_tri", "rest_bary", "rest_tri", "uv", "visible"]
+        assert sorted(z.files) == ["anchor_bary", "anchor_tri", "uv", "visible"]
         tracked = len(z["uv"])  # the reference's vertices first, then the refined skin's
         assert tracked > n and z["uv"].shape == (tracked, 2) and z["anchor_bary"].shape == (tracked, 3)
-        assert z["rest_tri"].shape == (tracked,) and z["rest_bary"].shape == (tracked, 3)
 
 
 def test_checkpoint_every_default_is_documented(cli: Cli) -> None:
@@ -267,7 +266,7 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     rebuilt = {"config", "skin", "texture", "flow", "times", "eq5_solver", "_laplacian", "_registrar",
                "_reduced_texture", "constraint", "_prev_plate"}
     rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
-    saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS + SkinTracker.REST_ARRAYS}
+    saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS}
     saved |= {"momentum"}  # the slide prior's memory: its momentum_* arrays (tests/test_slide_momentum.py)
     unknown = set(vars(tracker)) - rebuilt - saved
     assert not unknown, (f"SkinTracker has new state {sorted(unknown)}: save it in export_state/import_state "

@@ -150,22 +150,3 @@ def test_each_frame_s_body_is_freed_when_the_frame_ends(finger, tmp_path):
     finally:
         gc.enable()
     assert alive and alive[0] - before <= 2, (before, alive)
-
-
-def test_a_fast_blink_is_found(tmp_path):
-    """The eye-region blink at 512 × 320 in 8 frames: the lid skin slides ~10 px a frame
-    (20 px on a 1K plate) over a fixed body, so the body predicts none of it and the
-    full-resolution registration alone reaches little of it. The coarse level
-    (usdskin/registration_pyramid.py) finds it: at the fourth frame the error is 42 % of
-    the body-attached baseline (measured 4.70 px against 11.24; without the coarse level
-    8.55 px, 76 %). Tolerance: under 55 %. At the last frame the lid is open again and its
-    skin back at rest: the rest start finds most of it there (measured 1.21 px; from the
-    prediction and the coarse start alone 1.55 px). Tolerance: under 1.4 px."""
-    shot = make_shot(str(tmp_path / "blink"), preset="eye-region", width=512, height=320, frames=8,
-                     slide_scale=2.0, renderer="raycast", supersample=1, seed=0)
-    rows = _run(shot, tmp_path / "blink.usda")
-    closed = rows[3]
-    assert closed.baseline_px_rmse > 10.0  # the slide is there
-    assert closed.px_rmse < 0.55 * closed.baseline_px_rmse
-    assert rows[-1].baseline_px_rmse < 0.05  # the lid is back at rest
-    assert rows[-1].px_rmse < 1.4

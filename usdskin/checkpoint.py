@@ -32,8 +32,7 @@ the shot says, and nothing is ever unpickled. A chunk holds ``frames (K,)`` int6
 correction in pixels, fraction of vertices tracked) and ``flags (K,)`` int8 (0 a good
 frame, 1 flagged, 2 flagged and fell back to the body). A state holds the arrays of
 :meth:`usdskin.tracker.SkinTracker.export_state` (``uv``, ``visible``, ``anchor_tri``,
-``anchor_bary``, the skin's rest place on the body ``rest_tri`` and ``rest_bary``, and
-with ``skinTracking:slideMomentum`` on the prior's
+``anchor_bary``, and with ``skinTracking:slideMomentum`` on the prior's
 ``momentum_points``, ``momentum_slide``, ``momentum_motion`` and ``momentum_known``), one
 row per vertex the tracker works on (the reference's first, then those of
 :mod:`usdskin.refine`); the previous plate is read again from disk.
@@ -85,11 +84,8 @@ MANIFEST = "manifest.json"
 #: Default of ``--checkpoint-every``.
 DEFAULT_EVERY = 25
 _STATE_KEYS = ("uv", "visible", "anchor_tri", "anchor_bary")
-#: Saved when the run has them (``slideMomentum`` on, the fingerprint holds the setting; the
-#: rest place once the first frame has found it).
+#: Saved when the run has them (``slideMomentum`` on; the fingerprint holds the setting).
 _OPTIONAL_STATE_KEYS = MOMENTUM_KEYS
-#: The skin's rest place on the body, saved once the first frame has found it.
-_REST_STATE_KEYS = ("rest_tri", "rest_bary")
 _CHUNK_KEYS = ("frames", "points", "visible", "confidence", "stats", "flags")
 _SMALL_KEYS = ("frames", "confidence", "stats", "flags")
 
@@ -335,26 +331,20 @@ class Checkpoint:
             self.damaged(f"{p.prim}: previous plate frame {_short(prev)} was not tracked")
         if isinstance(reference, bool) or not isinstance(reference, (int, float)) or not -1 <= reference <= 1:
             self.damaged(f"{p.prim}: reference agreement {_short(reference)} is not a number in [-1, 1]")
-        state = self._npz(st, _STATE_SPEC, _STATE_KEYS, _OPTIONAL_STATE_KEYS + _REST_STATE_KEYS)
+        state = self._npz(st, _STATE_SPEC, _STATE_KEYS, _OPTIONAL_STATE_KEYS)
         has = [k in state for k in _OPTIONAL_STATE_KEYS]
         if any(has) and not all(has):
             self.damaged(f"{st['file']} holds only some of the motion prior's arrays")
-        if (_REST_STATE_KEYS[0] in state) != (_REST_STATE_KEYS[1] in state):
-            self.damaged(f"{st['file']} holds only one of the rest place's arrays")
         rows = len(state["uv"])
         if rows < p.vertices:
             self.damaged(f"{st['file']}: tracker state of {rows} vertices, the reference has {p.vertices}")
-        float_keys = ("uv", "anchor_bary", "rest_bary", *_OPTIONAL_STATE_KEYS[:3])
-        floats = [state[k] for k in float_keys if k in state]
+        floats = [state[k] for k in ("uv", "anchor_bary", *_OPTIONAL_STATE_KEYS[:3]) if k in state]
         if not all(np.all(np.isfinite(a)) for a in floats):
             self.damaged(f"{st['file']} holds NaN or infinite values")
-        for key in ("anchor_tri", "rest_tri"):
-            if key not in state:
-                continue
-            tri = state[key]
-            if rows and (int(tri.min()) < 0 or int(tri.max()) >= p.body_faces):
-                self.damaged(f"{st['file']}: body triangles outside the body's {p.body_faces}")
-            state[key] = tri.astype(np.int64)
+        tri = state["anchor_tri"]
+        if rows and (int(tri.min()) < 0 or int(tri.max()) >= p.body_faces):
+            self.damaged(f"{st['file']}: body triangles outside the body's {p.body_faces}")
+        state["anchor_tri"] = tri.astype(np.int64)
         p.state, p.prev_plate_frame, p.reference = state, int(prev), float(reference)
 
     def _npz(self, ref: dict, spec: dict[str, tuple[tuple, str]], keys: tuple[str, ...],
@@ -455,8 +445,7 @@ class Checkpoint:
             if p.state is not None and 0 < p.done < len(p.frames):
                 name = f"r{i}-state-{p.frames[p.done - 1]}.npz"
                 written.append(name)
-                optional = _OPTIONAL_STATE_KEYS + _REST_STATE_KEYS
-                saved = _STATE_KEYS + tuple(k for k in optional if k in p.state)
+                saved = _STATE_KEYS + tuple(k for k in _OPTIONAL_STATE_KEYS if k in p.state)
                 digest = self._write_npz(name, {k: p.state[k] for k in saved})
                 entry["state"] = {"file": name, "sha256": digest, "prev_plate_frame": p.prev_plate_frame,
                                   "reference": float(p.reference)}
@@ -540,7 +529,6 @@ _STATE_SPEC: dict[str, tuple[tuple, str]] = {
     "uv": (("N", 2), "f"), "visible": (("N",), "b"), "anchor_tri": (("N",), "iu"),
     "anchor_bary": (("N", 3), "f"), "momentum_points": (("N", 3), "f"),
     "momentum_slide": (("N", 3), "f"), "momentum_motion": (("N", 3), "f"), "momentum_known": ((), "b"),
-    "rest_tri": (("N",), "iu"), "rest_bary": (("N", 3), "f"),
 }
 
 

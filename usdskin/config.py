@@ -20,7 +20,8 @@ CORRECTIONS = ("mesh", "flow")
 AUTO_FLOW_SCALE = 0.0
 #: The longest plate side, in pixels, that the automatic flow scale registers at full
 #: resolution. Measured in docs/speed.md ("2K and 4K plates"): 2048 px plates track best at
-#: full resolution, 2304 px and wider ones at half.
+#: full resolution, 2304 px and wider ones at half (at full resolution a frame's slide
+#: outruns the registration's reach, which has no coarse-to-fine pyramid).
 AUTO_FLOW_PIXELS = 2048
 
 #: Named sets of settings (``usdskin track --preset``); flags given beside one win over it.

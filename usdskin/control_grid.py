@@ -212,12 +212,6 @@ class ControlGrid:
                np.ascontiguousarray(grad, np.float64), r, rg)
         return r, self._scatter(rg)
 
-    def node_sums(self, samples: PixelSamples, values: np.ndarray) -> np.ndarray:
-        """``(K,)``: per node, the sum of ``values (M,)`` over its cells' pixels, each pixel
-        weighted by its bilinear weight of that node."""
-        weights = (samples.weights * np.asarray(values, np.float64)[:, None]).ravel()
-        return np.bincount(self.cell_nodes[samples.cell].ravel(), weights=weights, minlength=self.nodes)
-
     def _scatter(self, rg: np.ndarray) -> np.ndarray:
         """Per-cell right-hand sides ``(C, 8)`` summed into ``b (2K,)``."""
         return np.bincount((2 * self.cell_nodes[:, :, None] + np.arange(2)).ravel(), weights=rg.ravel(),

@@ -19,9 +19,7 @@ bounding box. On a dense skin (the usual case) the unknowns live on an atlas lat
 (:mod:`usdskin.control_grid`): the normal equations are summed per cell in one compiled
 loop and factorised directly once per call, and every later pass is inverse
 compositional: one compiled read of the plate where the slide so far puts each pixel of
-``I*`` and one back-substitution. With ``coarse_levels`` the lattice is first registered on
-halved images (:mod:`usdskin.registration_pyramid`), so that a slide of many pixels a frame is
-found. The last pass also gives the :class:`Fit` the frame
+``I*`` and one back-substitution. The last pass also gives the :class:`Fit` the frame
 guard scores the frame by. On a coarse mesh (one unknown per vertex) the pixel terms are
 summed per triangle (``bincount``) into a sparse pattern fixed by the mesh, later passes
 move the first pass's ``I*`` by the displacement so far (one ``cv2.remap``), and the
@@ -30,7 +28,6 @@ system is solved by Jacobi-preconditioned conjugate gradients.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -39,10 +36,8 @@ import cv2
 import numba
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-from . import registration_pyramid as pyramid
-from .control_grid import BlockPattern, ControlGrid, LatticeSystem
+from .control_grid import BlockPattern, ControlGrid
 from .drift_correction import Synthesized, correlation, mask_weight, masked_normalize
 from .raster import mix_corners, mix_vertices
 
@@ -50,11 +45,6 @@ from .raster import mix_corners, mix_vertices
 MIN_CELLS_ACROSS = 20
 #: Random probes for the trace estimate of the significance test.
 _PROBES = 8
-#: The rest start is kept at a node only where it leaves at most this share of the squared
-#: residual the other starts leave: a slow slide's noise must not pull it back to rest.
-REST_MARGIN = 0.3
-#: The rest start's passes run only where its start already leaves under this share at some node.
-REST_GATE = 0.5
 #: Relative residual at which the conjugate-gradient solves stop.
 _CG_TOL = 1e-3
 _CG_MAXITER = 500
@@ -83,9 +73,6 @@ class MeshRegistration:
     border: on the lattice, the pixels along the skin's outline take part too (per-vertex
         unknowns never use them). The tracker turns it off at a reduced flow resolution, where
         an outline pixel mixes several plate pixels of skin and background.
-    coarse_levels: on the lattice, register this many halvings of the images first, coarsest
-        first (:mod:`usdskin.registration_pyramid`): the reach of a frame's registration grows
-        ``2^levels``-fold. 0: full resolution only.
     """
 
     smoothness: float = 15.0
@@ -94,7 +81,6 @@ class MeshRegistration:
     normalize_sigma: float = 5.0
     grid_px: float = 0.0
     border: bool = True
-    coarse_levels: int = 0
 
 
 @dataclass(frozen=True)
@@ -172,7 +158,6 @@ class MeshRegistrar:
     def register(
         self, synthesize: Callable[[np.ndarray], Synthesized], plate: np.ndarray, uv: np.ndarray,
         active: np.ndarray, settings: MeshRegistration, tangent_jacobian: np.ndarray | None = None,
-        rest: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Refine vertex positions ``uv (N, 2)`` so the warped atlas matches ``plate``.
 
@@ -183,11 +168,6 @@ class MeshRegistrar:
         grazing angle, whose image motion says little about its slide, is held by its
         neighbours instead of being flung along the surface. Returns ``(uv (N, 2),
         has_data (N,) bool)``, the second marking vertices with image data under them.
-
-        ``rest (N, 2)``, with ``settings.coarse_levels``: the pixels where the skin would be
-        without any slide (its rest place on the body). The coarsest level then starts from
-        ``uv`` and from ``rest`` too, each lattice node keeping the one it fits better: skin
-        that slid far and returns to rest within a frame (a blink opening) is found from there.
         """
         n = self.n
         uv0 = np.asarray(uv, np.float64)
@@ -199,9 +179,7 @@ class MeshRegistrar:
         if not covered.any():
             return uv, has_data
         # the covered pixels' bounding box, widened by the normalisation's reach
-        grid = self.control_grid(uv0, settings.grid_px)
-        levels = settings.coarse_levels if grid is not None else 0
-        pad = int(3 * settings.normalize_sigma) + 4 + pyramid.reach_px(levels)
+        pad = int(3 * settings.normalize_sigma) + 4
         (wr, wc), (height, width) = synth.raster.origin, synth.raster.shape
         rows, cols = np.flatnonzero(covered.any(axis=1)), np.flatnonzero(covered.any(axis=0))
         r0, r1 = max(wr + rows[0] - pad, 0), min(wr + rows[-1] + pad + 1, height)
@@ -211,6 +189,7 @@ class MeshRegistrar:
         plate_crop = plate[r0:r1, c0:c1]
         weight = mask_weight(mask, settings.normalize_sigma)  # both images are normalised over the mask
         mov = masked_normalize(plate_crop, mask, settings.normalize_sigma, weight)
+        grid = self.control_grid(uv0, settings.grid_px)
         # On the lattice every covered pixel takes part, the skin's border too: the border band
         # is all the plate shows of skin turning away from the camera, and the lattice's cells
         # pool it with the pixels inside (docs/accuracy.md, "The skin's border"). Per-vertex
@@ -229,16 +208,13 @@ class MeshRegistrar:
         if pix.size == 0:
             return uv, has_data
         beta = bary_img.reshape(-1, 3)[pix].astype(np.float64)
-        levels_mean = (float(np.mean(image0.ravel()[pix])), float(np.mean(plate_crop.ravel()[pix])))
+        levels = (float(np.mean(image0.ravel()[pix])), float(np.mean(plate_crop.ravel()[pix])))
         h, w = mask.shape
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
         if grid is not None:
             ref0 = masked_normalize(image0, mask, settings.normalize_sigma, weight)
-            coarse = functools.partial(pyramid.coarse_levels, grid, image0, plate_crop, mask,
-                                       levels=levels, sigma=settings.normalize_sigma)
-            back = _node_slide(grid, jac, rest - uv0, active) if rest is not None and levels else None
-            return self._register_on_lattice(grid, ref0, mov, pix, tri, beta, jac, uv0, active,
-                                             settings, levels_mean, coarse if levels else None, back)
+            return self._register_on_lattice(grid, ref0, mask, mov, pix, tri, beta, jac, uv0, active,
+                                             settings, levels)
         verts = self.triangles[tri]
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         traces = None  # tr((H+R)⁻¹H) and tr(((H+R)⁻¹H)²), estimated on the first pass
@@ -267,10 +243,10 @@ class MeshRegistrar:
                 sigma2 = float(np.mean(r**2))
                 noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
                 if gain <= noise_mean + settings.significance * noise_std:
-                    self.last_fit = _fit(ref.ravel()[pix], r, levels_mean)
+                    self.last_fit = _fit(ref.ravel()[pix], r, levels)
                     return uv, has_data  # what is left to fit is noise
             add_slide(uv, jac, slide, active)
-        self.last_fit = _fit(ref.ravel()[pix], r, levels_mean)  # as of the last pass's start
+        self.last_fit = _fit(ref.ravel()[pix], r, levels)  # as of the last pass's start
         return uv, has_data
 
     def _solve(self, tri, verts, beta, gx, gy, r, jac, settings, estimate_traces, traces):
@@ -328,163 +304,60 @@ class MeshRegistrar:
         return delta.reshape(n, 2), data_w, gain, traces
 
     def _register_on_lattice(
-        self, grid: ControlGrid, ref0: np.ndarray, mov: np.ndarray, pix: np.ndarray,
+        self, grid: ControlGrid, ref0: np.ndarray, mask: np.ndarray, mov: np.ndarray, pix: np.ndarray,
         tri: np.ndarray, beta: np.ndarray, jac: np.ndarray, uv0: np.ndarray, active: np.ndarray,
         settings: MeshRegistration, levels: tuple[float, float],
-        coarse: Callable[..., list[pyramid.Level]] | None = None, rest: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`register`'s passes with the slide on the atlas lattice, inverse compositional.
 
         The residual of a pass is ``I*(x) - I(x + d(x))``: the plate is sampled where the
         slide so far ``d`` says each pixel of ``I*`` now is, so the linearisation is always
         about ``I*``'s own, fixed gradients (Baker & Matthews' inverse compositional
-        Lucas-Kanade). ``H + R`` is therefore built and factorised once per level, and a
+        Lucas-Kanade). ``H + R`` is therefore built and factorised once per frame, and a
         later pass costs one sample of the plate and one back-substitution.
-
-        ``coarse(pix=, texel=, pixel_jac=)``, when given, makes the coarse levels
-        (:func:`usdskin.registration_pyramid.coarse_levels`): they are registered first, each
-        from the slide of the one before, and their slide is the full-resolution passes'
-        start where it lowers the cost there by more than fitting noise would. ``rest (K, 2)``:
-        the node slide back to the skin's rest place, the coarsest level's second start.
         """
         n = self.n
         texel = mix_corners(tri, beta, self.corner_texel)
+        samples, inside = grid.samples(texel)
+        pix, tri, beta = pix[inside], tri[inside], beta[inside]
+        has_data = np.zeros(n, bool)
+        if pix.size == 0:
+            return uv0.copy(), has_data
         pixel_jac = mix_vertices(tri, beta, self.triangles, jac)  # (M, 2, 2): pixels per unit of slide
-        fine = pyramid.level(grid, ref0, mov, pix, texel, pixel_jac)
-        if fine is None:
-            return uv0.copy(), np.zeros(n, bool)
-        start = np.zeros((grid.nodes, 2))
-        if coarse is not None:
-            for lev in coarse(pix=pix, texel=texel, pixel_jac=pixel_jac):
-                start, _, _ = self._lattice_passes(grid, lev, settings, start, chosen=True)
-        total, r, system = self._lattice_passes(grid, fine, settings, start, chosen=coarse is None,
-                                                also=rest if coarse is not None else None)
-        self.last_fit = _fit(fine.template, r, levels)
-        uv = uv0.copy()
-        add_slide(uv, jac, grid.to_vertices @ total, active)
-        return uv, grid.to_vertices @ system.node_weight > 0
-
-    @staticmethod
-    def _lattice_passes(
-        grid: ControlGrid, lev: pyramid.Level, settings: MeshRegistration, start: np.ndarray, chosen: bool,
-        also: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, LatticeSystem]:
-        """Gauss-Newton passes on one level from the node slide ``start (K, 2)``.
-
-        ``chosen``: start there. Otherwise (a coarse level's slide reaching the full
-        resolution) the passes run twice, from no slide (the prediction) and from ``start``,
-        and each node keeps the outcome whose pixels (weighted as the node weighs them) it fits
-        with the smaller sum of squared residuals: the prediction's wherever the skin is still
-        or slides no further than the full resolution sees, the coarse start where it found a
-        slide the full resolution alone does not reach. ``also`` (the node slide back to the
-        skin's rest place) is a third start, run only where its start leaves some node under
-        :data:`REST_GATE` of the squared residual the others ended with, and kept at a node only
-        under :data:`REST_MARGIN` of it: skin back at rest after a fast slide (a blink's lid)
-        that the prediction and the coarse levels leave behind, while a slow slide's noise does
-        not pull skin back to rest.
-        Returns ``(node slide (K, 2), residual (M,) where it ended, the level's system)``.
-        """
-        r = lev.template - lev.mov.ravel()[_flat(lev.centres, lev.mov.shape[1])]
-        data, rhs = grid.normal_equations(lev.samples, lev.grad, r)
+        gx = cv2.Sobel(ref0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
+        gy = cv2.Sobel(ref0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
+        grad = np.stack([pixel_jac[:, 0, 0] * gx + pixel_jac[:, 1, 0] * gy,
+                         pixel_jac[:, 0, 1] * gx + pixel_jac[:, 1, 1] * gy], axis=1)
+        template = ref0.ravel()[pix].astype(np.float64)
+        r = template - mov.ravel()[pix].astype(np.float64)
+        data, rhs = grid.normal_equations(samples, grad, r)
         system = grid.factorize(data, settings.smoothness)
-        traces = None
-        if settings.significance > 0:  # the noise statistic's traces, from probes through one factorisation
+        has_data = grid.to_vertices @ system.node_weight > 0
+        test = settings.significance > 0
+        if test:  # the noise statistic's traces, from random probes through the one factorisation
             z = np.random.default_rng(0).choice([-1.0, 1.0], size=(2 * grid.nodes, _PROBES))
             hz = system.solve(system.data_matrix @ z)
             traces = (float(np.mean(np.sum(z * hz, axis=0))), float(np.mean(np.sum(hz * hz, axis=0))))
-        zero = np.zeros((grid.nodes, 2))
-        if chosen:
-            if not np.any(start):
-                return (*_passes(grid, lev, system, traces, settings, zero, r, rhs), system)
-            r_start, rhs_start = grid.chord_residual(lev.samples, start, lev.pixel_jac, lev.centres, lev.mov,
-                                                     lev.template, lev.grad)
-            return (*_passes(grid, lev, system, traces, settings, start.copy(), r_start, rhs_start), system)
-        starts = [(s, margin) for s, margin in ((start, 1.0), (also, REST_MARGIN)) if s is not None
-                  and np.any(s) and _reach(grid, lev, s) >= pyramid.NEGLIGIBLE_PX]
-        near, r_near = _passes(grid, lev, system, traces, settings, zero, r, rhs)
-        if not starts:
-            return near, r_near, system
-        total, cost, moved = near, grid.node_sums(lev.samples, r_near * r_near), False
-        for s, margin in starts:
-            r_s, rhs_s = grid.chord_residual(lev.samples, s, lev.pixel_jac, lev.centres, lev.mov,
-                                             lev.template, lev.grad)
-            if margin < 1.0 and not np.any(grid.node_sums(lev.samples, r_s * r_s) < REST_GATE * cost):
-                continue  # the rest start fits no node much better than the others' outcome: not run
-            far, r_far = _passes(grid, lev, system, traces, settings, s.copy(), r_s, rhs_s)
-            apart = grid.node_sums(lev.samples, _motion(grid, lev, far - near) - pyramid.NEGLIGIBLE_PX) > 0
-            far_cost = grid.node_sums(lev.samples, r_far * r_far)
-            better = apart & (far_cost < margin * cost)
-            if better.any():
-                total = np.where(better[:, None], far, total)
-                cost = np.where(better, far_cost, cost)
-                moved = True
-        if not moved:
-            return near, r_near, system
-        r, _ = grid.chord_residual(lev.samples, total, lev.pixel_jac, lev.centres, lev.mov, lev.template,
-                                   lev.grad)
-        return total, r, system
-
-
-def _node_slide(grid: ControlGrid, jac: np.ndarray, shift: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """``(K, 2)``: the lattice's node slide that moves the ``active`` vertices by ``shift (N, 2)``
-    pixels as nearly as the lattice can (least squares over the vertices, a slight pull to 0
-    for nodes no vertex reaches); ``jac (N, 2, 2)``: pixels per unit of slide."""
-    a, b, c, d = jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1]
-    det = a * d - b * c
-    ok = active & np.all(np.isfinite(shift), axis=1) & (np.abs(det) > 1e-12)
-    det = np.where(ok, det, 1.0)
-    sx, sy = np.where(ok, shift[:, 0], 0.0), np.where(ok, shift[:, 1], 0.0)
-    slide = np.stack([(d * sx - b * sy) / det, (a * sy - c * sx) / det], axis=1)
-    a_mat = grid.to_vertices[np.flatnonzero(ok)]
-    normal = (a_mat.T @ a_mat).tocsc()
-    ridge = 1e-6 * max(float(normal.diagonal().max(initial=0.0)), 1e-12)
-    normal = normal + ridge * sp.identity(grid.nodes, format="csc")
-    return np.asarray(spla.spsolve(normal, a_mat.T @ slide[ok]), np.float64).reshape(-1, 2)
-
-
-def _motion(grid: ControlGrid, lev: pyramid.Level, node_slide: np.ndarray, every: int = 1) -> np.ndarray:
-    """``(M,)``: how many pixels ``node_slide (K, 2)`` moves each pixel of ``lev`` (every
-    ``every``-th pixel)."""
-    cell, weights = lev.samples.cell[::every], lev.samples.weights[::every]
-    slide = np.einsum("ma,mac->mc", weights, node_slide[grid.cell_nodes[cell]])
-    motion = np.einsum("mij,mj->mi", lev.pixel_jac[::every], slide)
-    return np.sqrt(np.sum(motion * motion, axis=1))
-
-
-def _reach(grid: ControlGrid, lev: pyramid.Level, node_slide: np.ndarray) -> float:
-    """The largest motion in pixels that ``node_slide (K, 2)`` gives a pixel of ``lev`` (every
-    8th pixel looked at)."""
-    motion = _motion(grid, lev, node_slide, every=8)
-    return float(motion.max()) if len(motion) else 0.0
-
-
-def _passes(grid: ControlGrid, lev: pyramid.Level, system: LatticeSystem, traces: tuple[float, float] | None,
-            settings: MeshRegistration, total: np.ndarray, r: np.ndarray, rhs: np.ndarray,
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse compositional passes from the node slide ``total (K, 2)`` (updated in place),
-    whose residual ``r`` and right-hand side ``rhs`` are given; each pass is kept only if it
-    gains more than fitting noise would (``traces``: the noise statistic's, ``None``: every
-    pass is kept). Returns ``(total, residual where it ended)``."""
-    for k in range(settings.passes):
-        if k > 0:  # the plate where the slide so far has moved each pixel of I*
-            r, rhs = grid.chord_residual(lev.samples, total, lev.pixel_jac, lev.centres, lev.mov,
-                                         lev.template, lev.grad)
-        step = system.solve(rhs[:, None])[:, 0].reshape(-1, 2)
-        gain = float(rhs @ step.ravel())
-        if traces is not None:
-            sigma2 = float(np.mean(r**2))
-            noise = sigma2 * traces[0] + settings.significance * sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
-            if gain <= noise:
-                return total, r  # what is left to fit is noise
-        total += step
-    r, _ = grid.chord_residual(lev.samples, total, lev.pixel_jac, lev.centres, lev.mov, lev.template,
-                               lev.grad)
-    return total, r
-
-
-def _flat(centres: np.ndarray, width: int) -> np.ndarray:
-    """Flat pixel indices of pixel ``centres (M, 2)`` (at ``+0.5``) in an image ``width`` wide."""
-    return (centres[:, 1].astype(np.int64)) * width + centres[:, 0].astype(np.int64)
+        rows, cols = np.divmod(pix, mask.shape[1])
+        centres = np.stack([cols + 0.5, rows + 0.5], axis=1)
+        total = np.zeros((grid.nodes, 2))
+        for k in range(settings.passes):
+            if k > 0:  # the plate where the slide so far has moved each pixel of I*
+                r, rhs = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
+            step = system.solve(rhs[:, None])[:, 0].reshape(-1, 2)
+            gain = float(rhs @ step.ravel())
+            if test:
+                sigma2 = float(np.mean(r**2))
+                noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
+                if gain <= noise_mean + settings.significance * noise_std:
+                    break  # what is left to fit is noise
+            total += step
+        else:  # every pass was kept: the residual at the final slide, for the fit
+            r, _ = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
+        self.last_fit = _fit(template, r, levels)
+        uv = uv0.copy()
+        add_slide(uv, jac, grid.to_vertices @ total, active)
+        return uv, has_data
 
 
 def add_slide(uv: np.ndarray, jac: np.ndarray, slide: np.ndarray, active: np.ndarray) -> None:

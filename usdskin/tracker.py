@@ -31,7 +31,6 @@ from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
-from .registration_pyramid import capture_levels
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
 from .slide_momentum import SlideMomentum
 from .timing import StageTimes
@@ -134,10 +133,6 @@ class SkinTracker:
         self._visible: np.ndarray | None = None
         self._anchor_tri: np.ndarray | None = None
         self._anchor_bary: np.ndarray | None = None
-        #: the skin's rest place on the body (its body coordinates at the first frame): where a
-        #: frame's registration also starts, for skin that slid and returns (mesh_registration.py)
-        self._rest_tri: np.ndarray | None = None
-        self._rest_bary: np.ndarray | None = None
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
@@ -158,7 +153,6 @@ class SkinTracker:
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
-        self._rest_tri, self._rest_bary = tri.copy(), bary.copy()
         visible = self._visibility(first.camera, first.body)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
@@ -214,18 +208,9 @@ class SkinTracker:
                 with times("warp"):
                     return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
 
-            # the first iteration starts on the coarse levels: a frame's slide may be far from the
-            # prediction (registration_pyramid.py); the later ones start where it ended
-            first = dataclasses.replace(settings, coarse_levels=capture_levels(*rplate.shape[::-1]))
-            rest = None
-            if first.coarse_levels and self._rest_tri is not None:
-                with times("body map"):
-                    rest, _ = rcam.project(body.points_at(self._rest_tri, self._rest_bary))
-            for it in range(self.config.correction_iterations):
+            for _ in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
-                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible,
-                                                     first if it == 0 else settings, jac,
-                                                     rest if it == 0 else None)
+                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible, settings, jac)
                 uv_new = uv_new / px_scale
                 # the registration's own time, without the warps it asked for
                 times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
@@ -368,9 +353,6 @@ class SkinTracker:
     #: Everything ``step`` carries from one frame to the next, besides the previous plate
     #: (and, with ``slide_momentum``, :class:`SlideMomentum`'s ``momentum_*`` arrays).
     STATE_ARRAYS = ("uv", "visible", "anchor_tri", "anchor_bary")
-    #: The skin's rest place on the body (``rest_tri (N,)``, ``rest_bary (N, 3)``), exported
-    #: once :meth:`start` has found it: the registration's rest start (mesh_registration.py).
-    REST_ARRAYS = ("rest_tri", "rest_bary")
 
     def export_state(self) -> dict[str, np.ndarray]:
         """Copies of the state carried between frames (for checkpoints and fallbacks).
@@ -379,14 +361,11 @@ class SkinTracker:
         body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
         body-surface coordinates; with ``slide_momentum`` on, also the prior's memory
         (``momentum_points``, ``momentum_slide``, ``momentum_motion`` ``(N, 3)``,
-        ``momentum_known`` 0-d bool); once known, the rest place's :data:`REST_ARRAYS`. The
-        previous plate is not included: it is a plate on disk (:meth:`previous_plate` gives it).
+        ``momentum_known`` 0-d bool). The previous plate is not included: it is a plate on
+        disk (:meth:`previous_plate` gives it).
         """
         assert self._uv is not None, "call start() first"
-        rest = {} if self._rest_tri is None else {"rest_tri": np.array(self._rest_tri),
-                                                  "rest_bary": np.array(self._rest_bary)}
         return {
-            **rest,
             "uv": np.array(self._uv),
             "visible": np.array(self._visible),
             "anchor_tri": np.array(self._anchor_tri),
@@ -403,8 +382,6 @@ class SkinTracker:
         shapes = {"uv": (n, 2), "visible": (n,), "anchor_tri": (n,), "anchor_bary": (n, 3)}
         if MOMENTUM_KEYS[0] in state:
             shapes.update(zip(MOMENTUM_KEYS, ((n, 3), (n, 3), (n, 3), ()), strict=True))
-        if "rest_tri" in state:
-            shapes.update(rest_tri=(n,), rest_bary=(n, 3))
         for key, shape in shapes.items():
             if key not in state or np.shape(state[key]) != shape:
                 raise ValueError(f"tracker state {key!r} must have shape {shape}")
@@ -413,8 +390,6 @@ class SkinTracker:
         self._visible = np.array(state["visible"], bool)
         self._anchor_tri = np.array(state["anchor_tri"])
         self._anchor_bary = np.array(state["anchor_bary"])
-        if "rest_tri" in state:
-            self._rest_tri, self._rest_bary = np.array(state["rest_tri"]), np.array(state["rest_bary"])
         self.momentum.load(state)
         self._prev_plate = prev_plate
 
