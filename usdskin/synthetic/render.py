@@ -17,8 +17,6 @@ are ``(H, W, 3)`` arrays, row ``v``, column ``u``.
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import OpenImageIO as oiio
@@ -26,10 +24,9 @@ import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from ..camera import PinholeCamera
-from ..errors import OutputError
 from ..lens import PINHOLE, Calibration, LensMap, pinhole_matrix
 from .scene_base import SceneBase
-from .skin_texture import srgb_to_linear
+from .skin_texture import srgb_to_linear, write_oiio
 from .tube import vertex_normals
 
 #: Lighting: ambient and diffuse gains on the linear albedo.
@@ -234,10 +231,6 @@ def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip"
     ``space``: the EXR's values in this OpenColorIO space instead (a camera log, ACEScct), tagged
     with its interop ID where it has one."""
     h, w, c = image.shape
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise OutputError(f"cannot write plate {path}: {oiio.geterror()}")
     if fmt == "exr":
         spec = oiio.ImageSpec(w, h, c, "half")
         spec.attribute("compression", compression)
@@ -254,26 +247,14 @@ def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip"
         spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
         spec.attribute("oiio:ColorSpace", "sRGB")
         pixels = np.round(linear_to_srgb(image) * 255.0).astype(np.uint8)
-    ok = out.open(path, spec) and out.write_image(pixels)
-    out.close()
-    if not ok:
-        raise OutputError(f"cannot write plate {path}: {out.geterror()}")
+    write_oiio(path, spec, pixels, "plate")
 
 
 def write_stmap(path: str, st: np.ndarray) -> None:
     """Write an STMap ``(H, W, 2)`` as a float EXR with channels R, G (s, t)."""
     h, w, _ = st.shape
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise OutputError(f"cannot write STMap {path}: {oiio.geterror()}")
     spec = oiio.ImageSpec(w, h, 2, "float")
     spec.channelnames = ("R", "G")
     spec.attribute("compression", "zip")
     spec.attribute("DateTime", "")
-    ok = out.open(path, spec) and out.write_image(np.ascontiguousarray(st, np.float32))
-    out.close()
-    if not ok:
-        raise OutputError(f"cannot write STMap {path}: {out.geterror()}")
-    if not ok:
-        raise OutputError(f"cannot write STMap {path}: {out.geterror()}")
+    write_oiio(path, spec, np.asarray(st, np.float32), "STMap")

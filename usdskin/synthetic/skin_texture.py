@@ -128,13 +128,19 @@ def srgb_to_linear(encoded: np.ndarray) -> np.ndarray:
 def write_texture(path: str, pixels: np.ndarray) -> None:
     """Write sRGB uint8 ``(H, W, 3)`` pixels to ``path`` (PNG) through OpenImageIO."""
     h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
+    spec.attribute("oiio:ColorSpace", "sRGB")
+    write_oiio(path, spec, pixels, "texture")
+
+
+def write_oiio(path: str, spec: oiio.ImageSpec, pixels: np.ndarray, what: str) -> None:
+    """Write ``pixels`` to ``path`` as ``spec`` says, creating its folder; every generator
+    file goes through here, so a failed write is one :class:`OutputError` naming ``what``."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     out = oiio.ImageOutput.create(path)
     if out is None:
-        raise OutputError(f"cannot write texture {path}: {oiio.geterror()}")
-    spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
-    spec.attribute("oiio:ColorSpace", "sRGB")
+        raise OutputError(f"cannot write {what} {path}: {oiio.geterror()}")
     ok = out.open(path, spec) and out.write_image(np.ascontiguousarray(pixels))
     out.close()
     if not ok:
-        raise OutputError(f"cannot write texture {path}: {out.geterror()}")
+        raise OutputError(f"cannot write {what} {path}: {out.geterror()}")
