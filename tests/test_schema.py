@@ -68,7 +68,7 @@ FALLBACKS = {
 }
 #: Time-sampled record properties (every other attribute is uniform).
 VARYING = ("skinTracking:confidence",)
-RELATIONSHIPS = ("skinTracking:body", "skinTracking:camera", "skinTracking:source")
+RELATIONSHIPS = ("skinTracking:body", "skinTracking:camera", "skinTracking:occluders", "skinTracking:source")
 ALLOWED_TOKENS = {
     "skinTracking:flow": ["dis", "deepflow", "tvl1", "farneback", "rlof", "klt"],
     "skinTracking:bodyMap": ["raycast", "linear", "natural"],

@@ -66,10 +66,25 @@ class Synthesized:
 def synthesize(
     uv: np.ndarray, depth: np.ndarray, triangles: np.ndarray, corner_texel: np.ndarray,
     texture: np.ndarray, size: tuple[int, int], enabled: np.ndarray | None = None,
-    erode_px: int = 2,
+    erode_px: int = 2, occluder: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> Synthesized:
-    """Warp the atlas to vertex positions ``uv (N, 2)`` (depths ``(N,)``) as ``I*``."""
-    raster = rasterize_mesh(uv, depth, triangles, size, enabled=enabled)
+    """Warp the atlas to vertex positions ``uv (N, 2)`` (depths ``(N,)``) as ``I*``.
+
+    ``occluder``: ``(uv (P, 2), depth (P,), triangles (G, 3))`` of other meshes in front
+    of the skin; they share the skin's z-buffer, and where they are front-most ``I*`` is
+    not defined (the plate shows them, not skin)."""
+    if occluder is None:
+        raster = rasterize_mesh(uv, depth, triangles, size, enabled=enabled)
+    else:
+        o_uv, o_depth, o_tris = occluder
+        f = len(triangles)
+        ok = np.ones(f, bool) if enabled is None else np.asarray(enabled, bool)
+        raster = rasterize_mesh(np.concatenate([uv, o_uv]), np.concatenate([depth, o_depth]),
+                                np.concatenate([triangles, np.asarray(o_tris) + len(uv)]), size,
+                                enabled=np.concatenate([ok, (np.asarray(o_depth)[o_tris] > 0).all(axis=1)]))
+        hidden = raster.window_triangle >= f
+        raster.window_triangle[hidden] = -1
+        raster.window_barycentric[hidden] = 0.0
     return Synthesized(warp_window(raster, corner_texel, texture), raster, erode_px)
 
 

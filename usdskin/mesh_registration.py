@@ -50,6 +50,14 @@ _CG_TOL = 1e-3
 _CG_MAXITER = 500
 #: Per-vertex unknowns use the pixels 2 px or more inside the skin's mask.
 _ERODE = np.ones((5, 5), np.uint8)
+#: Robust reweighting (:func:`outlier_weight`): σ in pixels of the window the squared
+#: residual is pooled over, Tukey's constant on the pooled residual's ratio to its median,
+#: the share of the registered pixels beyond it from which the frame is reweighted, and
+#: how many reweighted solves follow the plain one at most.
+POOL_SIGMA = 3.0
+TUKEY_C = 3.0
+OUTLIER_SHARE = 0.01
+REWEIGHTS = 2
 
 
 @dataclass(frozen=True)
@@ -187,8 +195,8 @@ class MeshRegistrar:
         image0, tri_img, bary_img = synth.crop(r0, r1, c0, c1)
         mask = tri_img >= 0
         plate_crop = plate[r0:r1, c0:c1]
-        weight = mask_weight(mask, settings.normalize_sigma)  # both images are normalised over the mask
-        mov = masked_normalize(plate_crop, mask, settings.normalize_sigma, weight)
+        weight_img = mask_weight(mask, settings.normalize_sigma)  # both images are normalised over the mask
+        mov = masked_normalize(plate_crop, mask, settings.normalize_sigma, weight_img)
         grid = self.control_grid(uv0, settings.grid_px)
         # On the lattice every covered pixel takes part, the skin's border too: the border band
         # is all the plate shows of skin turning away from the camera, and the lattice's cells
@@ -209,12 +217,31 @@ class MeshRegistrar:
             return uv, has_data
         beta = bary_img.reshape(-1, 3)[pix].astype(np.float64)
         levels = (float(np.mean(image0.ravel()[pix])), float(np.mean(plate_crop.ravel()[pix])))
-        h, w = mask.shape
         jac = tangent_jacobian if tangent_jacobian is not None else np.broadcast_to(np.eye(2), (n, 2, 2))
         if grid is not None:
-            ref0 = masked_normalize(image0, mask, settings.normalize_sigma, weight)
+            ref0 = masked_normalize(image0, mask, settings.normalize_sigma, weight_img)
             return self._register_on_lattice(grid, ref0, mask, mov, pix, tri, beta, jac, uv0, active,
                                              settings, levels)
+        weight = None
+        for _ in range(1 + REWEIGHTS):  # plain least squares, then reweighted while outliers remain
+            uv, has_data, r, fit = self._vertex_passes(image0, tri_img, bary_img, mask, weight_img, mov, pix,
+                                                       tri, beta, jac, uv0, active, settings, levels, weight)
+            weight = outlier_weight(r, pix, mask.shape)
+            if weight is None:
+                break
+        self.last_fit = fit
+        return uv, has_data
+
+    def _vertex_passes(self, image0, tri_img, bary_img, mask, norm_weight, mov, pix, tri, beta, jac, uv0,
+                       active, settings, levels, weight):
+        """:meth:`register`'s Gauss-Newton passes with per-vertex unknowns from ``uv0``, each
+        pixel's squared residual weighted by ``weight (M,)`` (``None``: all 1). Returns
+        ``(uv, has_data, residual (M,) at the last pass's start, its Fit)``."""
+        n = self.n
+        uv = uv0.copy()
+        has_data = np.zeros(n, bool)
+        h, w = mask.shape
+        root = None if weight is None else np.sqrt(weight)
         verts = self.triangles[tri]
         grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         traces = None  # tr((H+R)⁻¹H) and tr(((H+R)⁻¹H)²), estimated on the first pass
@@ -231,23 +258,25 @@ class MeshRegistrar:
                 disp = disp.reshape(h, w, 2)
                 image = cv2.remap(image0, grid_x - disp[..., 0], grid_y - disp[..., 1], cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
-            ref = masked_normalize(image, mask, settings.normalize_sigma, weight)
+            ref = masked_normalize(image, mask, settings.normalize_sigma, norm_weight)
             gx = cv2.Sobel(ref, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8).ravel()[pix].astype(np.float64)
             r = (ref.ravel()[pix] - mov.ravel()[pix]).astype(np.float64)
             test = settings.significance > 0  # every pass: stop once what is left is noise
-            slide, data_w, gain, traces = self._solve(tri, verts, beta, gx, gy, r, jac, settings,
-                                                      test and traces is None, traces)
+            if root is None:
+                slide, data_w, gain, traces = self._solve(tri, verts, beta, gx, gy, r, jac, settings,
+                                                          test and traces is None, traces)
+            else:  # Σ w (g·s - r)²: the rows scaled by √w
+                slide, data_w, gain, traces = self._solve(tri, verts, beta, gx * root, gy * root, r * root,
+                                                          jac, settings, test and traces is None, traces)
             has_data |= data_w > 0
             if test:
-                sigma2 = float(np.mean(r**2))
+                sigma2 = float(np.mean(r**2) if weight is None else np.sum(weight * r**2) / np.sum(weight))
                 noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
                 if gain <= noise_mean + settings.significance * noise_std:
-                    self.last_fit = _fit(ref.ravel()[pix], r, levels)
-                    return uv, has_data  # what is left to fit is noise
+                    return uv, has_data, r, _fit(ref.ravel()[pix], r, levels)  # what is left to fit is noise
             add_slide(uv, jac, slide, active)
-        self.last_fit = _fit(ref.ravel()[pix], r, levels)  # as of the last pass's start
-        return uv, has_data
+        return uv, has_data, r, _fit(ref.ravel()[pix], r, levels)  # as of the last pass's start
 
     def _solve(self, tri, verts, beta, gx, gy, r, jac, settings, estimate_traces, traces):
         """Normal equations, summed per triangle and scattered into the fixed pattern.
@@ -329,35 +358,93 @@ class MeshRegistrar:
         grad = np.stack([pixel_jac[:, 0, 0] * gx + pixel_jac[:, 1, 0] * gy,
                          pixel_jac[:, 0, 1] * gx + pixel_jac[:, 1, 1] * gy], axis=1)
         template = ref0.ravel()[pix].astype(np.float64)
-        r = template - mov.ravel()[pix].astype(np.float64)
-        data, rhs = grid.normal_equations(samples, grad, r)
+        r0 = template - mov.ravel()[pix].astype(np.float64)
+        rows, cols = np.divmod(pix, mask.shape[1])
+        centres = np.stack([cols + 0.5, rows + 0.5], axis=1)
+        weight = None
+        for _ in range(1 + REWEIGHTS):  # plain least squares, then reweighted while outliers remain
+            total, r, node_weight = self._lattice_passes(grid, samples, pixel_jac, centres, mov, template,
+                                                         grad, r0, settings, weight)
+            weight = outlier_weight(r, pix, mask.shape)
+            if weight is None:
+                break
+        has_data = grid.to_vertices @ node_weight > 0
+        self.last_fit = _fit(template, r, levels)
+        uv = uv0.copy()
+        add_slide(uv, jac, grid.to_vertices @ total, active)
+        return uv, has_data
+
+    @staticmethod
+    def _lattice_passes(
+        grid: ControlGrid, samples, pixel_jac: np.ndarray, centres: np.ndarray, mov: np.ndarray,
+        template: np.ndarray, grad: np.ndarray, r0: np.ndarray, settings: MeshRegistration,
+        weight: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The inverse compositional passes from no slide, each pixel's squared residual
+        weighted by ``weight (M,)`` (``None``: all 1). Returns ``(node slide (K, 2), residual
+        at it (M,), data weight per node (K,))``."""
+        root = None if weight is None else np.sqrt(weight)
+        if root is None:
+            data, rhs = grid.normal_equations(samples, grad, r0)
+        else:  # Σ w (g·s - r)²: the rows scaled by √w
+            data, rhs = grid.normal_equations(samples, grad * root[:, None], r0 * root)
+        wgrad = grad if weight is None else grad * weight[:, None]  # b = Σ w g r in the later passes
         system = grid.factorize(data, settings.smoothness)
-        has_data = grid.to_vertices @ system.node_weight > 0
         test = settings.significance > 0
         if test:  # the noise statistic's traces, from random probes through the one factorisation
             z = np.random.default_rng(0).choice([-1.0, 1.0], size=(2 * grid.nodes, _PROBES))
             hz = system.solve(system.data_matrix @ z)
             traces = (float(np.mean(np.sum(z * hz, axis=0))), float(np.mean(np.sum(hz * hz, axis=0))))
-        rows, cols = np.divmod(pix, mask.shape[1])
-        centres = np.stack([cols + 0.5, rows + 0.5], axis=1)
         total = np.zeros((grid.nodes, 2))
+        r = r0
         for k in range(settings.passes):
             if k > 0:  # the plate where the slide so far has moved each pixel of I*
-                r, rhs = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
+                r, rhs = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, wgrad)
             step = system.solve(rhs[:, None])[:, 0].reshape(-1, 2)
             gain = float(rhs @ step.ravel())
             if test:
-                sigma2 = float(np.mean(r**2))
+                sigma2 = float(np.mean(r**2) if weight is None else np.sum(weight * r**2) / np.sum(weight))
                 noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
                 if gain <= noise_mean + settings.significance * noise_std:
                     break  # what is left to fit is noise
             total += step
         else:  # every pass was kept: the residual at the final slide, for the fit
-            r, _ = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, grad)
-        self.last_fit = _fit(template, r, levels)
-        uv = uv0.copy()
-        add_slide(uv, jac, grid.to_vertices @ total, active)
-        return uv, has_data
+            r, _ = grid.chord_residual(samples, total, pixel_jac, centres, mov, template, wgrad)
+        return total, r, system.node_weight
+
+
+def outlier_weight(residual: np.ndarray, pix: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
+    """Per-pixel weights that leave out what is not the skin, or ``None`` when nothing is.
+
+    A thing in front of the skin that the shot does not name (a prop, hair, the other hand)
+    shows on the plate where ``I*`` has skin texture, and no slide makes the two agree: its
+    pixels keep a large residual after the registration has converged, and as plain least
+    squares they drag the slide of the visible skin under and around them. The residual of
+    a single pixel does not tell them apart (a textured pixel a fraction of a pixel off has
+    as large a one), but its neighbourhood does: the squared residual ``residual (M,)`` at
+    the registered pixels ``pix`` (flat indices into an image of ``shape``), pooled over a
+    Gaussian window of :data:`POOL_SIGMA`, is taken relative to its median over the skin
+    (a robust scale: most of the skin is seen), ``u = sqrt(e / median(e))``, and given
+    Tukey's biweight ``(1 - (u / c)²)²`` (0 beyond ``c`` = :data:`TUKEY_C`).
+
+    Where under :data:`OUTLIER_SHARE` of the pixels lie beyond ``c``, returns ``None``: the
+    frame is solved as plain least squares, unchanged, so skin without occluders registers
+    exactly as without this step.
+    """
+    r2 = np.zeros(shape[0] * shape[1], np.float32)
+    seen = np.zeros_like(r2)
+    r2[pix] = residual * residual
+    seen[pix] = 1.0
+    pooled = cv2.GaussianBlur(r2.reshape(shape), (0, 0), POOL_SIGMA).ravel()[pix]
+    share = cv2.GaussianBlur(seen.reshape(shape), (0, 0), POOL_SIGMA).ravel()[pix]
+    energy = pooled / np.maximum(share, 1e-6)
+    scale = float(np.median(energy))
+    if not scale > 0:
+        return None
+    u2 = energy / (scale * TUKEY_C**2)
+    if np.mean(u2 > 1.0) < OUTLIER_SHARE:
+        return None
+    return np.square(np.maximum(1.0 - u2, 0.0)).astype(np.float64)
 
 
 def add_slide(uv: np.ndarray, jac: np.ndarray, slide: np.ndarray, active: np.ndarray) -> None:

@@ -257,7 +257,9 @@ def _track_frames(reader: ShotReader, run: _Run, frames: list[int], times: Stage
             run.vectors.bind(f, plate)
         with times("body map"):
             body = run.body0 if f == req.frames[0] else run.body0.moved(reader.body_points(req, f))
-        fin = FrameInput(f, run.cameras[f], body, plate)
+            occ = reader.occluder_points(req, f)
+            occluders = None if occ is None else BodySurface(occ, req.occluder_triangles, name="occluders")
+        fin = FrameInput(f, run.cameras[f], body, plate, occluders)
         g = run.guard.start(fin) if start and k == 0 else run.guard.step(fin)
         # the tracker works on the refined skin; the reference's vertices come first
         yield f, dataclasses.replace(g, result=g.result.head(run.original))

@@ -185,6 +185,11 @@ class Request:
     texture_space: ColourSpace | None = None
     #: the STMap authored as ``skinTracking:undistortMap`` (when it gave the lens)
     undistort_map: Asset | None = None
+    #: meshes named in ``skinTracking:occluders`` (paths, point counts and their triangles
+    #: numbered over all of them in that order); empty when none is named
+    occluder_paths: tuple[str, ...] = ()
+    occluder_point_counts: tuple[int, ...] = ()
+    occluder_triangles: np.ndarray | None = None
 
 
 class ShotReader:
@@ -212,6 +217,7 @@ class ShotReader:
             )
         skin = self._skin(prim, frames[0], where)
         body_tris, body_n = self._body_topology(body, frames)
+        occluders = self._occluders(prim, frames, where)
         plates, plates_asset = self._plates(prim, camera, frames, where)
         lens, stmap = self._lens(prim, str(camera.GetPath()), frames, plates, where)
         plates = plates.with_lens(lens)
@@ -243,6 +249,7 @@ class ShotReader:
             body_deformation=self._skinned[str(body.GetPath())].describe()
             if self._skinned.get(str(body.GetPath())) else "",
             undistort_map=stmap,
+            **occluders,
         )
 
     def _landmark_vertices(self, prim: Usd.Prim, n_points: int, where: str) -> np.ndarray | None:
@@ -372,8 +379,43 @@ class ShotReader:
         st = st_per_corner(values, str(pv.GetInterpolation()), idx, tri, len(points), len(indices), where)
         return SkinTopology(points, tri, st)
 
-    def _body_topology(self, body: Usd.Prim, frames: list[int]) -> tuple[np.ndarray, int]:
-        where = f"{self.path}: body {body.GetPath()}"
+    def _occluders(self, prim: Usd.Prim, frames: list[int], where: str) -> dict[str, object]:
+        """``skinTracking:occluders``: meshes besides the body that may hide the skin (a prop,
+        the other hand), read like the body (time-sampled points or a UsdSkel rig).
+
+        Returns :class:`Request`'s ``occluder_*`` fields; a target that does not exist or is
+        not a Mesh is a :class:`ShotError`, as for the body."""
+        rel = prim.GetRelationship("skinTracking:occluders")
+        targets = rel.GetForwardedTargets() if rel else []
+        paths, counts, tris = [], [], []
+        offset = 0
+        for target in targets:
+            occ = self.stage.GetPrimAtPath(target)
+            if not occ:
+                raise ShotError(f"{where}: skinTracking:occluders targets {target}, which does not exist")
+            if not occ.IsA(UsdGeom.Mesh):
+                raise ShotError(f"{where}: skinTracking:occluders targets {target}, a "
+                                f"{occ.GetTypeName() or 'typeless prim'}, not a Mesh")
+            t, n = self._body_topology(occ, frames, role="occluder")
+            paths.append(str(target))
+            counts.append(n)
+            tris.append(t + offset)
+            offset += n
+        if not paths:
+            return {}
+        return dict(occluder_paths=tuple(paths), occluder_point_counts=tuple(counts),
+                    occluder_triangles=np.concatenate(tris))
+
+    def occluder_points(self, req: Request, frame: int) -> np.ndarray | None:
+        """World points ``(P, 3)`` of every occluder at ``frame``, in ``req.occluder_paths``'
+        order (``None``: the request names none)."""
+        if not req.occluder_paths:
+            return None
+        meshes = zip(req.occluder_paths, req.occluder_point_counts, strict=True)
+        return np.concatenate([self._body_world(path, frame, n, role="occluder") for path, n in meshes])
+
+    def _body_topology(self, body: Usd.Prim, frames: list[int], role: str = "body") -> tuple[np.ndarray, int]:
+        where = f"{self.path}: {role} {body.GetPath()}"
         mesh = UsdGeom.Mesh(body)
         pts_attr = mesh.GetPointsAttr()
         samples = pts_attr.GetTimeSamples()
@@ -384,7 +426,7 @@ class ShotReader:
             )
         first = pts_attr.Get(Usd.TimeCode(frames[0]))
         if first is None or len(first) == 0:
-            raise ShotError(f"{where}: body mesh has no points at frame {frames[0]}")
+            raise ShotError(f"{where}: {role} mesh has no points at frame {frames[0]}")
         skinned = SkinnedBody(body, frames, where) if check_deformers(body, where) else None
         self._skinned[str(body.GetPath())] = skinned
         counts_attr, idx_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
@@ -646,12 +688,12 @@ class ShotReader:
         """World-space body points ``(Nb, 3)`` at ``frame`` (skinned by UsdSkel when bound)."""
         return self._body_world(req.body_path, frame, req.body_point_count)
 
-    def _body_world(self, body_path: str, frame: int, count: int) -> np.ndarray:
-        """World points of the body at ``frame``: its composed points, or UsdSkel's skinning
-        of them (:mod:`.skinned_body`) when the body is bound to a skeleton."""
+    def _body_world(self, body_path: str, frame: int, count: int, role: str = "body") -> np.ndarray:
+        """World points of the body (or an occluder) at ``frame``: its composed points, or
+        UsdSkel's skinning of them (:mod:`.skinned_body`) when it is bound to a skeleton."""
         mesh = UsdGeom.Mesh(self.stage.GetPrimAtPath(body_path))
         t = Usd.TimeCode(frame)
-        where = f"{self.path}: body {body_path}"
+        where = f"{self.path}: {role} {body_path}"
         skinned = self._skinned.get(body_path)
         if skinned is not None:
             p, to_world = skinned.points(frame)

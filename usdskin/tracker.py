@@ -22,12 +22,13 @@ import numba
 import numpy as np
 
 from .body_map import lift
-from .body_surface import BodySurface
+from .body_surface import BodySurface, RayHits
 from .body_view import body_view
 from .camera import PinholeCamera, world_jacobian
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
+from .hidden_skin import SlideFill
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
@@ -75,12 +76,15 @@ class SkinMesh:
 
 @dataclass(frozen=True)
 class FrameInput:
-    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``)."""
+    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``),
+    and the shot's other meshes that may hide the skin (``skinTracking:occluders``, all in
+    one surface), or ``None``."""
 
     frame: int
     camera: PinholeCamera
     body: BodySurface
     plate: np.ndarray
+    occluders: BodySurface | None = None
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,7 @@ class SkinTracker:
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
+        self._slide_fill = SlideFill(skin.triangles, len(skin.rest_points))
         gain = config.slide_momentum if config.prediction == "body" else 0.0
         self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
@@ -153,12 +158,12 @@ class SkinTracker:
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
-        visible = self._visibility(first.camera, first.body)
+        visible = self._visibility(first.camera, first.body, occluders=first.occluders)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
         self.momentum.reset(x0)
         if self.config.init_image == "synthesized":
-            synth = self._synthesize(first.camera, first.body, uv, visible)
+            synth = self._synthesize(first.camera, first.body, uv, visible, occluders=first.occluders)
             self._prev_plate = np.where(synth.raster.covered, synth.image, first.plate).astype(np.float32)
         else:
             self._prev_plate = first.plate
@@ -174,7 +179,7 @@ class SkinTracker:
         with times("body map"):
             anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
             anchor_uv, anchor_depth = cam.project(anchor_pts)
-            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth))
+            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth), fin.occluders)
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
@@ -206,7 +211,8 @@ class SkinTracker:
 
             def warp(u: np.ndarray):
                 with times("warp"):
-                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
+                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth,
+                                            fin.occluders)
 
             for _ in range(self.config.correction_iterations):
                 start, warped = time.perf_counter(), times.total("warp")
@@ -220,7 +226,7 @@ class SkinTracker:
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
-                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts)
+                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts, occluders=fin.occluders)
                 with times("corrective flow"):
                     wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
                 applied &= visible
@@ -256,6 +262,9 @@ class SkinTracker:
             visible = np.zeros_like(visible)
             _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
+            if not visible.all():
+                with times("hidden skin"):
+                    self._fill_hidden(cam, body, anchor_pts, visible, points, uv_out)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
         self.momentum.observe(points, anchor_pts, visible)
@@ -263,6 +272,44 @@ class SkinTracker:
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
     # ------------------------------------------------------------------ helpers
+    def _fill_hidden(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray, visible: np.ndarray,
+                     points: np.ndarray, uv_out: np.ndarray) -> None:
+        """Move the vertices the plate did not show by the slide the visible skin made around
+        them this frame (:mod:`usdskin.hidden_skin`), in place: ``points``, ``uv_out`` and
+        their body-surface coordinates.
+
+        Each hidden vertex's filled slide is taken into its body tangent plane, added to its
+        body-surface point and put back on the body by a ray along the body normal walked
+        from its triangle; a vertex whose ray does not land there keeps its point."""
+        slide = np.where(visible[:, None], points - anchor_pts, 0.0)
+        filled = self._slide_fill.fill(visible, slide)
+        hidden = np.flatnonzero(~visible)
+        s = filled[hidden]
+        normal = body.face_normals[self._anchor_tri[hidden]]
+        s -= np.einsum("nd,nd->n", s, normal)[:, None] * normal
+        length = np.linalg.norm(s, axis=1)
+        move = length > 0
+        if not move.any():
+            return
+        hidden, s, normal, length = hidden[move], s[move], normal[move], length[move]
+        lift = 2.0 * length  # start the ray above the surface by twice the step: a bend's sag fits
+        origins = anchor_pts[hidden] + s + lift[:, None] * normal
+
+        def no_cast(rows: np.ndarray) -> RayHits:
+            m = len(rows)
+            return RayHits(np.full(m, -1, np.int64), np.full((m, 3), np.nan), np.full((m, 3), np.nan),
+                           np.full(m, np.inf))
+
+        ray = body.raycast_near(origins, -normal, self._anchor_tri[hidden], cast=no_cast)
+        ok = ray.hit & (ray.distance < 2.0 * lift) & np.all(np.isfinite(ray.points), axis=1)
+        if not ok.any():
+            return
+        rows = hidden[ok]
+        points[rows] = ray.points[ok]
+        self._anchor_tri[rows] = ray.triangle[ok]
+        self._anchor_bary[rows] = ray.barycentric[ok]
+        uv_out[rows] = cam.project(points[rows])[0]
+
     def _for_plates(self, cam: PinholeCamera) -> None:
         """What the plate size decides, once: an automatic flow scale, and the registration's
         lattice. Its spacing is in pixels of the image registered (the plate at the flow scale):
@@ -296,14 +343,17 @@ class SkinTracker:
 
     def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray,
                     anchor_pts: np.ndarray | None = None, texture: np.ndarray | None = None,
-                    depth: np.ndarray | None = None):
+                    depth: np.ndarray | None = None, occluders: BodySurface | None = None):
         if depth is None:  # the z-buffer's depth: the vertices' body-surface points
             _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
         enabled = facing_triangles(uv, tris, visible)  # seen from behind or folded over: no paint
         atlas = self.texture if texture is None else texture
+        occluder = None
+        if occluders is not None:  # in the same z-buffer: I* is not painted where they are in front
+            occluder = (*cam.project(occluders.vertices), occluders.triangles)
         synth = synthesize(uv, depth, tris, self.skin.corner_texel, atlas, (cam.width, cam.height),
-                           enabled=enabled)
+                           enabled=enabled, occluder=occluder)
         return synth
 
     def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
@@ -321,8 +371,10 @@ class SkinTracker:
         return out
 
     def _visibility(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
-                    projected: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded.
+                    projected: tuple[np.ndarray, np.ndarray] | None = None,
+                    occluders: BodySurface | None = None) -> np.ndarray:
+        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded
+        (by the body, or by the ``occluders``' meshes when the shot names some).
 
         ``projected``: ``cam.project`` of the body-surface points, when the caller has it."""
         pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
@@ -334,6 +386,9 @@ class SkinTracker:
         if vis.any():
             idx = np.flatnonzero(vis)
             vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE, uv[idx])
+        if occluders is not None and vis.any():
+            idx = np.flatnonzero(vis)
+            vis[idx] = ~occluders.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
         return vis
 
     @staticmethod

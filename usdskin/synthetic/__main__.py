@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="eye-region: the upper lid's largest slide, mm (a fast blink)")
     ap.add_argument("--view-scale", type=float,
                     help="factor on the camera's distance (1: the scene's framing)")
+    ap.add_argument("--occluder", action=argparse.BooleanOptionalAction, default=None,
+                    help="a skin-coloured sphere passes in front of the skin mid-shot (tube scenes, "
+                         "ray caster), named in the request's skinTracking:occluders")
     ap.add_argument("--name", help="file-name stem of plates and texture (default the scene's)")
     return ap
 
@@ -109,7 +112,7 @@ _KEYS = ("scene", "width", "height", "frames", "seed", "plate_format", "exr_comp
          "body_motion_scale", "motion_cycles", "noise", "aperture_offset", "st_interpolation",
          "texture_width", "body_resolution", "patch_angle_deg", "skin_vertices", "eyelashes", "skel_body",
          "name", "plates_color_space", "reference_offset", "lens_k1", "lens_stmap", "lid_slide_mm",
-         "view_scale")
+         "view_scale", "occluder")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,7 +25,7 @@ MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 #: Fields added after the first release (see the module docstring).
 LATER_FIELDS = ("renderer", "spp", "mitsuba_variant", "texture_source", "skin_vertices",
                 "motion_cycles", "eyelashes", "skel_body", "plates_color_space", "reference_offset",
-                "lens_k1", "lens_stmap", "lid_slide_mm", "view_scale")
+                "lens_k1", "lens_stmap", "lid_slide_mm", "view_scale", "occluder")
 #: Skinning methods of a body written as a UsdSkel rig (``skel_body``).
 SKINNING_METHODS = ("classicLinear", "dualQuaternion")
 
@@ -82,7 +82,11 @@ class SceneParams:
     globe from cheek to brow, so a fast blink of up to 12 mm keeps the skin's compression
     moderate (:mod:`.eye`). view_scale: factor on the camera's distance from what it
     frames (1 = the scene's framing; 1.33 shows about 1.33 times as much, at 1.33 times
-    the mm per px).
+    the mm per px). occluder: a skin-coloured sphere (a thumb tip) passes between the
+    camera and the skin during the middle of the shot, hiding about a third of the skin
+    (:mod:`.occluder`); the shot layer holds it as a time-sampled mesh named in the
+    request's ``skinTracking:occluders``, and the truth's visibility counts it. Tube
+    scenes, ray caster, static camera.
     """
 
     scene: str = "finger"
@@ -119,6 +123,7 @@ class SceneParams:
     lens_stmap: bool = False
     lid_slide_mm: float | None = None
     view_scale: float = 1.0
+    occluder: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -178,6 +183,9 @@ class SceneParams:
              f"lid slide needs scene eye-region and lid slide x slide scale in (0, 12] mm, got "
              f"{self.lid_slide_mm} mm x {self.slide_scale} for scene {self.scene}"),
             (0.25 <= self.view_scale <= 4.0, f"view scale must be in [0.25, 4], got {self.view_scale}"),
+            (not self.occluder or (self.renderer == "raycast" and not self.camera_motion
+                                   and self.scene != "eye-region"),
+             "an occluder needs a tube scene, renderer raycast and a static camera"),
         ]
         for ok, message in checks:
             if not ok:

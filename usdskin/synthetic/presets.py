@@ -55,6 +55,12 @@ PRESETS: dict[str, tuple[dict, str]] = {
         "the finger-flexing scene with twice its slide (~6 mm): the accumulated slide passes "
         "30 px (RMS) by the last frame",
     ),
+    "finger-occluded": (
+        dict(scene="finger-flexing", width=1024, height=1024, frames=25, occluder=True,
+             renderer="raycast", supersample=2, texture_source="photo", name="finger-occluded"),
+        "the finger-flexing scene with a skin-coloured sphere (a thumb tip) crossing in front "
+        "of the skin mid-shot, hiding up to about a third of it for about 8 frames; ray cast",
+    ),
     "oscillation": (
         dict(scene="finger-flexing", width=512, height=512, frames=240, motion_cycles=10,
              body_motion_scale=0.0, slide_scale=1.2, name="oscillation", **_OUTSIDE),
@@ -64,10 +70,11 @@ PRESETS: dict[str, tuple[dict, str]] = {
 }
 
 
-def preset_params(name: str, **overrides: object) -> dict:
-    """The :class:`SceneParams` values of preset ``name`` with ``overrides`` applied."""
-    if name not in PRESETS:
-        raise UsageError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    values = dict(PRESETS[name][0])
+def preset_params(preset: str, /, **overrides: object) -> dict:
+    """The :class:`SceneParams` values of ``preset`` with ``overrides`` applied (``name``
+    among them: the file-name stem)."""
+    if preset not in PRESETS:
+        raise UsageError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+    values = dict(PRESETS[preset][0])
     values.update({k: v for k, v in overrides.items() if v is not None})
     return values

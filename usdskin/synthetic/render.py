@@ -158,7 +158,12 @@ class PlateRenderer:
         w, h, kk = p.width, p.height, p.supersample
         verts = sc.body_world(k)
         normals = vertex_normals(verts, self.faces)
-        mesh = trimesh.Trimesh(verts, self.faces, process=False)
+        occluder = sc.occluder_world(k)
+        all_verts, all_faces = verts, self.faces
+        if occluder is not None:  # one scene: the first hit is the body's or the occluder's
+            all_verts = np.concatenate([verts, occluder[0]])
+            all_faces = np.concatenate([self.faces, occluder[1] + len(verts)])
+        mesh = trimesh.Trimesh(all_verts, all_faces, process=False)
         caster = RayMeshIntersector(mesh)
         cam = sc.camera(k)
         weight = sc.slide_weight(k)
@@ -178,11 +183,15 @@ class PlateRenderer:
                 ray_uv = self._through_lens[r0]
             o, d = camera_rays(cam, ray_uv)
             tri = caster.intersects_first(o, d)
-            hit = tri >= 0
+            on_occluder = tri >= len(self.faces)
+            hit = (tri >= 0) & ~on_occluder
             colour = np.empty((len(uv), 3))
-            colour[~hit] = background(uv[~hit, 0], uv[~hit, 1], w, h)
+            miss = tri < 0
+            colour[miss] = background(uv[miss, 0], uv[miss, 1], w, h)
             if hit.any():
                 colour[hit] = self._shade(o[hit], d[hit], tri[hit], verts, normals, weight, k)
+            if on_occluder.any():
+                colour[on_occluder] = self._shade_occluder(o[on_occluder], d[on_occluder], k)
             image[r0:r1] = colour.reshape(r1 - r0, w, kk * kk, 3).mean(axis=2)
         return image
 
@@ -199,6 +208,19 @@ class PlateRenderer:
         n *= np.where(np.einsum("nd,nd->n", n, d) > 0, -1.0, 1.0)[:, None]
         lambert = np.maximum(n @ self.light, 0.0)
         return albedo * (AMBIENT + DIFFUSE * lambert)[:, None]
+
+    def _shade_occluder(self, o: np.ndarray, d: np.ndarray, k: int) -> np.ndarray:
+        """The occluder sphere where rays ``o + t d`` meet it: the atlas's mean albedo (skin
+        coloured, without the skin's detail), Lambert shaded by the sphere's exact normal."""
+        occ = self.scene.occluder
+        c = occ.centre(k)
+        oc = o - c
+        b = np.einsum("nd,nd->n", oc, d)
+        disc = np.maximum(b * b - (np.einsum("nd,nd->n", oc, oc) - occ.radius**2), 0.0)
+        p = o + (-b - np.sqrt(disc))[:, None] * d
+        n = (p - c) / occ.radius
+        lambert = np.maximum(n @ self.light, 0.0)
+        return self.albedo.reshape(-1, 3).mean(axis=0)[None] * (AMBIENT + DIFFUSE * lambert)[:, None]
 
     def render(self, k: int) -> np.ndarray:
         """Frame ``k`` as written, ``(H, W, 3)`` float32: radiance, seeded sensor noise, 12 bits."""

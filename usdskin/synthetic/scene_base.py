@@ -15,6 +15,7 @@ time code ``start_time_code + k``.
 from __future__ import annotations
 
 import math
+from functools import cached_property
 
 import numpy as np
 
@@ -142,6 +143,19 @@ class SceneBase:
     def body_world(self, k: int) -> np.ndarray:
         """Body mesh vertices at frame ``k`` in world space, ``(V, 3)``."""
         return self.to_world(self.body_local(k))
+
+    @cached_property
+    def occluder(self):
+        """The :class:`~.occluder.Occluder` of ``params.occluder``, else ``None``."""
+        if not self.params.occluder:
+            return None
+        from .occluder import Occluder
+
+        return Occluder(self.skin_world(0)[0], self.camera(0), self.params.frames)
+
+    def occluder_world(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The occluder's world vertices ``(V, 3)`` and triangles at frame ``k``, or ``None``."""
+        return None if self.occluder is None else self.occluder.world(k)
 
     # ---------------------------------------------------------------- skin
     @property

@@ -53,7 +53,26 @@ def group_name(scene: SceneBase) -> str:
 def prim_paths(scene: SceneBase) -> dict[str, str]:
     """Paths of the body, skin and camera prims."""
     g = f"/World/{group_name(scene)}"
-    return dict(body=f"{g}/Body", skin=f"{g}/Skin", camera="/World/Camera", group=g)
+    paths = dict(body=f"{g}/Body", skin=f"{g}/Skin", camera="/World/Camera", group=g)
+    if scene.params.occluder:
+        paths["occluder"] = "/World/Occluder"
+    return paths
+
+
+def _occluder(stage: Usd.Stage, scene: SceneBase, path: str) -> None:
+    """The occluder sphere as a mesh with time-sampled world points (no transform)."""
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    faces = scene.occluder.faces
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1).astype(np.int32)))
+    mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreateDisplayColorAttr([Gf.Vec3f(0.8, 0.6, 0.5)])
+    pts_attr, ext_attr = mesh.CreatePointsAttr(), mesh.CreateExtentAttr()
+    for k, tc in enumerate(scene.time_codes):
+        v, _ = scene.occluder_world(k)
+        pts_attr.Set(_points(v), Usd.TimeCode(tc))
+        ext_attr.Set(_extent(v), Usd.TimeCode(tc))
 
 
 def _extent(points: np.ndarray) -> Vt.Vec3fArray:
@@ -115,6 +134,8 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, s
     prim.AddAppliedSchema("SkinTrackingAPI")
     prim.CreateRelationship("skinTracking:body", custom=False).SetTargets([paths["body"]])
     prim.CreateRelationship("skinTracking:camera", custom=False).SetTargets([paths["camera"]])
+    if "occluder" in paths:
+        prim.CreateRelationship("skinTracking:occluders", custom=False).SetTargets([paths["occluder"]])
     uniform = Sdf.VariabilityUniform
     names = Sdf.ValueTypeNames
     for name, type_, value in (
@@ -282,6 +303,8 @@ def write_shot(path: str, scene: SceneBase, plates: str, texture: str,
     _request(skin.GetPrim(), paths, plates, texture, p.plates_color_space, undistort_map)
     _landmark_binding(skin.GetPrim(), scene)
     _camera(stage, scene, paths["camera"])
+    if "occluder" in paths:
+        _occluder(stage, scene, paths["occluder"])
     if not stage.GetRootLayer().Export(path):
         raise OutputError(f"cannot write shot layer {path}")
     return paths

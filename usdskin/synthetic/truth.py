@@ -58,6 +58,10 @@ def visible(scene: SceneBase, k: int, points: np.ndarray, faces: np.ndarray) -> 
     toward = cam.center - points
     dist = np.linalg.norm(toward, axis=1)
     facing = np.einsum("nd,nd->n", face_normals(verts, tris)[faces], toward) > 0
+    occluder = scene.occluder_world(k)
+    if occluder is not None:  # the occluder hides skin as the body does
+        verts = np.concatenate([verts, occluder[0]])
+        tris = np.concatenate([tris, occluder[1] + len(verts) - len(occluder[0])])
     caster = RayMeshIntersector(trimesh.Trimesh(verts, tris, process=False))
     d = -toward / dist[:, None]
     o = np.broadcast_to(cam.center, points.shape).copy()

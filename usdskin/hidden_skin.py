@@ -1,0 +1,85 @@
+"""Skin the plate does not show moves with the skin around it (the paper's elastic fill).
+
+A vertex that is occluded, facing away or off the plate has nothing to register against.
+Kept on its last body-surface coordinates, its slide would freeze while the visible skin
+around it slides on, and it would come back into view where the skin no longer is. The
+paper's closing section proposes instead to reconstruct hidden skin "by modeling
+elasticity of skin and solving a deformation energy minimization problem with the
+estimated tracked points of skin as constraints". Here that energy is a membrane on the
+slide field: each frame, the slide the visible vertices made this frame (their tracked
+points minus the body-surface points they were predicted from, in the body's tangent
+planes) is fixed, and the hidden vertices' slides minimise
+
+    E(s) = Σ_(i,j)∈edges |s_i - s_j|²
+
+over the skin mesh (uniform graph Laplacian; ``L_HH s_H = -L_HV s_V``), so each hidden
+vertex takes the harmonic mean of the slides around it. Filling the frame's slide (not
+the slide so far) keeps a vertex continuous where it disappears: its position changes by
+what its neighbours move by, never jumps to a blend of theirs. Where a hidden vertex comes
+back into view, the registration starts from where the fill carried it.
+
+A hidden region that touches no visible vertex gets no slide (the small diagonal shift
+``EPSILON`` makes its block definite and its solution 0): it follows the body, as before.
+
+Cost: one sparse LU of ``L_HH`` per visibility pattern, reused while the pattern holds
+(a moving occluder changes it every frame; a few thousand hidden vertices factorise in
+milliseconds). Nothing here imports ``pxr``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+#: Diagonal shift relative to the Laplacian's (degree) scale: definite where no constraint reaches.
+EPSILON = 1e-6
+
+
+class SlideFill:
+    """The membrane fill of one skin mesh's slide field (built once per skin).
+
+    Parameters
+    ----------
+    triangles : (F, 3) int
+        The skin's triangles.
+    n : int
+        Number of skin vertices.
+    """
+
+    def __init__(self, triangles: np.ndarray, n: int) -> None:
+        t = np.asarray(triangles, np.int64)
+        e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        e = e[e[:, 0] != e[:, 1]]
+        adj = sp.csr_matrix((np.ones(2 * len(e)), (np.concatenate([e[:, 0], e[:, 1]]),
+                                                    np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
+        self.n = n
+        self.laplacian = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+        self._key: bytes | None = None
+        self._factor: sla.SuperLU | None = None
+        self._coupling: sp.csr_matrix | None = None
+
+    def fill(self, known: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """``values (n, d)`` with the rows not ``known (n,)`` replaced by the membrane's minimiser.
+
+        Rows of ``values`` that are not known are ignored. When nothing or everything is
+        known, ``values`` is returned with its unknown rows zero."""
+        known = np.asarray(known, bool)
+        out = np.array(values, np.float64)
+        hidden = ~known
+        out[hidden] = 0.0
+        if not hidden.any() or not known.any():
+            return out
+        key = np.packbits(known).tobytes()
+        if key != self._key:
+            h, k = np.flatnonzero(hidden), np.flatnonzero(known)
+            lap = self.laplacian
+            block = lap[h][:, h]
+            block = block + sp.identity(len(h)) * EPSILON
+            self._factor = sla.splu(block.tocsc(), permc_spec="MMD_AT_PLUS_A")
+            self._coupling = lap[h][:, k].tocsr()
+            self._key = key
+        rhs = -(self._coupling @ out[known])
+        out[hidden] = self._factor.solve(np.ascontiguousarray(rhs))
+        return out
