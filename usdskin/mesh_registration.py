@@ -50,12 +50,14 @@ _CG_TOL = 1e-3
 _CG_MAXITER = 500
 #: Per-vertex unknowns use the pixels 2 px or more inside the skin's mask.
 _ERODE = np.ones((5, 5), np.uint8)
-#: Robust reweighting (:func:`outlier_weight`): σ in pixels of the window the squared
-#: residual is pooled over, Tukey's constant on the pooled residual's ratio to its median,
-#: the share of the registered pixels beyond it from which the frame is reweighted, and
-#: how many reweighted solves follow the plain one at most.
+#: Robust reweighting (:func:`outlier_weight`): σ in pixels of the window the agreement of
+#: ``I*`` and the plate is pooled over; Tukey's constant on its robust z-score; the share
+#: of the frame's median agreement below which a pixel can be an outlier; the share of
+#: the registered pixels that must be outliers for the frame to be reweighted; how many
+#: reweighted solves follow the plain one at most.
 POOL_SIGMA = 3.0
-TUKEY_C = 3.0
+TUKEY_C = 4.685
+AGREEMENT_FLOOR = 0.3
 OUTLIER_SHARE = 0.01
 REWEIGHTS = 2
 
@@ -224,9 +226,10 @@ class MeshRegistrar:
                                              settings, levels)
         weight = None
         for _ in range(1 + REWEIGHTS):  # plain least squares, then reweighted while outliers remain
-            uv, has_data, r, fit = self._vertex_passes(image0, tri_img, bary_img, mask, weight_img, mov, pix,
-                                                       tri, beta, jac, uv0, active, settings, levels, weight)
-            weight = outlier_weight(r, pix, mask.shape)
+            uv, has_data, template, r, fit = self._vertex_passes(
+                image0, tri_img, bary_img, mask, weight_img, mov, pix, tri, beta, jac, uv0, active, settings,
+                levels, weight)
+            weight = outlier_weight(template, r, pix, mask.shape)
             if weight is None:
                 break
         self.last_fit = fit
@@ -236,7 +239,7 @@ class MeshRegistrar:
                        active, settings, levels, weight):
         """:meth:`register`'s Gauss-Newton passes with per-vertex unknowns from ``uv0``, each
         pixel's squared residual weighted by ``weight (M,)`` (``None``: all 1). Returns
-        ``(uv, has_data, residual (M,) at the last pass's start, its Fit)``."""
+        ``(uv, has_data, I* (M,) and residual (M,) at the last pass's start, its Fit)``."""
         n = self.n
         uv = uv0.copy()
         has_data = np.zeros(n, bool)
@@ -274,9 +277,11 @@ class MeshRegistrar:
                 sigma2 = float(np.mean(r**2) if weight is None else np.sum(weight * r**2) / np.sum(weight))
                 noise_mean, noise_std = sigma2 * traces[0], sigma2 * np.sqrt(2.0 * max(traces[1], 0.0))
                 if gain <= noise_mean + settings.significance * noise_std:
-                    return uv, has_data, r, _fit(ref.ravel()[pix], r, levels)  # what is left to fit is noise
+                    template = ref.ravel()[pix]  # what is left to fit is noise
+                    return uv, has_data, template, r, _fit(template, r, levels)
             add_slide(uv, jac, slide, active)
-        return uv, has_data, r, _fit(ref.ravel()[pix], r, levels)  # as of the last pass's start
+        template = ref.ravel()[pix]
+        return uv, has_data, template, r, _fit(template, r, levels)  # as of the last pass's start
 
     def _solve(self, tri, verts, beta, gx, gy, r, jac, settings, estimate_traces, traces):
         """Normal equations, summed per triangle and scattered into the fixed pattern.
@@ -365,7 +370,7 @@ class MeshRegistrar:
         for _ in range(1 + REWEIGHTS):  # plain least squares, then reweighted while outliers remain
             total, r, node_weight = self._lattice_passes(grid, samples, pixel_jac, centres, mov, template,
                                                          grad, r0, settings, weight)
-            weight = outlier_weight(r, pix, mask.shape)
+            weight = outlier_weight(template, r, pix, mask.shape)
             if weight is None:
                 break
         has_data = grid.to_vertices @ node_weight > 0
@@ -413,38 +418,62 @@ class MeshRegistrar:
         return total, r, system.node_weight
 
 
-def outlier_weight(residual: np.ndarray, pix: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
+def local_agreement(template: np.ndarray, residual: np.ndarray, pix: np.ndarray,
+                    shape: tuple[int, int]) -> np.ndarray:
+    """The correlation of ``I*`` and the plate around each registered pixel, ``(M,)`` in [-1, 1].
+
+    ``template (M,)`` is the locally normalised ``I*`` and ``residual (M,)`` its difference
+    from the plate at the registered pixels ``pix`` (flat indices into an image of
+    ``shape``). Both are pooled over a Gaussian window of :data:`POOL_SIGMA`:
+    ``2 Σ t p / (Σ t² + Σ p²)`` of their contrasts ``t``, ``p`` (values minus mid-grey), 1
+    where the plate shows the texture ``I*`` shows, 0 where it shows something else.
+    """
+    t = template - 0.5
+    p = t - residual
+    out = []
+    for values in (t * p, t * t, p * p):
+        img = np.zeros(shape[0] * shape[1], np.float32)
+        img[pix] = values
+        out.append(cv2.GaussianBlur(img.reshape(shape), (0, 0), POOL_SIGMA).ravel()[pix].astype(np.float64))
+    tp, tt, pp = out
+    return 2.0 * tp / np.maximum(tt + pp, 1e-12)
+
+
+def outlier_weight(template: np.ndarray, residual: np.ndarray, pix: np.ndarray,
+                   shape: tuple[int, int]) -> np.ndarray | None:
     """Per-pixel weights that leave out what is not the skin, or ``None`` when nothing is.
 
     A thing in front of the skin that the shot does not name (a prop, hair, the other hand)
-    shows on the plate where ``I*`` has skin texture, and no slide makes the two agree: its
-    pixels keep a large residual after the registration has converged, and as plain least
-    squares they drag the slide of the visible skin under and around them. The residual of
-    a single pixel does not tell them apart (a textured pixel a fraction of a pixel off has
-    as large a one), but its neighbourhood does: the squared residual ``residual (M,)`` at
-    the registered pixels ``pix`` (flat indices into an image of ``shape``), pooled over a
-    Gaussian window of :data:`POOL_SIGMA`, is taken relative to its median over the skin
-    (a robust scale: most of the skin is seen), ``u = sqrt(e / median(e))``, and given
-    Tukey's biweight ``(1 - (u / c)²)²`` (0 beyond ``c`` = :data:`TUKEY_C`).
+    shows on the plate where ``I*`` has skin texture, and no slide makes the two agree: as
+    plain least squares its pixels drag the slide of the visible skin under and around
+    them. The residual of a single pixel does not tell them apart (a textured pixel a
+    fraction of a pixel off has as large a one), nor does the residual's size over a
+    neighbourhood (it follows the texture's contrast and the plate's noise over the skin),
+    but the agreement of the two images there does (:func:`local_agreement`, after the
+    plain solve has converged): where the skin is seen it is that of the frame's skin as a
+    whole, where something else is it is near 0. A pixel's shortfall from the frame's
+    median agreement ``a_m`` is measured against ``d = max(c s, (1 - f) a_m)``, ``s`` the
+    agreement's robust spread (1.4826 × its median absolute deviation), ``c`` =
+    :data:`TUKEY_C`, ``f`` = :data:`AGREEMENT_FLOOR`: an outlier agrees far less than
+    the skin around it both for the spread of the frame (noisy plates agree loosely
+    everywhere) and in itself (a heavy-tailed but well-matched skin has a small spread).
+    ``u = (a_m - a) / d`` takes Tukey's biweight ``(1 - u²)²`` (0 from ``u = 1``: the pixel
+    is left out; 1 where the pixel agrees at least as well as the median).
 
-    Where under :data:`OUTLIER_SHARE` of the pixels lie beyond ``c``, returns ``None``: the
+    Where under :data:`OUTLIER_SHARE` of the pixels have ``u >= 1``, returns ``None``: the
     frame is solved as plain least squares, unchanged, so skin without occluders registers
     exactly as without this step.
     """
-    r2 = np.zeros(shape[0] * shape[1], np.float32)
-    seen = np.zeros_like(r2)
-    r2[pix] = residual * residual
-    seen[pix] = 1.0
-    pooled = cv2.GaussianBlur(r2.reshape(shape), (0, 0), POOL_SIGMA).ravel()[pix]
-    share = cv2.GaussianBlur(seen.reshape(shape), (0, 0), POOL_SIGMA).ravel()[pix]
-    energy = pooled / np.maximum(share, 1e-6)
-    scale = float(np.median(energy))
-    if not scale > 0:
+    agreement = local_agreement(template, residual, pix, shape)
+    median = float(np.median(agreement))
+    if not median > 0:
         return None
-    u2 = energy / (scale * TUKEY_C**2)
-    if np.mean(u2 > 1.0) < OUTLIER_SHARE:
+    spread = 1.4826 * float(np.median(np.abs(agreement - median)))
+    reach = max(TUKEY_C * spread, (1.0 - AGREEMENT_FLOOR) * median)
+    u2 = np.square(np.maximum(median - agreement, 0.0) / reach)
+    if np.mean(u2 >= 1.0) < OUTLIER_SHARE:
         return None
-    return np.square(np.maximum(1.0 - u2, 0.0)).astype(np.float64)
+    return np.square(np.maximum(1.0 - u2, 0.0))
 
 
 def add_slide(uv: np.ndarray, jac: np.ndarray, slide: np.ndarray, active: np.ndarray) -> None:

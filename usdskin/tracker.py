@@ -22,7 +22,7 @@ import numba
 import numpy as np
 
 from .body_map import lift
-from .body_surface import BodySurface, RayHits
+from .body_surface import BodySurface
 from .body_view import body_view
 from .camera import PinholeCamera, world_jacobian
 from .config import TrackingConfig
@@ -279,8 +279,9 @@ class SkinTracker:
         their body-surface coordinates.
 
         Each hidden vertex's filled slide is taken into its body tangent plane, added to its
-        body-surface point and put back on the body by a ray along the body normal walked
-        from its triangle; a vertex whose ray does not land there keeps its point."""
+        body-surface point and put back on the body by a ray along the body normal (walked
+        from its triangle, cast where the walk does not land); a vertex whose ray meets no
+        surface within twice its step keeps its point."""
         slide = np.where(visible[:, None], points - anchor_pts, 0.0)
         filled = self._slide_fill.fill(visible, slide)
         hidden = np.flatnonzero(~visible)
@@ -294,13 +295,7 @@ class SkinTracker:
         hidden, s, normal, length = hidden[move], s[move], normal[move], length[move]
         lift = 2.0 * length  # start the ray above the surface by twice the step: a bend's sag fits
         origins = anchor_pts[hidden] + s + lift[:, None] * normal
-
-        def no_cast(rows: np.ndarray) -> RayHits:
-            m = len(rows)
-            return RayHits(np.full(m, -1, np.int64), np.full((m, 3), np.nan), np.full((m, 3), np.nan),
-                           np.full(m, np.inf))
-
-        ray = body.raycast_near(origins, -normal, self._anchor_tri[hidden], cast=no_cast)
+        ray = body.raycast_near(origins, -normal, self._anchor_tri[hidden])  # a walk, else a cast
         ok = ray.hit & (ray.distance < 2.0 * lift) & np.all(np.isfinite(ray.points), axis=1)
         if not ok.any():
             return
