@@ -8,18 +8,22 @@ request's ``skinTracking:occluders``.
 
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 from pxr import Usd, UsdGeom
 
+from usdskin.errors import EXIT_SHOT
 from usdskin.evaluation import evaluate_layer
 from usdskin.hidden_skin import SlideFill
 from usdskin.mesh_registration import OUTLIER_SHARE, outlier_weight
 from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
 
-#: The test shot: finger-occluded shrunk (the crossing keeps its share of the shot).
-SIZE, FRAMES = 384, 17
+#: The test shot: finger-occluded at its full size with 11 frames and one ray per pixel (the
+#: crossing keeps its share of the shot). At 384 px the skin's texture is too fine for the
+#: plate, nothing tells the sphere from the skin, and main's tracker is not dragged either.
+SIZE, FRAMES = 1024, 11
 
 
 def grid_mesh(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
@@ -59,31 +63,74 @@ def test_fill_is_reused_for_one_pattern_and_gives_no_slide_where_nothing_is_seen
 
 
 # ------------------------------------------------------------------ the robust weight
-def _residual_image(rng, block: bool) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+def _registered(rng, block: bool, noise: float = 0.02):
+    """A textured ``I*`` (normalised: mid-grey ± ~0.15) and a plate showing it, registered;
+    with ``block``, something else (an untextured thing, sensor noise normalised up to the
+    same contrast) covers a patch of the plate."""
     shape = (80, 120)
-    r = rng.normal(0.0, 0.05, shape)
-    if block:  # something covering a patch: its residual stays large whatever the slide
-        r[20:50, 30:70] = rng.normal(0.0, 0.25, (30, 40))
+    texture = cv2.GaussianBlur(rng.normal(0.0, 1.0, shape).astype(np.float32), (0, 0), 1.5)
+    template = 0.5 + 0.15 * texture / texture.std()
+    plate = template + rng.normal(0.0, noise, shape)
+    if block:
+        plate[20:50, 30:70] = 0.5 + 0.15 * rng.normal(0.0, 1.0, (30, 40))
     pix = np.arange(shape[0] * shape[1])
-    return r.ravel(), pix, shape
+    return template.ravel().astype(np.float64), (template - plate).ravel().astype(np.float64), pix, shape
 
 
-def test_outlier_weight_leaves_plain_residuals_alone():
-    rng = np.random.default_rng(1)
-    r, pix, shape = _residual_image(rng, block=False)
-    assert outlier_weight(r, pix, shape) is None
+@pytest.mark.parametrize("noise", [0.02, 0.15])
+def test_outlier_weight_leaves_registered_skin_alone(noise):
+    t, r, pix, shape = _registered(np.random.default_rng(1), block=False, noise=noise)
+    assert outlier_weight(t, r, pix, shape) is None  # plain least squares, clean or noisy plate
 
 
 def test_outlier_weight_leaves_out_a_covered_patch():
-    rng = np.random.default_rng(1)
-    r, pix, shape = _residual_image(rng, block=True)
-    w = outlier_weight(r, pix, shape)
+    t, r, pix, shape = _registered(np.random.default_rng(1), block=True)
+    w = outlier_weight(t, r, pix, shape)
     assert w is not None
     img = w.reshape(shape)
     assert np.mean(img[25:45, 35:65] == 0.0) > 0.95  # inside the patch: left out
     outside = np.ones(shape, bool)
     outside[10:60, 20:80] = False
-    assert np.median(img[outside]) > 0.7 and np.mean(img[outside] == 0) < OUTLIER_SHARE
+    assert np.median(img[outside]) > 0.9 and np.mean(img[outside] == 0) < OUTLIER_SHARE
+
+
+# ------------------------------------------------------------------ bad occluders
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    return make_shot(tmp_path_factory.mktemp("plain"), scene="finger", width=48, height=48, frames=2,
+                     supersample=1)
+
+
+@pytest.mark.parametrize("target, says", [("/World/Nothing", "does not exist"),
+                                           ("/World/Camera", "a Camera, not a Mesh")])
+def test_a_bad_occluder_is_a_one_line_shot_error(plain, tmp_path, cli, target, says):
+    def edit(stage):
+        _skin(stage).CreateRelationship("skinTracking:occluders").SetTargets([target])
+
+    shot = _copy(plain, tmp_path, edit)
+    out = tmp_path / "out.usda"
+    run = cli.inproc("track", shot, "-o", out)
+    assert run.code == EXIT_SHOT
+    assert "skinTracking:occluders" in run.message and target in run.message and says in run.message
+    assert "Traceback" not in run.err and not out.exists()
+
+
+def test_an_occluder_mesh_is_read_at_every_frame(plain, tmp_path):
+    def edit(stage):  # a small square in front of the skin, moving
+        mesh = UsdGeom.Mesh.Define(stage, "/World/Card")
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+        for f in (1001, 1002):
+            mesh.CreatePointsAttr().Set([(0, 0, f - 1001), (1, 0, 0), (1, 1, 0), (0, 1, 0)], f)
+        _skin(stage).CreateRelationship("skinTracking:occluders").SetTargets(["/World/Card"])
+
+    from usdskin.shot_reader import ShotReader, find_requests
+
+    reader = ShotReader(_copy(plain, tmp_path, edit))
+    req = reader.read_request(find_requests(reader.stage, reader.path)[0])
+    assert req.occluder_paths == ("/World/Card",) and req.occluder_point_counts == (4,)
+    np.testing.assert_array_equal(np.sort(req.occluder_triangles.ravel()), [0, 0, 1, 2, 2, 3])
+    assert reader.occluder_points(req, 1002)[0, 2] == 1.0 and reader.occluder_points(req, 1001)[0, 2] == 0.0
 
 
 # ------------------------------------------------------------------ the shot
@@ -117,7 +164,7 @@ def test_generator_hides_a_third_of_the_skin_mid_shot(occluded):
     hidden = 1.0 - truth.mean(axis=1) / truth[0].mean()
     assert hidden[0] == 0.0 and hidden[-1] < 0.03
     assert 0.28 < hidden.max() < 0.45
-    assert np.sum(hidden > 0.1) >= 4  # the crossing lasts (8 frames at 25 frames)
+    assert np.sum(hidden > 0.1) >= 3  # the crossing lasts (8 frames of the preset's 25)
     stage = Usd.Stage.Open(occluded.shot)
     targets = _skin(stage).GetRelationship("skinTracking:occluders").GetTargets()
     assert len(targets) == 1
@@ -177,10 +224,13 @@ def test_hidden_skin_moves_with_the_skin_around_it(occluded, tracked, how):
     _, rows = tracked[how]
     during, after = _crossing(occluded)
     all_mm = np.array([r.all_mm.rmse for r in rows])
-    assert all_mm[during].max() <= MM_LIMIT, all_mm[during]
-    assert all_mm[after[3:]].max() <= MM_LIMIT, all_mm[after]
+    assert all_mm[during].max() <= MM_LIMIT_DURING, all_mm[during]
+    assert all_mm[after].max() <= MM_LIMIT_AFTER, all_mm[after]
 
 
-#: Limits of the scene tests (this test shot's figures: docs/occlusion.md).
-PX_LIMIT = 0.3
-MM_LIMIT = 0.1
+#: The issue's targets: visible vertices' 2D RMSE (px) during and after the crossing, and
+#: all vertices' 3D RMSE (mm) during it; after it, within 0.1 mm (this shot's figures and
+#: main's, which fails every one: docs/occlusion.md).
+PX_LIMIT = 0.35
+MM_LIMIT_DURING = 0.30
+MM_LIMIT_AFTER = 0.10

@@ -66,7 +66,8 @@ def test_preset_truth_lies_on_the_body_and_projects_to_uv(name):
         np.testing.assert_allclose(t.uv_px[k], contract_project(t.skin_world[k], scene.camera(k),
                                                                 p.width, p.height), atol=1e-9)
     np.testing.assert_array_equal(t.skin_world[0], t.body_attached_world[0])
-    assert t.visibility.mean() > 0.9  # each preset frames its skin facing the camera
+    # each preset frames its skin facing the camera (an occluder hides some mid-shot)
+    assert (t.visibility[0] if p.occluder else t.visibility).mean() > 0.9
     vis = t.visibility
     assert np.all(t.uv_px[vis] >= 0) and np.all(t.uv_px[vis] <= [p.width, p.height])
 

@@ -43,6 +43,9 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
+#: Hidden skin takes its slide from visible skin seen at least this face-on (cosine of the
+#: angle between the body normal and the view ray): :meth:`SkinTracker._fill_hidden`.
+FILL_MIN_COSINE = 0.3
 
 
 class PointConstraint(Protocol):
@@ -238,6 +241,7 @@ class SkinTracker:
             self.last_fit = None  # the registration's fit no longer describes these points
 
         # line 9: lift through the body map and solve Eq. 5
+        shown = visible.copy()  # what the plate shows; some of it may leave the plate or not lift below
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
         points = anchor_pts.copy()
         uv_out = anchor_uv.copy()
@@ -262,9 +266,9 @@ class SkinTracker:
             visible = np.zeros_like(visible)
             _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
-            if not visible.all():
+            if not shown.all():
                 with times("hidden skin"):
-                    self._fill_hidden(cam, body, anchor_pts, visible, points, uv_out)
+                    self._fill_hidden(cam, body, anchor_pts, visible, ~shown, points, uv_out)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
         self.momentum.observe(points, anchor_pts, visible)
@@ -273,18 +277,30 @@ class SkinTracker:
 
     # ------------------------------------------------------------------ helpers
     def _fill_hidden(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray, visible: np.ndarray,
-                     points: np.ndarray, uv_out: np.ndarray) -> None:
-        """Move the vertices the plate did not show by the slide the visible skin made around
-        them this frame (:mod:`usdskin.hidden_skin`), in place: ``points``, ``uv_out`` and
-        their body-surface coordinates.
+                     hidden: np.ndarray, points: np.ndarray, uv_out: np.ndarray) -> None:
+        """Move the ``hidden`` vertices (those the plate did not show) by the slide the
+        ``visible`` (tracked and lifted) skin made around them this frame, where that skin
+        faces the camera at a cosine of :data:`FILL_MIN_COSINE` or more
+        (:mod:`usdskin.hidden_skin`), in place: ``points``, ``uv_out`` and their body-surface
+        coordinates. A vertex the plate showed whose registration left the plate or whose lift
+        failed is neither: it keeps its body-surface point (its registration said nothing the
+        body agrees with).
 
         Each hidden vertex's filled slide is taken into its body tangent plane, added to its
         body-surface point and put back on the body by a ray along the body normal (walked
         from its triangle, cast where the walk does not land); a vertex whose ray meets no
         surface within twice its step keeps its point."""
-        slide = np.where(visible[:, None], points - anchor_pts, 0.0)
-        filled = self._slide_fill.fill(visible, slide)
-        hidden = np.flatnonzero(~visible)
+        # the slide is known where the plate measured it well: the skin seen at a grazing angle
+        # near a silhouette registers worst, and spread into the skin beyond it, it misleads
+        normals = body.face_normals[self._anchor_tri]
+        view = cam.center - anchor_pts
+        cosine = np.einsum("nd,nd->n", normals, view) / np.linalg.norm(view, axis=1)
+        known = visible & (cosine >= FILL_MIN_COSINE)
+        if not known.any():
+            return
+        slide = np.where(known[:, None], points - anchor_pts, 0.0)
+        filled = self._slide_fill.fill(known, slide)
+        hidden = np.flatnonzero(hidden)
         s = filled[hidden]
         normal = body.face_normals[self._anchor_tri[hidden]]
         s -= np.einsum("nd,nd->n", s, normal)[:, None] * normal
