@@ -37,7 +37,7 @@ CONFIGS: dict[str, dict[str, object]] = {
     "body prediction + flow correction": {"correction": "flow"},
     "smoothness 5": {"smoothness": 5.0},
     "smoothness 50": {"smoothness": 50.0},
-    "significance 3 (session 2's)": {"significance": 3.0},
+    "significance 3 (the fast preset's)": {"significance": 3.0},
     "significance 0 (every pass kept)": {"significance": 0.0},
     "1 correction iteration": {"correction_iterations": 1},
     "linear body map": {"body_map": "linear"},

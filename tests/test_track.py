@@ -62,9 +62,9 @@ def test_still_shot_stays_put(tmp_path):
 
 def test_skin_slides_where_the_normals_turn_sideways(tmp_path):
     """The eye-region scene, small: the lid skin at the socket's side, whose normals point
-    far to the side (|n_x| near 0.9), slides with the rest. With the tangent frame used
-    before session 6 (n × x̂ switching to n × ŷ at |n_x| = 0.9) the vertices there kept
-    114 % of their slide as error at the fullest frame; measured 32 % now."""
+    far to the side (|n_x| near 0.9), slides with the rest. With a tangent frame that switches
+    axis there (n × x̂ switching to n × ŷ at |n_x| = 0.9) the vertices there keep 114 % of
+    their slide as error at the fullest frame; with the one-axis frame, 32 %."""
     from usdskin.evaluation import Truth, evaluate
 
     shot = make_shot(str(tmp_path / "eye"), preset="eye-region", width=512, height=320, frames=12,

@@ -23,9 +23,10 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 #: A banded factorisation costs ~``n·band²``; SuperLU's on these lattices grows ~``n^1.47``. Measured
-#: on lattice systems of 3,348-90,000 unknowns (session 8, docs/speed.md), the banded one was the
-#: faster wherever ``band² <= 806·n^0.47`` (1.2× there, on a square 200 × 200-node lattice; 1.8-2.6×
-#: at the 3K and 4K plates' bands of 161 and 211, 2.6-4.6× at 1K's 57): past this it is not known to pay.
+#: on lattice systems of 3,348-90,000 unknowns (docs/speed.md, "The banded factorisation"), the
+#: banded one was the faster wherever ``band² <= 806·n^0.47`` (1.2× there, on a square 200 × 200-node
+#: lattice; 1.8-2.6× at the 3K and 4K plates' bands of 161 and 211, 2.6-4.6× at 1K's 57): past this it
+#: is not known to pay.
 MAX_BAND_COST = 800.0
 #: ...and at most this many stored values (256 MiB of float64), so that a huge lattice cannot
 #: multiply the peak memory.

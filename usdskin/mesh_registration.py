@@ -63,7 +63,7 @@ class MeshRegistration:
     normalize_sigma: σ in pixels of the local normalisation window. The plate is lit and the
         atlas is not: the smaller the window, the more of the shading's gradient across the
         skin it removes, but the narrower the registration's reach, as it flattens the texture's
-        coarser features too. 5 px (8 px until session 6): 4 px is a little better on the
+        coarser features too. 5 px: 4 px is a little better on the
         1K and smaller shots, but at 2K with a few pixels of slide a frame its reach falls short
         (docs/accuracy.md, "The local normalisation window").
     significance: a pass is applied only if its cost reduction exceeds what fitting pure

@@ -30,8 +30,8 @@ from .shot_reader import Request, ShotReader, find_requests
 #: example the farm result's 2D RMSE is 8.1 px off the single-process run's with no lead-in,
 #: 2.2 px with 2, 0.12 px with 4 and 0.002 px with 8 (docs/farm.md).
 DEFAULT_LEAD_IN = 8
-#: Raised whenever a change makes the same settings track differently (session 8: the lattice
-#: spacing counted in the registered image's pixels). It is part of every checkpoint's and farm
+#: Raised whenever a change makes the same settings track differently (the commit that raises it
+#: says which change). It is part of every checkpoint's and farm
 #: chunk's fingerprint, so that a resumed run or an assembled job never mixes frames of two.
 RESULTS_REVISION = 2
 

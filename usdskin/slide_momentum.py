@@ -3,10 +3,9 @@
 The default prediction keeps every vertex on its body-surface point (the slide found so far is
 kept, the new slide is left to the registration). Where the skin turns away from the camera the
 plate shows little of that new slide, and the registration, which is absolute but smooth, may leave
-part of it out. (Session 4 measured that on finger-flexing, 10 % of the vertices, seen at a grazing
-angle, carrying 71 % of the squared error; session 6 found most of that was the registration's
-tangent frame, fixed there, and since then this prior costs 3D accuracy on every scene measured:
-docs/accuracy.md. It stays opt-in.) Skin slides *because* the
+part of it out. With the default registration this prior costs 3D accuracy on every scene
+measured (docs/accuracy.md, "A slide prior gated by the body's own motion"), so it is opt-in. Skin
+slides *because* the
 body moves, so the slide a vertex made last frame is a good guess at this frame's where the body
 keeps moving as it did, and a bad one where it stops or turns back. The prediction here is
 

@@ -227,7 +227,7 @@ class SkinTracker:
                 uv_t = uv_t + np.where(applied[:, None], wc, 0.0)
                 correction += np.where(applied, np.linalg.norm(wc, axis=1), 0.0)
 
-        if self.constraint is not None:  # bound vertices follow their landmarks (issue 7)
+        if self.constraint is not None:  # bound vertices follow their landmarks (docs/landmarks.md)
             uv_t = self.constraint.apply(fin, uv_t, visible)
             self.last_fit = None  # the registration's fit no longer describes these points
 
@@ -349,7 +349,7 @@ class SkinTracker:
         tri, bary, _ = body_coordinates(body, points)
         return tri, bary
 
-    # ------------------------------------------ state, confidence and fallback (issue 5)
+    # ------------------------------------------ state, confidence and fallback
     #: Everything ``step`` carries from one frame to the next, besides the previous plate
     #: (and, with ``slide_momentum``, :class:`SlideMomentum`'s ``momentum_*`` arrays).
     STATE_ARRAYS = ("uv", "visible", "anchor_tri", "anchor_bary")
