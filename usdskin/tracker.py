@@ -455,9 +455,9 @@ def tangent_axis(normals: np.ndarray) -> np.ndarray:
     the vertices' own tangent frames, so the frames must turn as little as possible over the
     skin. A projected fixed axis turns smoothly except near the normals parallel to it,
     where it spins; this axis keeps those normals rare (on a limb, it is the limb's axis,
-    along which the frame does not turn at all). The frame used before, ``n × x̂`` switching
-    to ``n × ŷ`` where ``|n_x|`` passed 0.9, turned by 90° between neighbours at the switch:
-    the skin of the eye-region scene's socket, whose normals cross it, could not slide
+    along which the frame does not turn at all). A frame ``n × x̂`` that switches to ``n × ŷ``
+    where ``|n_x|`` passes 0.9 turns by 90° between neighbours at the switch: the skin of the
+    eye-region scene's socket, whose normals cross it, cannot slide with it
     (docs/accuracy.md, "Tangent frames from one axis per frame").
     """
     normals = np.asarray(normals, np.float64).reshape(-1, 3)
