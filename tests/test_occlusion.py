@@ -159,6 +159,7 @@ def _no_occluders(stage):
     _skin(stage).RemoveProperty("skinTracking:occluders")
 
 
+@pytest.mark.slow
 def test_generator_hides_a_third_of_the_skin_mid_shot(occluded):
     truth = np.load(f"{occluded.truth}/visibility.npy")
     hidden = 1.0 - truth.mean(axis=1) / truth[0].mean()

@@ -24,6 +24,13 @@ guard scores the frame by. On a coarse mesh (one unknown per vertex) the pixel t
 summed per triangle (``bincount``) into a sparse pattern fixed by the mesh, later passes
 move the first pass's ``I*`` by the displacement so far (one ``cv2.remap``), and the
 system is solved by Jacobi-preconditioned conjugate gradients.
+
+Outliers. Something in front of the skin that the shot does not name (a prop, hair, the
+other hand) is no skin texture, and as plain least squares it drags the slide around it.
+Once the plain passes have converged, :func:`outlier_weight` finds the pixels where
+``I*`` and the plate do not agree as the rest of the skin does; when there are any, the
+frame is solved again with those pixels left out (docs/occlusion.md). A frame without
+them is solved exactly as plain least squares.
 """
 
 from __future__ import annotations

@@ -3,9 +3,10 @@
 Skin is kept in reduced coordinates: each vertex is a 2D point ``u_t`` on the plate,
 lifted to 3D through the body. Every vertex also keeps its *body-surface coordinates*
 (a body triangle and barycentrics), refreshed whenever it is tracked; a vertex that is
-off the plate, back-facing or occluded is not advected by flow (there is nothing to see)
-but follows the body from its last body-surface coordinates, so it stays on the body
-and picks up tracking where it left off when it comes back into view.
+off the plate, back-facing or occluded (by the body, or by the shot's occluder meshes) is
+not registered (there is nothing to see) but moves over the body with the slide of the
+visible skin around it (:mod:`usdskin.hidden_skin`), so it stays on the body and is
+picked up where the skin around it has carried it when it comes back into view.
 
 Nothing here imports ``pxr``: the pipeline hands in cameras, body surfaces and plates.
 """
@@ -466,7 +467,7 @@ class SkinTracker:
 
     def synthesized(self, fin: FrameInput, uv: np.ndarray, visible: np.ndarray):
         """``I*`` at ``uv (N, 2)`` for the vertices ``visible (N,)`` on ``fin``'s plate."""
-        return self._synthesize(fin.camera, fin.body, uv, visible)
+        return self._synthesize(fin.camera, fin.body, uv, visible, occluders=fin.occluders)
 
     def follow_body(self, fin: FrameInput) -> FrameResult:
         """Take nothing from this frame's plate: every vertex follows its body-surface point.
