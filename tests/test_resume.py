@@ -266,6 +266,7 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     rebuilt = {"config", "skin", "texture", "flow", "times", "eq5_solver", "_laplacian", "_registrar",
                "_reduced_texture", "constraint", "_prev_plate"}
     rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
+    rebuilt |= {"_slide_fill"}  # the skin's Laplacian and a factor cached per visibility pattern
     saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS}
     saved |= {"momentum"}  # the slide prior's memory: its momentum_* arrays (tests/test_slide_momentum.py)
     unknown = set(vars(tracker)) - rebuilt - saved

@@ -268,7 +268,7 @@ class SkinTracker:
             _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
             if not shown.all():
-                with times("hidden skin"):
+                with times("body map"):  # the fill works on the body surface too
                     self._fill_hidden(cam, body, anchor_pts, visible, ~shown, points, uv_out)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
