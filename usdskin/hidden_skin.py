@@ -49,11 +49,11 @@ class SlideFill:
 
     def __init__(self, triangles: np.ndarray, n: int) -> None:
         t = np.asarray(triangles, np.int64)
-        e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-        e = np.unique(np.sort(e, axis=1), axis=0)
-        e = e[e[:, 0] != e[:, 1]]
-        adj = sp.csr_matrix((np.ones(2 * len(e)), (np.concatenate([e[:, 0], e[:, 1]]),
-                                                    np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
+        rows, cols = t[:, [0, 1, 1, 2, 2, 0]].ravel(), t[:, [1, 0, 2, 1, 0, 2]].ravel()
+        keep = rows != cols
+        adj = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])), shape=(n, n))
+        adj.sum_duplicates()
+        adj.data[:] = 1.0  # an edge shared by two triangles is one edge
         self.n = n
         self.laplacian = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
         self._key: bytes | None = None

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import cv2
@@ -144,7 +145,6 @@ class SkinTracker:
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
-        self._slide_fill = SlideFill(skin.triangles, len(skin.rest_points))
         gain = config.slide_momentum if config.prediction == "body" else 0.0
         self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
@@ -277,6 +277,11 @@ class SkinTracker:
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
     # ------------------------------------------------------------------ helpers
+    @cached_property
+    def _slide_fill(self) -> SlideFill:
+        """The skin's membrane fill, built on first use: skin that is always seen never needs it."""
+        return SlideFill(self.skin.triangles, len(self.skin.rest_points))
+
     def _fill_hidden(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray, visible: np.ndarray,
                      hidden: np.ndarray, points: np.ndarray, uv_out: np.ndarray) -> None:
         """Move the ``hidden`` vertices (those the plate did not show) by the slide the
