@@ -3,7 +3,7 @@
 The occluder of :class:`~.params.SceneParams` ``occluder``: a sphere whose radius on the
 plate is 0.19 of the skin patch's length, so that over the patch's middle it hides
 about a third of the skin. It crosses the patch across its long axis, in front of the
-skin nearest the camera, during the middle third of the shot (:data:`CROSSING`), and
+skin nearest the camera, between 24 % and 80 % of the shot (:data:`CROSSING`), and
 waits beside the patch before and after. Its size and path are fixed by the skin's first
 frame as the camera sees it, so every frame's plate, truth and shot layer agree.
 
@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
+
+from ..camera import PinholeCamera
 
 #: The crossing's span as fractions of the shot: the sphere moves over the skin between
 #: these, beside it before and after.
@@ -39,7 +41,7 @@ class Occluder:
         Frames in the shot.
     """
 
-    def __init__(self, skin_world: np.ndarray, camera, frames: int) -> None:
+    def __init__(self, skin_world: np.ndarray, camera: PinholeCamera, frames: int) -> None:
         uv, depth = camera.project(skin_world)
         ok = (depth > 0) & camera.in_frame(uv)
         uv, pts = uv[ok], skin_world[ok]
