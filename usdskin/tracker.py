@@ -29,6 +29,7 @@ from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
+from .plate_motion import PlateMotion
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
@@ -138,6 +139,8 @@ class SkinTracker:
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
         gain = config.slide_momentum if config.prediction == "body" else 0.0
         self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
+        #: the start from the plate's own motion where the skin outruns the body (plate_motion.py)
+        self.plate_motion = PlateMotion()
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
         #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
         self.constraint: PointConstraint | None = None
@@ -192,6 +195,13 @@ class SkinTracker:
             idx = np.flatnonzero(tracked)
             good = ok & np.all(np.isfinite(wp), axis=1)
             uv_star[idx[good]] = self._uv[idx[good]] + wp[good]
+        flow_start = None
+        if tracked.any() and self.config.prediction == "body" and self.config.drift_correction \
+                and self.config.correction == "mesh":
+            # a second start where the plate moved farther from the body's prediction than the
+            # registration reaches (a blink's lid over a still eye): the plate's own motion
+            with times("predictive flow"):
+                flow_start = self.plate_motion.start(self._prev_plate, plate, self._uv, uv_star, tracked)
 
         # lines 5-8: warp the atlas to u*_t, corrective flow w_c, u_t = u*_t + w_c
         uv_t = uv_star
@@ -208,15 +218,24 @@ class SkinTracker:
                 with times("warp"):
                     return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
 
-            for _ in range(self.config.correction_iterations):
-                start, warped = time.perf_counter(), times.total("warp")
-                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible, settings, jac)
-                uv_new = uv_new / px_scale
-                # the registration's own time, without the warps it asked for
-                times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
-                correction += np.linalg.norm(uv_new - uv_t, axis=1)
-                uv_t = uv_new
-                self.last_fit = self._registrar.last_fit
+            def correct(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, Fit | None]:
+                moved, fit = np.zeros(len(u)), None
+                for _ in range(self.config.correction_iterations):
+                    start, warped = time.perf_counter(), times.total("warp")
+                    uv_new, _ = self._registrar.register(warp, rplate, u * px_scale, visible, settings, jac)
+                    uv_new = uv_new / px_scale
+                    # the registration's own time, without the warps it asked for
+                    times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
+                    moved += np.linalg.norm(uv_new - u, axis=1)
+                    u, fit = uv_new, self._registrar.last_fit
+                return u, moved, fit
+
+            uv_t, correction, self.last_fit = correct(uv_t)
+            if flow_start is not None:  # both starts registered: the one that fits the plate better
+                other = correct(flow_start)
+                if other[2] is not None and (self.last_fit is None
+                                             or other[2].agreement > self.last_fit.agreement):
+                    uv_t, correction, self.last_fit = other
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):

@@ -1,0 +1,144 @@
+"""The plate's own motion as the registration's start, where the skin outruns the body.
+
+The default prediction puts each vertex where the body carries it (``u*_t``: its body-surface
+point on this frame); the mesh registration (:mod:`usdskin.mesh_registration`) then finds the
+slide from there, but only as far as its locally normalised images' features reach: a few
+pixels a frame. A blink's lid skin slides 15-20 px a frame over a still eye, and a start from
+the body never finds it.
+
+Here the plate itself says how the skin moved: a dense flow from the previous plate to this
+one, sampled at the vertices' previous pixels ``u_{t-1}``. Two things make it usable:
+
+- both plates are locally normalised first (the registration's own normalisation): the raw
+  flow is lost in the shaded parts of the skin (a lid's crease, an orbit's shadow), where
+  8-bit plates have little contrast. Measured on ``eye-blink-fast``'s fast frames (DIS
+  ``medium``, the skin's crop): raw plates 2.8-3.6 px RMS, 95th percentile 7-10 px; normalised
+  1.2-1.9 px, 95th percentile 0.6-0.8 px.
+- only flow that the backward flow confirms (forward plus backward under
+  :data:`CONSISTENT_PX`) is used; elsewhere the field is filled in from the confirmed flow
+  around it. That leaves 0.2-0.6 px RMS over the fast frames, inside the registration's reach.
+
+The dense flow costs about as much as a frame's registration, so it runs only where it is
+needed: first a cheap check (DIS ``ultrafast``, the same images) measures how far the plate's
+motion is from the body's prediction; only where more than :data:`TRIGGER_SHARE` of the
+tracked vertices disagree by more than :data:`CAPTURE_PX` (more than the registration finds
+by itself) is the full flow computed. The start then moves from the body's prediction to the
+flow's only where the two disagree by more than :data:`BLEND_PX` (a smooth ramp), so skin
+that the body predicts well keeps its start, and plate noise does not move still skin (the
+registration's significance test then decides what moves).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .drift_correction import masked_normalize
+from .flow.sampling import sample_bilinear
+
+#: The registration's reach, pixels: a vertex whose plate motion is farther than this from the
+#: prediction is beyond what the registration finds from that start.
+CAPTURE_PX = 3.0
+#: The full flow runs when more than this share of the tracked vertices is beyond the reach.
+TRIGGER_SHARE = 0.01
+#: Forward and backward flow agreeing within this many pixels: the flow is trusted there.
+CONSISTENT_PX = 1.0
+#: The start blends from the prediction (disagreement below the first) to the flow (above the second).
+BLEND_PX = (0.5, 1.5)
+#: σ, pixels, of the local normalisation of both plates (narrower than the registration's 5 px:
+#: the module docstring).
+NORMALIZE_SIGMA = 2.0
+#: σ, pixels, of the fill of unconfirmed flow from the confirmed flow around it.
+FILL_SIGMA = 8.0
+#: The crop around the tracked vertices, pixels each side: the flow's reach beyond the skin.
+PAD_PX = 32
+
+
+class PlateMotion:
+    """Proposes the registration's start from the plate's own motion (module docstring).
+
+    One instance per tracker: it holds the two OpenCV DIS solvers, made once.
+    """
+
+    def __init__(self) -> None:
+        self._check = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self._full = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        #: whether the last :meth:`start` call ran the full flow (the check found fast motion)
+        self.triggered = False
+
+    def start(self, previous: np.ndarray, plate: np.ndarray, uv_prev: np.ndarray,
+              uv_pred: np.ndarray, tracked: np.ndarray) -> np.ndarray | None:
+        """The registration's start ``(N, 2)`` pixels, or ``None`` where the prediction will do.
+
+        ``previous``, ``plate``: grey float ``(H, W)`` plates ``I_{t-1}`` and ``I_t``;
+        ``uv_prev (N, 2)``: the vertices' pixels ``u_{t-1}``; ``uv_pred (N, 2)``: the
+        prediction ``u*_t``; ``tracked (N,)``: the vertices seen on both plates (only they move).
+        """
+        self.triggered = False
+        finite = np.all(np.isfinite(uv_prev), axis=1) & np.all(np.isfinite(uv_pred), axis=1)
+        idx = np.flatnonzero(tracked & finite)
+        if idx.size == 0:
+            return None
+        pts = uv_prev[idx]
+        h, w = plate.shape
+        c0, r0 = (max(int(np.floor(v)) - PAD_PX, 0) for v in pts.min(axis=0))
+        c1, r1 = (min(int(np.ceil(v)) + PAD_PX + 1, n) for v, n in zip(pts.max(axis=0), (w, h), strict=True))
+        if c1 - c0 < 16 or r1 - r0 < 16:
+            return None
+        a, b = (_normalized8(img[r0:r1, c0:c1]) for img in (previous, plate))
+        local = pts - (c0, r0)
+        pred = uv_pred[idx]
+        # the cheap check: is any of the skin beyond the registration's reach from the prediction?
+        if not _beyond_reach(self._check.calc(a, b, None), self._check.calc(b, a, None), local, pts, pred):
+            return None
+        field = _confirmed(self._full.calc(a, b, None), self._full.calc(b, a, None))
+        if not _beyond_reach(field, None, local, pts, pred):  # the full flow does not confirm it
+            return None
+        self.triggered = True
+        moved = pts + sample_bilinear(field, local)
+        good = np.all(np.isfinite(moved), axis=1)
+        gap = np.linalg.norm(moved - pred, axis=1)
+        weight = np.clip((gap - BLEND_PX[0]) / (BLEND_PX[1] - BLEND_PX[0]), 0.0, 1.0)
+        weight[~good] = 0.0
+        out = np.array(uv_pred, np.float64)
+        out[idx] = pred + weight[:, None] * np.where(good[:, None], moved - pred, 0.0)
+        return out
+
+
+def _beyond_reach(forward: np.ndarray, backward: np.ndarray | None, local: np.ndarray, pts: np.ndarray,
+                  pred: np.ndarray) -> bool:
+    """Whether more than :data:`TRIGGER_SHARE` of the points ``pts (M, 2)`` (``local``: the same
+    in the crop) move by ``forward (h, w, 2)`` to farther than :data:`CAPTURE_PX` from ``pred``,
+    counting only the points whose motion ``backward`` brings back within :data:`CONSISTENT_PX`
+    (plate noise gives isolated, inconsistent vectors; ``None``: ``forward`` is confirmed already)."""
+    there = sample_bilinear(forward, local)
+    beyond = np.linalg.norm(pts + there - pred, axis=1) > CAPTURE_PX
+    if backward is not None:
+        back = sample_bilinear(backward, local + there)
+        beyond &= np.linalg.norm(there + back, axis=1) < CONSISTENT_PX
+    return bool(np.count_nonzero(beyond) > TRIGGER_SHARE * len(pts))
+
+
+def _normalized8(image: np.ndarray) -> np.ndarray:
+    """``image`` locally normalised (:func:`masked_normalize` over all of it) as uint8 for DIS."""
+    norm = masked_normalize(image, np.ones(image.shape, bool), NORMALIZE_SIGMA)
+    return np.clip(np.rint(norm * 255.0), 0, 255).astype(np.uint8)
+
+
+def _confirmed(forward: np.ndarray, backward: np.ndarray) -> np.ndarray:
+    """``forward (h, w, 2)`` where ``backward`` brings it back within :data:`CONSISTENT_PX`,
+    elsewhere the confirmed flow around it (a normalised Gaussian fill); NaN where none is near."""
+    h, w = forward.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    back = cv2.remap(backward, gx + forward[..., 0], gy + forward[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    ok = (np.linalg.norm(forward + back, axis=2) < CONSISTENT_PX).astype(np.float32)
+    if ok.all():
+        return forward
+    weight = cv2.GaussianBlur(ok, (0, 0), FILL_SIGMA)
+    filled = cv2.GaussianBlur(forward * ok[..., None], (0, 0), FILL_SIGMA)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        filled = filled / weight[..., None]
+    filled[weight < 1e-3] = np.nan
+    return np.where(ok[..., None] > 0, forward, filled).astype(np.float32)
+
