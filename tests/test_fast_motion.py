@@ -135,3 +135,31 @@ def test_slide_stats_counts_steps_and_cycles():
     np.testing.assert_allclose(s.step_max_px, [0, 3, 3, 3, 3, 4, 4, 0, 0])
     np.testing.assert_allclose(s.slide_max_px, [1, 3, 6, 3, 1, 4, 8, 1, 1])
     assert s.cycles == 2 and count_cycles(np.zeros(4)) == 0
+
+
+@pytest.mark.slow
+def test_a_fast_blink_is_followed_and_the_lid_opens_where_it_was(tmp_path):
+    """The tracker on a small fast blink: 384 × 288, the blink in 12 frames, so the lid skin
+    slides up to 13.5 px a frame over the still eye (17.6 on the full preset, 1024 px and 24
+    frames). A start from the body alone loses it (measured: worst frame 21.7 px against the
+    baseline's 24.2); the plate's own motion as a second start (usdskin/plate_motion.py) and a
+    lift that lets the skin slide into the socket follow it down and back up (measured: worst
+    frame 0.40 px, last 0.39)."""
+    from usdskin.evaluation import evaluate_layer
+    from usdskin.pipeline import track_shot
+
+    out = tmp_path / "blink"
+    assert synthetic_main(["--preset", "eye-blink-fast", "--out", str(out), "--width", "384",
+                           "--height", "288", "--frames", "12", "--renderer", "raycast", "--texture",
+                           "procedural", "--body-resolution", "60", "40", "--skin-vertices", "300",
+                           "--texture-width", "512"]) == 0
+    s = slide_stats_of_folder(str(out / "truth"))
+    assert s.step_max_px.max() > 10.0  # beyond the registration's reach from the body
+    track_shot(str(out / "shot" / "shot.usda"), str(tmp_path / "blink.usda"))
+    rows = evaluate_layer(str(tmp_path / "blink.usda"), str(out / "truth"))
+    px = np.array([r.px_rmse for r in rows])
+    base = np.array([r.baseline_px_rmse for r in rows])
+    closed = int(np.argmax(base))
+    assert base[closed] > 10.0
+    assert px.max() < 1.0
+    assert px[-1] < 0.6  # open again, the lid skin is back where it started

@@ -57,7 +57,7 @@ KERNELS: tuple[tuple[str, str, str], ...] = (
     ("control_grid", "_accumulate", "i8[1] f8[2] f8[2] f8[1] f8[3] f8[2]"),
     ("body_surface", "_unit_normals", "f8[2r] i8[2r] f8[2]"),
     ("mesh_registration", "_add_slide", "f8[2] f8[3] f8[2] b1[1]"),
-    ("tracker", "_same_distance", "f8[1] f8[2] f8[2] f8 b1[1]"),
+    ("tracker", "_same_distance", "f8[1] f8[2] f8[2] f8 f8[1] b1[1]"),
 )
 
 

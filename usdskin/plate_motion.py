@@ -1,31 +1,37 @@
-"""The plate's own motion as the registration's start, where the skin outruns the body.
+"""The plate's own motion as a second start for the registration, where the skin outruns the body.
 
 The default prediction puts each vertex where the body carries it (``u*_t``: its body-surface
 point on this frame); the mesh registration (:mod:`usdskin.mesh_registration`) then finds the
-slide from there, but only as far as its locally normalised images' features reach: a few
+slide from there, but only as far as its locally normalised images' features reach, a few
 pixels a frame. A blink's lid skin slides 15-20 px a frame over a still eye, and a start from
-the body never finds it.
+the body never finds it (``eye-blink-fast``: 62.5 px off at the closed lid, the baseline 66.9).
 
-Here the plate itself says how the skin moved: a dense flow from the previous plate to this
-one, sampled at the vertices' previous pixels ``u_{t-1}``. Two things make it usable:
+Here the plate itself says how the skin moved: a dense flow (OpenCV DIS) from the previous
+plate to this one, on a crop around the skin, sampled at the vertices' previous pixels
+``u_{t-1}``. What makes it usable as a start (measured on ``eye-blink-fast``'s fast frames,
+against the truth's own ``u_{t-1}`` and ``u_t``):
 
-- both plates are locally normalised first (the registration's own normalisation): the raw
-  flow is lost in the shaded parts of the skin (a lid's crease, an orbit's shadow), where
-  8-bit plates have little contrast. Measured on ``eye-blink-fast``'s fast frames (DIS
-  ``medium``, the skin's crop): raw plates 2.8-3.6 px RMS, 95th percentile 7-10 px; normalised
-  1.2-1.9 px, 95th percentile 0.6-0.8 px.
+- both plates are locally normalised first, with a narrow window (σ 2 px): on the raw plates
+  the flow is lost in the shaded parts of the skin, the lid's crease and the orbit's shadow,
+  whose still shading edges pull it toward zero (DIS ``medium``, frames 7-10 and 17-19: 2.2-3.6
+  px RMS raw; 0.8-1.7 px normalised at σ 5). A wider window keeps more of those edges: over
+  frames 6-20, 66 start errors over 3 px at σ 5, none at σ 2 (0.48 -> 0.19 px RMS);
 - only flow that the backward flow confirms (forward plus backward under
   :data:`CONSISTENT_PX`) is used; elsewhere the field is filled in from the confirmed flow
-  around it. That leaves 0.2-0.6 px RMS over the fast frames, inside the registration's reach.
+  around it; the finest DIS scale is the plate's own pixels (0.18 -> 0.08 px RMS).
 
-The dense flow costs about as much as a frame's registration, so it runs only where it is
-needed: first a cheap check (DIS ``ultrafast``, the same images) measures how far the plate's
-motion is from the body's prediction; only where more than :data:`TRIGGER_SHARE` of the
-tracked vertices disagree by more than :data:`CAPTURE_PX` (more than the registration finds
-by itself) is the full flow computed. The start then moves from the body's prediction to the
-flow's only where the two disagree by more than :data:`BLEND_PX` (a smooth ramp), so skin
-that the body predicts well keeps its start, and plate noise does not move still skin (the
-registration's significance test then decides what moves).
+Restricting the flow to the skin's outline (the background mid-grey) measured worse on the
+blink (0.68 px worst frame against 0.42), so the crop is flowed whole.
+
+The flow costs more than a frame's registration, so it runs only where it is needed: a cheap
+check (DIS ``ultrafast``, forward and backward, the same images) counts the tracked vertices
+whose confirmed motion lands farther than :data:`CAPTURE_PX` from the prediction, and only past
+:data:`TRIGGER_SHARE` of them is the full flow computed (and must say the same). The start then
+moves from the prediction to the flow's only where the two disagree by more than
+:data:`BLEND_PX` (a smooth ramp). The tracker registers from both starts and goes on from the
+one whose fit agrees with the plate clearly better (:data:`AGREEMENT_MARGIN`): where the flow
+is wrong (a silhouette, plate noise), the body's start stays, and with it the result of a
+frame without this start, bit for bit.
 """
 
 from __future__ import annotations
@@ -37,8 +43,10 @@ from .drift_correction import masked_normalize
 from .flow.sampling import sample_bilinear
 
 #: The registration's reach, pixels: a vertex whose plate motion is farther than this from the
-#: prediction is beyond what the registration finds from that start.
-CAPTURE_PX = 3.0
+#: prediction is beyond what the registration finds from that start (from the body it follows
+#: ``finger-far``'s 4.6 px a frame; triggered at 3 px there, the second start cost time and,
+#: kept on a few frames, 0.29 -> 0.34 px at the last frame).
+CAPTURE_PX = 5.0
 #: The full flow runs when more than this share of the tracked vertices is beyond the reach.
 TRIGGER_SHARE = 0.01
 #: Forward and backward flow agreeing within this many pixels: the flow is trusted there.
@@ -50,6 +58,10 @@ BLEND_PX = (0.5, 1.5)
 NORMALIZE_SIGMA = 2.0
 #: σ, pixels, of the fill of unconfirmed flow from the confirmed flow around it.
 FILL_SIGMA = 8.0
+#: The flow's start is kept only where its registration agrees with the plate better than the
+#: body's by more than this (correlation): differences below it are the correlation's own noise
+#: over the skin's pixels, and a start kept on them moves skin the body predicts well.
+AGREEMENT_MARGIN = 0.002
 #: The crop around the tracked vertices, pixels each side: the flow's reach beyond the skin.
 PAD_PX = 32
 
@@ -63,6 +75,7 @@ class PlateMotion:
     def __init__(self) -> None:
         self._check = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._full = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        self._full.setFinestScale(0)  # to the plate's own pixels: start error 0.18 -> 0.08 px RMS
         #: whether the last :meth:`start` call ran the full flow (the check found fast motion)
         self.triggered = False
 

@@ -29,7 +29,7 @@ from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
-from .plate_motion import PlateMotion
+from .plate_motion import AGREEMENT_MARGIN, PlateMotion
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
@@ -43,6 +43,9 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
+#: A lifted point may differ in depth from its last body-surface point by this many times the
+#: slide its pixel motion stands for, beyond ``2 × OCCLUSION_TOLERANCE`` (``_consistent``).
+SLIDE_DEPTH_SLACK = 2.0
 
 
 class PointConstraint(Protocol):
@@ -218,9 +221,9 @@ class SkinTracker:
                 with times("warp"):
                     return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
 
-            def correct(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, Fit | None]:
+            def correct(u: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray, Fit | None]:
                 moved, fit = np.zeros(len(u)), None
-                for _ in range(self.config.correction_iterations):
+                for _ in range(iterations):
                     start, warped = time.perf_counter(), times.total("warp")
                     uv_new, _ = self._registrar.register(warp, rplate, u * px_scale, visible, settings, jac)
                     uv_new = uv_new / px_scale
@@ -230,12 +233,17 @@ class SkinTracker:
                     u, fit = uv_new, self._registrar.last_fit
                 return u, moved, fit
 
-            uv_t, correction, self.last_fit = correct(uv_t)
-            if flow_start is not None:  # both starts registered: the one that fits the plate better
-                other = correct(flow_start)
-                if other[2] is not None and (self.last_fit is None
-                                             or other[2].agreement > self.last_fit.agreement):
-                    uv_t, correction, self.last_fit = other
+            iterations = self.config.correction_iterations
+            if flow_start is None:
+                uv_t, correction, self.last_fit = correct(uv_t, iterations)
+            else:  # each start's first registration: the one that fits the plate clearly better goes on
+                body_try, flow_try = correct(uv_t, 1), correct(flow_start, 1)
+                better = flow_try[2] is not None and (body_try[2] is None or flow_try[2].agreement
+                                                      > body_try[2].agreement + AGREEMENT_MARGIN)
+                uv_t, correction, self.last_fit = flow_try if better else body_try
+                if iterations > 1:
+                    uv_t, more, self.last_fit = correct(uv_t, iterations - 1)
+                    correction = correction + more
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
@@ -262,7 +270,8 @@ class SkinTracker:
                 view = body_view(body, cam)
                 ray = body.raycast_near(*cam.rays(uv_lift), self._anchor_tri[idx],
                                         cast=lambda rows: view.first_hits(uv_lift[rows]))
-                near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.hit
+                near = self._consistent(cam, ray.points, anchor_pts[idx],
+                                        np.linalg.norm(uv_lift - anchor_uv[idx], axis=1)) & ray.hit
                 if self.config.body_map == "raycast":
                     m, mvalid = ray.points, ray.hit
                 else:
@@ -356,11 +365,19 @@ class SkinTracker:
         return vis
 
     @staticmethod
-    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray) -> np.ndarray:
-        """A lifted point must be the vertex's own surface, not an occluder or a far side."""
+    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray,
+                    moved_px: np.ndarray) -> np.ndarray:
+        """A lifted point must be the vertex's own surface, not an occluder or a far side: its
+        distance from the camera within ``2 × OCCLUSION_TOLERANCE`` of its body-surface point's,
+        widened by :data:`SLIDE_DEPTH_SLACK` times the slide its ``moved_px (M,)`` pixels from
+        there stand for at that distance (a fast slide over a curved body, a lid's skin into
+        the socket, changes the depth by about as much as it moves)."""
         out = np.empty(len(hit_pts), bool)
+        su, sv = cam.pixel_scale()[:2]
+        per_px = SLIDE_DEPTH_SLACK / min(abs(su), abs(sv))  # scene units per pixel at unit distance
         _same_distance(cam.center, np.ascontiguousarray(hit_pts, np.float64),
-                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0, out)
+                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0,
+                       np.ascontiguousarray(moved_px, np.float64) * per_px, out)
         return out
 
     @staticmethod
@@ -548,11 +565,11 @@ def _facing(center, pts, face_normals, tri, min_cos, out):  # pragma: no cover -
 
 
 @numba.njit(cache=True, nogil=True)
-def _same_distance(center, hit_pts, anchor_pts, tolerance, out):  # pragma: no cover - compiled
-    """Per point: ``| |hit - c| - |anchor - c| | <= tolerance |anchor - c|`` (false for NaN)."""
+def _same_distance(center, hit_pts, anchor_pts, tolerance, slack, out):  # pragma: no cover - compiled
+    """Per point: ``| |hit - c| - |anchor - c| | <= (tolerance + slack) |anchor - c|`` (false for NaN)."""
     for i in range(hit_pts.shape[0]):
         hx, hy, hz = hit_pts[i, 0] - center[0], hit_pts[i, 1] - center[1], hit_pts[i, 2] - center[2]
         ax, ay, az = anchor_pts[i, 0] - center[0], anchor_pts[i, 1] - center[1], anchor_pts[i, 2] - center[2]
         d_hit = np.sqrt(hx * hx + hy * hy + hz * hz)
         d_anchor = np.sqrt(ax * ax + ay * ay + az * az)
-        out[i] = abs(d_hit - d_anchor) <= d_anchor * tolerance
+        out[i] = abs(d_hit - d_anchor) <= d_anchor * (tolerance + slack[i])
