@@ -117,11 +117,17 @@ def test_compiled_visibility_and_lift_checks_match_their_definitions():
     hit = pts + rng.normal(scale=0.05, size=pts.shape)
     hit[:5] = np.nan
     got = np.empty(500, bool)
-    _same_distance(center, hit, pts, 0.02, got)
+    _same_distance(center, hit, pts, 0.02, np.zeros(500), got)
     d_hit, d_anchor = np.linalg.norm(hit - center, axis=1), np.linalg.norm(pts - center, axis=1)
     with np.errstate(invalid="ignore"):
         np.testing.assert_array_equal(got, np.abs(d_hit - d_anchor) <= d_anchor * 0.02)
     assert not got[:5].any() and got.any() and not got.all()
+    slack = rng.uniform(0.0, 0.02, 500)  # a fast slide's own depth change widens each point's test
+    wide = np.empty(500, bool)
+    _same_distance(center, hit, pts, 0.02, slack, wide)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(wide, np.abs(d_hit - d_anchor) <= d_anchor * (0.02 + slack))
+    assert np.all(wide >= got) and wide.sum() > got.sum()
 
 
 def test_each_frame_s_body_is_freed_when_the_frame_ends(finger, tmp_path):

@@ -62,8 +62,19 @@ FILL_SIGMA = 8.0
 #: body's by more than this (correlation): differences below it are the correlation's own noise
 #: over the skin's pixels, and a start kept on them moves skin the body predicts well.
 AGREEMENT_MARGIN = 0.002
+#: The body's start has lost the skin when its first registration's agreement with the plate
+#: (correlation) falls by more than this below the last frame's (``finger-far`` drifts by ~0.001 a
+#: frame; the small blink's body start fell from 0.93 to 0.15 as the lid went).
+AGREEMENT_DROP = 0.01
 #: The crop around the tracked vertices, pixels each side: the flow's reach beyond the skin.
 PAD_PX = 32
+
+
+def lost(last_agreement: float | None, fit) -> bool:
+    """Whether the body's start may have lost the skin: its registration's :class:`~usdskin.
+    mesh_registration.Fit` ``fit`` agrees with the plate more than :data:`AGREEMENT_DROP` worse
+    than the last frame's ``last_agreement`` (either unknown: it may have)."""
+    return last_agreement is None or fit is None or fit.agreement < last_agreement - AGREEMENT_DROP
 
 
 class PlateMotion:

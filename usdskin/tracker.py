@@ -29,7 +29,7 @@ from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
-from .plate_motion import AGREEMENT_MARGIN, PlateMotion
+from .plate_motion import AGREEMENT_MARGIN, PlateMotion, lost
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
@@ -144,6 +144,9 @@ class SkinTracker:
         self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
         #: the start from the plate's own motion where the skin outruns the body (plate_motion.py)
         self.plate_motion = PlateMotion()
+        #: the last registered frame's fit agreement: a drop below it says the body's start lost
+        #: the skin (``None``: unknown, as on the first frame or a resumed run's first)
+        self.last_agreement: float | None = None
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
         #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
         self.constraint: PointConstraint | None = None
@@ -163,6 +166,7 @@ class SkinTracker:
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
         self.momentum.reset(x0)
+        self.last_agreement = None
         if self.config.init_image == "synthesized":
             synth = self._synthesize(first.camera, first.body, uv, visible)
             self._prev_plate = np.where(synth.raster.covered, synth.image, first.plate).astype(np.float32)
@@ -198,13 +202,9 @@ class SkinTracker:
             idx = np.flatnonzero(tracked)
             good = ok & np.all(np.isfinite(wp), axis=1)
             uv_star[idx[good]] = self._uv[idx[good]] + wp[good]
-        flow_start = None
-        if tracked.any() and self.config.prediction == "body" and self.config.drift_correction \
-                and self.config.correction == "mesh":
-            # a second start where the plate moved farther from the body's prediction than the
-            # registration reaches (a blink's lid over a still eye): the plate's own motion
-            with times("predictive flow"):
-                flow_start = self.plate_motion.start(self._prev_plate, plate, self._uv, uv_star, tracked)
+        # a second start where the skin outran the body (a blink's lid over a still eye): below
+        second_start = tracked.any() and self.config.prediction == "body"
+        last_agreement, self.last_agreement = self.last_agreement, None
 
         # lines 5-8: warp the atlas to u*_t, corrective flow w_c, u_t = u*_t + w_c
         uv_t = uv_star
@@ -234,16 +234,22 @@ class SkinTracker:
                 return u, moved, fit
 
             iterations = self.config.correction_iterations
-            if flow_start is None:
-                uv_t, correction, self.last_fit = correct(uv_t, iterations)
-            else:  # each start's first registration: the one that fits the plate clearly better goes on
-                body_try, flow_try = correct(uv_t, 1), correct(flow_start, 1)
-                better = flow_try[2] is not None and (body_try[2] is None or flow_try[2].agreement
-                                                      > body_try[2].agreement + AGREEMENT_MARGIN)
-                uv_t, correction, self.last_fit = flow_try if better else body_try
-                if iterations > 1:
-                    uv_t, more, self.last_fit = correct(uv_t, iterations - 1)
-                    correction = correction + more
+            body_try = correct(uv_t, 1)
+            flow_start = None
+            if second_start and lost(last_agreement, body_try[2]):  # the plate's own motion
+                with times("predictive flow"):
+                    flow_start = self.plate_motion.start(self._prev_plate, plate, self._uv, uv_star, tracked)
+            uv_t, correction, self.last_fit = body_try
+            if flow_start is not None:  # the one that fits the plate clearly better goes on
+                flow_try = correct(flow_start, 1)
+                if flow_try[2] is not None and (body_try[2] is None or flow_try[2].agreement
+                                                > body_try[2].agreement + AGREEMENT_MARGIN):
+                    uv_t, correction, self.last_fit = flow_try
+            if iterations > 1:
+                uv_t, more, self.last_fit = correct(uv_t, iterations - 1)
+                correction = correction + more
+            if self.last_fit is not None:
+                self.last_agreement = self.last_fit.agreement
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
@@ -450,6 +456,7 @@ class SkinTracker:
         none = np.zeros(len(points), bool)
         self._uv, self._visible, self._prev_plate = uv, none, fin.plate
         self.momentum.reset(points)
+        self.last_agreement = None
         return FrameResult(fin.frame, points, uv, none.copy(), np.zeros(len(points)))
 
 
