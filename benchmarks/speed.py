@@ -98,10 +98,9 @@ def run_one(shot: str, name: str, frames: int | None) -> dict:
     overrides = dict(CONFIGS[name])
     if frames is not None:
         overrides["frame_range"] = (1001, 1000 + frames)
-    eq5 = "bfgs" if name == "paper" else "gauss-newton"  # as usdskin track --preset paper
     out = os.path.join(os.path.dirname(shot), f"bench_{name}.skin.usdc")
     clock = FrameClock(times)
-    track_shot(shot, out, overrides=overrides, on_frame=clock, times=times, eq5_solver=eq5)
+    track_shot(shot, out, overrides=overrides, on_frame=clock, times=times)
     frame_ends = clock.seconds
     stages = {k: statistics.median(v) for k, v in clock.stages.items()}
     # the read-ahead thread decodes ahead of the frames (all of them, on a two-frame run): its

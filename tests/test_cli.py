@@ -84,6 +84,48 @@ def test_help_exits_0(cli: Cli) -> None:
         assert "--no-sublayer" in r.out
 
 
+def test_track_help_lists_the_user_options_only(cli: Cli) -> None:
+    """``usdskin track --help`` lists at most 15 options; every expert setting is given
+    through ``--set`` (or the request's properties), not a flag of its own."""
+    from usdskin.cli import build_parser
+
+    [track] = [a for a in build_parser()._subparsers._group_actions[0].choices.items() if a[0] == "track"]
+    options = [a for a in track[1]._actions if a.option_strings]
+    assert len(options) <= 15, [a.option_strings for a in options]
+    text = cli.inproc("track", "--help").out
+    assert len(re.findall(r"^  -", text, re.MULTILINE)) == len(options)
+    for gone in ("--lambda", "--smoothness", "--chunk", "--clip-dir", "--checkpoint-every", "--vectors"):
+        assert gone not in text
+
+
+def test_list_settings_prints_the_table(cli: Cli) -> None:
+    """Every setting of the table, with its default, range and property, and the presets."""
+    from usdskin.config import RunOptions, TrackingConfig, settings
+
+    runs = cli.both("track", "--list-settings")
+    assert_same(runs, EXIT_OK)
+    for r in runs:
+        for table in (TrackingConfig, RunOptions):
+            for _, s in settings(table):
+                assert f"  {s.name} = " in r.out, s.name
+                assert s.describe() in r.out and s.help in r.out, s.name
+                if s.prop:
+                    assert f"skinTracking:{s.prop}" in r.out, s.name
+        assert "  eq5_solver = gauss-newton  [gauss-newton | bfgs]" in r.out
+        assert "paper: " in r.out and "eq5_solver=bfgs" in r.out
+
+
+def test_set_values_read_back_exactly() -> None:
+    """What ``usdskin farm`` writes as ``--set`` reads back as the same settings."""
+    from usdskin.config import PRESETS, TrackingConfig, parse_assignments, to_assignments
+
+    overrides = dict(PRESETS["paper"], lambda_=0.1 + 1e-12, drift_correction=False, frame_range=(3, 9),
+                     flow_scale=0.0, landmarks_radius=7.25)
+    tracking, run = parse_assignments(to_assignments(overrides))
+    assert tracking == overrides and run == {}
+    assert TrackingConfig(**tracking).eq5_solver == "bfgs"
+
+
 def test_no_command_prints_help_and_is_a_usage_error(cli: Cli) -> None:
     runs = cli.both()
     for r in runs:
@@ -283,12 +325,20 @@ BAD: dict[str, tuple[Callable[[ShotCopy], list[str]], int, tuple[str, ...]]] = {
                               EXIT_OUTPUT, ("does not exist", "/no")),
     "output not USD": (lambda c: ["track", c.shot, "-o", os.path.join(c.root, "out.txt")],
                        EXIT_OUTPUT, ("out.txt", "USD extension")),
-    "lambda < 0": (lambda c: ["track", c.shot, "--lambda", "-1"], EXIT_USAGE, ("lambda", "-1")),
-    "significance < 0": (lambda c: ["track", c.shot, "--significance", "-0.5"], EXIT_USAGE,
+    "lambda < 0": (lambda c: ["track", c.shot, "--set", "lambda=-1"], EXIT_USAGE, ("lambda", "-1")),
+    "significance < 0": (lambda c: ["track", c.shot, "--set", "significance=-0.5"], EXIT_USAGE,
                          ("significance", "-0.5")),
     "frames not A:B": (lambda c: ["track", c.shot, "--frames", "5"], EXIT_USAGE, ("--frames", "'5'")),
     "unknown flow": (lambda c: ["track", c.shot, "--flow", "nope"], EXIT_USAGE, ("nope", "dis", "klt")),
     "unknown flag": (lambda c: ["track", c.shot, "--speed", "11"], EXIT_USAGE, ("--speed",)),
+    "unknown setting": (lambda c: ["track", c.shot, "--set", "speed=11"], EXIT_USAGE,
+                        ("unknown setting 'speed'", "--list-settings")),
+    "setting not a number": (lambda c: ["track", c.shot, "--set", "smoothness=soft"], EXIT_USAGE,
+                             ("smoothness", "'soft'", "a number")),
+    "setting out of its choices": (lambda c: ["track", c.shot, "--set", "eq5_solver=newton"], EXIT_USAGE,
+                                   ("eq5 solver 'newton'", "gauss-newton, bfgs")),
+    "setting without a value": (lambda c: ["track", c.shot, "--set", "lambda"], EXIT_USAGE,
+                                ("'lambda' is not NAME=VALUE",)),
 }
 
 
@@ -361,7 +411,7 @@ def broken_flow(monkeypatch: pytest.MonkeyPatch):
 @pytest.mark.parametrize("verbose", [False, True], ids=["quiet", "verbose"])
 def test_internal_error(cli: Cli, copy: ShotCopy, broken_flow: dict[str, str], verbose: bool) -> None:
     before = copy.snapshot()
-    argv = ["track", copy.shot, "--flow", "broken", "--prediction", "flow"] + (["-v"] if verbose else [])
+    argv = ["track", copy.shot, "--flow", "broken", "--set", "prediction=flow"] + (["-v"] if verbose else [])
     runs = cli.both(*argv, env=broken_flow)
     assert_same(runs, EXIT_INTERNAL)
     for r in runs:

@@ -22,11 +22,9 @@ from pxr import Sdf, Usd
 
 from usdskin.assemble import assemble_shot
 from usdskin.clips import read_clip_info
-from usdskin.config import PRESETS, preset_eq5_solver
 from usdskin.evaluation import evaluate
 from usdskin.farm import build_template, chunks, validate, work_names
 from usdskin.pipeline import track_chunk, track_shot
-from usdskin.run_record import DEFAULT_LEAD_IN, read_requests, run_fingerprint
 from usdskin.timing import StageTimes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +138,7 @@ def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
 def test_a_retried_task_reuses_its_clip(job: Path) -> None:
     clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1007-1012.usdc"
     before = clip.stat().st_mtime_ns
-    r = run_script("track", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
+    r = run_script("track-chunk", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
     assert r.code == 0, r.err
     assert "reused" in r.out and clip.stat().st_mtime_ns == before
 
@@ -213,7 +211,7 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     names = work_names(["/a/shot.usda", "/b/shot.usda", "/c/other.usda"])
     assert names == ["00_shot", "01_shot", "other"]
     shots = [FarmShot("/a/shot.usda", names[0], 1001, 1016), FarmShot("/c/other.usda", names[2], 1, 30)]
-    t = build_template(shots, 10, ["--lambda", "0.2"], 8, [])
+    t = build_template(shots, 10, ["--set", "lambda=0.2"], 8, [])
     assert validate(t, "/tmp") == 2 + 3 + 2  # Track 2 + 3 chunks, Assemble one per shot
     track, assemble = t["steps"]
     assert track["parameterSpace"]["taskParameterDefinitions"][2]["range"] == [
@@ -225,32 +223,33 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
-        assert args[0] in ("track", "assemble") and args[-2:] == ["--lambda", "0.2"]
+        assert args[0] in ("track", "assemble") and args[-2:] == ["--set", "lambda=0.2"]
 
 
-def test_farm_commands_carry_every_tracking_flag(tmp_path: Path) -> None:
-    """Settings given to ``usdskin farm`` reach the job's track and assemble commands, so a
-    worker tracks with them (a preset, the refinement, the lattice, the flow scale, the
-    significance, the slide momentum), and the default preset adds nothing."""
+def test_farm_commands_carry_every_tracking_setting(tmp_path: Path) -> None:
+    """Settings given to ``usdskin farm`` (a preset, ``--set``, the direct flags) reach every
+    command of the job resolved, as ``--set NAME=VALUE`` in the table's order, so a worker
+    tracks with them; the default preset and unset settings add nothing."""
     import yaml
 
-    argv = ["--preset", "fast", "--refine-edge", "2", "--grid-spacing", "12", "--flow-scale", "0.5",
-            "--significance", "2", "--smoothness", "5", "--slide-momentum", "0.7"]
+    argv = ["--preset", "fast", "--set", "refine_edge=2", "--set", "grid_spacing=12", "--flow", "klt",
+            "--set", "significance=2", "--set", "smoothness=5", "--set", "slide_momentum=0.7"]
     job = tmp_path / "job"
     r = run_script("farm", SHOT, "-o", job, "--chunk", 8, *argv)
     assert r.code == 0, r.err
     with open(job / "template.yaml", encoding="utf-8") as fh:
         steps = yaml.safe_load(fh)["steps"]
+    expected = ["flow=klt", "correction_iterations=1", "smoothness=5.0", "significance=2.0",
+                "grid_spacing=12.0",
+                "refine_edge=2.0", "flow_scale=0.5", "slide_momentum=0.7"]
     for step in steps:
         args = step["script"]["actions"]["onRun"]["args"]
-        for flag, value in zip(argv[::2], argv[1::2], strict=True):
-            assert flag in args, (step["name"], flag)
-            given = args[args.index(flag) + 1]
-            same = given == value if flag == "--preset" else float(given) == float(value)
-            assert same, (step["name"], flag, given)
+        given = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+        assert given == expected, step["name"]
     plain = tmp_path / "plain"
     assert run_script("farm", SHOT, "-o", plain, "--chunk", 8).code == 0
-    assert "--preset" not in (plain / "template.yaml").read_text(encoding="utf-8")
+    text = (plain / "template.yaml").read_text(encoding="utf-8")
+    assert "--preset" not in text and "--set" not in text
 
 
 def test_farm_command_errors_are_one_line(tmp_path: Path) -> None:
@@ -358,25 +357,41 @@ def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> 
     assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed
 
 
-def test_farm_tasks_with_the_paper_preset_track_as_track_does(shot, tmp_path: Path) -> None:
-    """``--preset paper`` picks the paper's Eq. 5 solver for ``track``, for a farm task and for
-    ``assemble`` alike: the chunk's clip carries the fingerprint of a run with that solver, and
-    the stitched layer holds the single run's points."""
-    single, farmed, clips = tmp_path / "single.usda", tmp_path / "farmed.usda", tmp_path / "clips"
-    r = run_script("track", shot.shot, "-o", single, "--preset", "paper", "-q")
+def _run_step(template: dict, name: str, values: dict[str, str]) -> None:
+    """Run the one task of step ``name`` of a written job as a worker would, its arguments
+    with the job's and the task's parameters put in."""
+    [step] = [s for s in template["steps"] if s["name"] == name]
+    args = [str(a) for a in step["script"]["actions"]["onRun"]["args"]]
+    for key, value in values.items():
+        args = [a.replace("{{" + key + "}}", value) for a in args]
+    r = run_script(*args)
     assert r.code == 0, r.err
-    r = run_script("track", shot.shot, "--chunk", "1001:1005", "--clip-dir", clips, "--preset", "paper")
+
+
+def test_farm_with_the_paper_preset_tracks_as_track_does(tmp_path: Path) -> None:
+    """``usdskin farm --preset paper`` writes the paper's settings, its Eq. 5 solver included,
+    into every task: the job's Track and Assemble commands, run as written, give the points of
+    ``usdskin track --preset paper`` on the bundled example, and both record the solver."""
+    import yaml
+
+    single, job = tmp_path / "single.usda", tmp_path / "job"
+    r = run_script("track", SHOT, "-o", single, "--preset", "paper", "-q")
     assert r.code == 0, r.err
-    reader, (req,) = read_requests(shot.shot, None, dict(PRESETS["paper"]))
-    info = read_clip_info(str(next(clips.glob("*.usdc"))))
-    assert info is not None
-    assert info.fingerprint == run_fingerprint(reader, req, preset_eq5_solver("paper"), DEFAULT_LEAD_IN)
-    assert info.fingerprint != run_fingerprint(reader, req, preset_eq5_solver("default"), DEFAULT_LEAD_IN)
-    r = run_script("assemble", shot.shot, "--clip-dir", clips, "-o", farmed, "--preset", "paper")
+    r = run_script("farm", SHOT, "-o", job, "--preset", "paper", "--chunk", 100)  # one chunk: no blend
     assert r.code == 0, r.err
-    a, b = Usd.Stage.Open(str(single)), Usd.Stage.Open(str(farmed))
-    tracked = "/World/Finger/Skin_tracked"
-    for f in range(1001, 1006):
-        pa = np.asarray(a.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
-        pb = np.asarray(b.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
-        assert np.array_equal(pa, pb), f
+    with open(job / "template.yaml", encoding="utf-8") as fh:
+        template = yaml.safe_load(fh)
+    values = {"Param.JobDir": str(job), "Task.Param.Shot": SHOT, "Task.Param.Work": "shot",
+              "Task.Param.Frames": "1001:1016"}
+    for step in template["steps"]:
+        args = step["script"]["actions"]["onRun"]["args"]
+        assert "--preset" not in args and "eq5_solver=bfgs" in args, step["name"]
+    _run_step(template, "Track", values)
+    _run_step(template, "Assemble", values)
+    a, b = Usd.Stage.Open(str(single)), Usd.Stage.Open(str(job / "shot" / "shot.skin.usda"))
+    pa, pb = a.GetPrimAtPath(PRIM), b.GetPrimAtPath(PRIM)
+    solvers = [p.GetAttribute("skinTracking:eq5Solver").Get() for p in (pa, pb)]
+    assert solvers == ["bfgs", "bfgs"]
+    for f in range(1001, 1017):
+        assert np.array_equal(np.asarray(pa.GetAttribute("points").Get(f)),
+                              np.asarray(pb.GetAttribute("points").Get(f))), f

@@ -159,8 +159,8 @@ BAD: dict[str, tuple[Callable[[ShotCopy], list[str]], int, tuple[str, ...]]] = {
     "reference scaled to zero": (_edit(_zero_scale), EXIT_SHOT, (REFERENCE, "singular", "frame 1001")),
     "one-frame range": (lambda c: ["track", c.shot, "--frames", "1003:1003"], EXIT_SHOT,
                         ("1003:1003", "at least two frames")),
-    "negative checkpoint interval": (lambda c: ["track", c.shot, "--checkpoint-every", "-1"], EXIT_USAGE,
-                                     ("--checkpoint-every", "-1")),
+    "negative checkpoint interval": (lambda c: ["track", c.shot, "--set", "checkpoint_every=-1"], EXIT_USAGE,
+                                     ("checkpoint_every", "-1")),
 }
 
 
@@ -437,7 +437,7 @@ def test_an_output_that_does_not_fit_is_exit_5_and_leaves_nothing(full_disk_copy
     c = full_disk_copy
     before = _entries(c.folder)
     out = os.path.join(c.folder, "big.usda")
-    r = _limited(32 << 10, "track", c.shot, "-o", out, "--checkpoint-every", "2", "-q")
+    r = _limited(32 << 10, "track", c.shot, "-o", out, "--set", "checkpoint_every=2", "-q")
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert r.returncode == EXIT_OUTPUT, r.stderr
     assert lines[-1] == f"usdskin: error: cannot write output {out}: File too large", r.stderr
@@ -453,7 +453,7 @@ def test_a_checkpoint_that_does_not_fit_is_a_warning_and_the_run_goes_on(full_di
     """A 20 kB .usdc output fits under the limit that the 41 kB checkpoint state does not."""
     c = full_disk_copy
     out = os.path.join(c.folder, "small.usdc")
-    r = _limited(32 << 10, "track", c.shot, "-o", out, "--checkpoint-every", "2", "-q")
+    r = _limited(32 << 10, "track", c.shot, "-o", out, "--set", "checkpoint_every=2", "-q")
     assert r.returncode == 0, r.stderr
     assert "cannot save a checkpoint" in r.stderr and "going on without checkpoints" in r.stderr
     assert r.stdout.splitlines()[-1] == f"wrote {out}"
@@ -468,7 +468,8 @@ def test_a_clip_that_does_not_fit_leaves_no_clip_folder(full_disk_copy: ShotCopy
     c = full_disk_copy
     before = _entries(c.folder)
     out = os.path.join(c.folder, "clipped.usda")
-    r = _limited(8 << 10, "track", c.shot, "-o", out, "--clip-frames", "2", "--checkpoint-every", "0", "-q")
+    r = _limited(8 << 10, "track", c.shot, "-o", out, "--set", "clip_frames=2",
+                 "--set", "checkpoint_every=0", "-q")
     assert r.returncode == EXIT_OUTPUT, r.stderr
     message = r.stderr.splitlines()[-1]  # the clip, in the run's staging folder of the clip folder
     assert message.startswith(f"usdskin: error: cannot write output {clip_folder(out)}{os.sep}"), r.stderr

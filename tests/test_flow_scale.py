@@ -85,17 +85,17 @@ def test_a_chosen_scale_is_said_once_per_request(wide_plates, caplog):
         _setup(reader, req, req.frames[:2], StageTimes(), "gauss-newton")
     said = [r.getMessage() for r in caplog.records if "flow scale" in r.getMessage()]
     assert said == [f"{REFERENCE}: 2720x2040 plates: registering at flow scale 0.5, chosen from the plate "
-                    "size (--flow-scale 1: full resolution)"]
+                    "size (--set flow_scale=1: full resolution)"]
     given = reader.read_request(reader.stage.GetPrimAtPath(REFERENCE), {"flow_scale": 0.5})
     assert not given.flow_scale_chosen  # a scale the user gave is not announced
 
 
 def test_the_command_line_takes_auto_and_refuses_a_word(cli, tracked, tmp_path):
     out = str(tmp_path / "auto.usda")
-    r = cli.inproc("track", tracked.shot.shot, "-o", out, "--flow-scale", "auto", "-q")
+    r = cli.inproc("track", tracked.shot.shot, "-o", out, "--set", "flow_scale=auto", "-q")
     assert r.code == EXIT_OK, r.err
     assert _recorded(out) == 1.0
-    r = cli.inproc("track", tracked.shot.shot, "-o", str(tmp_path / "x.usda"), "--flow-scale", "half")
+    r = cli.inproc("track", tracked.shot.shot, "-o", str(tmp_path / "x.usda"), "--set", "flow_scale=half")
     assert r.code == EXIT_USAGE and "flow scale must be 'auto' or a number" in r.err
     assert len(r.err.strip().splitlines()) == 1
 

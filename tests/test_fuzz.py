@@ -328,11 +328,13 @@ def test_plate_sizes_that_change(sizes) -> None:
 # ------------------------------------------------------------------ the command line
 flags = st.sampled_from([
     ["--frames", "1001:1002"], ["--frames", "1002:1001"], ["--frames", "-5:3"], ["--frames", "a:b"],
-    ["--frames", "1001:99999999999"], ["--lambda", "nan"], ["--lambda", "-0"], ["--lambda", "1e400"],
-    ["--smoothness", "inf"], ["--correction-iterations", "0"], ["--checkpoint-every", "x"],
-    ["--flow", "klt"], ["--flow", "ünïcode"], ["--body-map", "linear"], ["--prim", "/World"],
-    ["--prim", "not a path"], ["--prim", "/World/Finger/Skin"], ["--no-drift-correction"], ["-o", "/"],
-    ["-o", "out.txt"], ["--resume"], ["--init-image", "plate"], ["--bogus"], ["-q"]])
+    ["--frames", "1001:99999999999"], ["--set", "lambda=nan"], ["--set", "lambda=-0"],
+    ["--set", "lambda=1e400"],
+    ["--set", "smoothness=inf"], ["--set", "correction_iterations=0"], ["--set", "checkpoint_every=x"],
+    ["--flow", "klt"], ["--flow", "ünïcode"], ["--set", "body_map=linear"], ["--prim", "/World"],
+    ["--prim", "not a path"], ["--prim", "/World/Finger/Skin"], ["--set", "drift_correction=false"],
+    ["-o", "/"],
+    ["-o", "out.txt"], ["--resume"], ["--set", "init_image=plate"], ["--bogus"], ["-q"]])
 
 
 @settings(max_examples=14, deadline=None, derandomize=True, database=None,

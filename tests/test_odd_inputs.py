@@ -326,7 +326,7 @@ def test_a_newline_in_the_shot_folder_is_refused_before_frame_1(tracked: Tracked
     shutil.copytree(os.path.dirname(tracked.shot.shot), shot_dir)
     os.remove(shot_dir / "shot.skin.usda")
     before = sorted(os.listdir(shot_dir))
-    run = cli.inproc("track", shot_dir / "shot.usda", "--checkpoint-every", "1")
+    run = cli.inproc("track", shot_dir / "shot.usda", "--set", "checkpoint_every=1")
     assert run.code == EXIT_OUTPUT, run.err
     assert_one_line_error([run], "shot path", "day\\n2", "control character 0x0a")
     assert not [line for line in run.err_lines if "frames" in line], run.err  # frame 1 was not tracked

@@ -23,7 +23,8 @@ def test_every_preset_is_valid_settings():
 
 def test_fast_preset_is_recorded_and_a_flag_beside_it_wins(cli, tracked, tmp_path):
     out = str(tmp_path / "fast.usda")
-    r = cli.inproc("track", tracked.shot.shot, "-o", out, "--preset", "fast", "--grid-spacing", "12", "-q")
+    r = cli.inproc("track", tracked.shot.shot, "-o", out, "--preset", "fast",
+                   "--set", "grid_spacing=12", "-q")
     assert r.code == EXIT_OK, r.err
     got = _recorded(out)
     assert got["flowScale"] == PRESETS["fast"]["flow_scale"] and got["refineEdge"] == 0.0

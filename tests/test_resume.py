@@ -80,7 +80,7 @@ def _stop_at(frame_count: int):
 
 def test_killed_run_resumes_to_the_same_bytes(copy: str, reference, cli: Cli) -> None:
     out = os.path.join(os.path.dirname(copy), "killed.usda")
-    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "--checkpoint-every", "3", "-q"],
+    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "--set", "checkpoint_every=3", "-q"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
@@ -127,7 +127,7 @@ def test_a_corrupt_plate_stops_the_run_keeps_the_checkpoint_and_resume_continues
     good = Path(plate).read_bytes()
     Path(plate).write_bytes(good[: len(good) // 2])
     out = os.path.join(os.path.dirname(copy), "corrupt.usda")
-    argv = ["track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3"]
+    argv = ["track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--set", "checkpoint_every=3"]
     r = cli.inproc(*argv)
     assert r.code == EXIT_MEDIA
     assert r.message.startswith("usdskin: error: plate of frame 1010 truncated or corrupt: "), r.err
@@ -151,7 +151,7 @@ def _checkpointed(copy: str, name: str) -> str:
 def test_a_checkpoint_of_another_run_is_refused(copy: str, cli: Cli) -> None:
     out = _checkpointed(copy, "other.usda")
     frames = ["--frames", f"{SHORT[0]}:{SHORT[1]}"]
-    r = cli.inproc("track", copy, "-o", out, *frames, "--lambda", "0.5", "--resume")
+    r = cli.inproc("track", copy, "-o", out, *frames, "--set", "lambda=0.5", "--resume")
     assert r.code == EXIT_USAGE
     assert r.message == (f"usdskin: error: checkpoint {checkpoint_folder(out)} was written for another run "
                          f"(settings lambda_ of {REFERENCE} differs); run without --resume to start over")
@@ -213,7 +213,8 @@ def test_resume_without_a_checkpoint_starts_from_the_first_frame(copy: str, refe
 def test_a_run_without_resume_starts_over_and_removes_the_old_checkpoint(copy: str, reference,
                                                                          cli: Cli) -> None:
     out = _checkpointed(copy, "again.usda")
-    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3")
+    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}",
+                   "--set", "checkpoint_every=3")
     assert r.code == EXIT_OK and "starting over (--resume continues it)" in r.err, r.err
     assert Path(out).read_bytes() == reference["short"]
     assert not os.path.exists(checkpoint_folder(out))
@@ -439,8 +440,9 @@ def test_a_linked_checkpoint_or_clip_folder_is_refused(copy: str, tmp_path, cli:
     victim, before = _victim(tmp_path)
     link = checkpoint_folder(out) if which == "checkpoint folder" else clip_folder(out)
     os.symlink(victim, link)
-    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3",
-                   "--clip-frames", "4")
+    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}",
+                   "--set", "checkpoint_every=3",
+                   "--set", "clip_frames=4")
     assert r.code == EXIT_OUTPUT, r.err
     assert r.message == (f"usdskin: error: {which} {link} is a symbolic link (to {victim}); usdskin writes "
                          "only into a folder of its own: remove the link"), r.err
@@ -521,8 +523,9 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
 
     out = os.path.join(os.path.dirname(copy), "leftover.usda")
     clips = clip_folder(out)
-    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q", "--clip-frames", "4",
-                             "--checkpoint-every", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q", "--set", "clip_frames=4",
+                             "--set", "checkpoint_every=0"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while proc.poll() is None and time.monotonic() < deadline and not (
             os.path.isdir(clips) and [n for n in os.listdir(clips) if n.startswith(".staging-")]):
@@ -539,7 +542,7 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
     live = os.path.join(folder, f".leftover.tmp-{os.getpid()}-{host_tag()}.usda")  # this test's own process
     for path in (*left, live):
         Path(path).write_text("#usda 1.0\n")
-    r = cli.run_script("track", copy, "-o", out, "-q", "--clip-frames", "4")
+    r = cli.run_script("track", copy, "-o", out, "-q", "--set", "clip_frames=4")
     assert r.code == EXIT_OK, r.err
     assert not [n for n in os.listdir(clips) if n.startswith(".staging-") or ".tmp-" in n], os.listdir(clips)
     assert sorted(n for n in os.listdir(folder) if ".tmp-" in n) == [os.path.basename(live)]
@@ -547,6 +550,6 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
     os.mkdir(farm)
     stale = os.path.join(farm, f".World_Finger_Skin_tracked.frames.1001-1003.tmp-{dead}-{host_tag()}.usdc")
     Path(stale).write_text("#usda 1.0\n")
-    r = cli.inproc("track", copy, "--chunk", "1001:1003", "--clip-dir", farm)
+    r = cli.inproc("track-chunk", copy, "--chunk", "1001:1003", "--clip-dir", farm)
     assert r.code == EXIT_OK, r.err
     assert not [n for n in os.listdir(farm) if ".tmp-" in n], os.listdir(farm)

@@ -52,6 +52,8 @@ FALLBACKS = {
     "skinTracking:refineEdge": 4.0,
     "skinTracking:flowScale": 0.0,
     "skinTracking:slideMomentum": 0.0,
+    "skinTracking:eq5Solver": "gauss-newton",
+    "skinTracking:referenceAlignment": "register",
     "skinTracking:textureSource": "attribute",
     "skinTracking:frameRange": None,
     "skinTracking:plates": None,
@@ -76,6 +78,8 @@ ALLOWED_TOKENS = {
     "skinTracking:textureSource": ["attribute", "material", "baked"],
     "skinTracking:prediction": ["body", "flow"],
     "skinTracking:correction": ["mesh", "flow"],
+    "skinTracking:eq5Solver": ["gauss-newton", "bfgs"],
+    "skinTracking:referenceAlignment": ["register", "strict"],
     "skinTracking:lensDistortion": ["opencvPinhole", "opencvFisheye", "stmap"],
 }
 
@@ -351,20 +355,21 @@ def test_plugin_path_setting_forms():
         plugin_path_setting("fish")
 
 
-def test_schema_fallbacks_are_the_tracking_config_defaults():
-    """The schema and TrackingConfig must agree, or a request without attributes would
-    track differently from one that authors the fallbacks."""
-    from usdskin.config import TrackingConfig
-    from usdskin.schema import schema_properties
+def test_schema_declares_every_setting_of_the_table():
+    """Each setting of the table (:func:`usdskin.config.settings`) is a uniform property of
+    the schema of the table's type, its fallback the default (none for a setting without
+    one) and its allowed tokens the choices, or a request without attributes would track
+    differently from one that authors the fallbacks."""
+    from usdskin.config import TrackingConfig, settings
+    from usdskin.flow.registry import BUILTINS
 
     props = schema_properties()
     cfg = TrackingConfig()
-    pairs = {"flow": "flow", "lambda": "lambda_", "driftCorrection": "drift_correction",
-             "bodyMap": "body_map", "initImage": "init_image",
-             "correctionIterations": "correction_iterations", "prediction": "prediction",
-             "correction": "correction", "smoothness": "smoothness", "significance": "significance",
-             "gridSpacing": "grid_spacing",
-             "refineEdge": "refine_edge", "flowScale": "flow_scale", "slideMomentum": "slide_momentum",
-             "landmarks:radius": "landmarks_radius"}
-    for attr, field in pairs.items():
-        assert props[f"skinTracking:{attr}"].fallback == pytest.approx(getattr(cfg, field)), attr
+    table = list(settings())
+    assert len(table) == len({s.prop for _, s in table}) >= 19
+    for f, s in table:
+        prop = props[f"skinTracking:{s.prop}"]
+        assert (prop.type_name, prop.variability) == (s.usd_type, "uniform"), s.name
+        default = getattr(cfg, f.name)
+        assert prop.fallback == (pytest.approx(default) if isinstance(default, float) else default), s.name
+        assert list(prop.allowed_tokens) == list(s.choices or (BUILTINS if s.name == "flow" else ())), s.name

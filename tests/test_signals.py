@@ -103,7 +103,7 @@ def copy(shot, tmp_path) -> str:
 def test_sigint_mid_run_leaves_the_previous_output(copy: str) -> None:
     folder = os.path.dirname(copy)
     before = snapshot(folder)
-    run = Run(copy, "--checkpoint-every", "0")
+    run = Run(copy, "--set", "checkpoint_every=0")
     run.wait_for(lambda: any(line.startswith(f"{REFERENCE} 1/{FRAMES} frames") for line in run.lines),
                  "the first frame")
     run.proc.send_signal(signal.SIGINT)
@@ -119,7 +119,7 @@ def test_sigterm_mid_run_keeps_a_complete_checkpoint(copy: str) -> None:
     before = snapshot(folder)
     out = os.path.join(folder, "shot.skin.usda")
     manifest = Path(checkpoint_folder(out), MANIFEST)
-    run = Run(copy, "--checkpoint-every", "2")
+    run = Run(copy, "--set", "checkpoint_every=2")
     run.wait_for(manifest.is_file, "a checkpoint")
     run.proc.send_signal(signal.SIGTERM)
     code, lines, stdout = run.finish()

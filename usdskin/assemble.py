@@ -1,6 +1,6 @@
 """The farm's assemble step: the chunk clips of one run stitched into the skin layer.
 
-``usdskin assemble`` runs once per shot after every ``usdskin track --chunk`` task of the job,
+``usdskin assemble`` runs once per shot after every ``usdskin track-chunk`` task of the job,
 so its start-up adds to the job's wall time; it reads the shot and the clips and writes the
 layer, and imports none of the tracking (docs/farm.md).
 """
@@ -35,7 +35,6 @@ def assemble_shot(
     overrides: dict[str, object] | None = None,
     lead_in: int = DEFAULT_LEAD_IN,
     sublayer: bool = True,
-    eq5_solver: str = "gauss-newton",
 ) -> TrackSummary:
     """Stitch the chunk clips of :func:`usdskin.pipeline.track_chunk` into the skin layer ``out``.
 
@@ -50,19 +49,18 @@ def assemble_shot(
     check_output_path(out, shot)
     with OutputLock(out):
         remove_stale(os.path.dirname(os.path.abspath(out)), os.path.splitext(os.path.basename(out))[0])
-        return _assemble(reader, requests, shot, os.path.abspath(clip_dir), out, lead_in, sublayer,
-                         eq5_solver)
+        return _assemble(reader, requests, shot, os.path.abspath(clip_dir), out, lead_in, sublayer)
 
 
 def _assemble(reader: ShotReader, requests: list[Request], shot: str, clip_dir: str, out: str, lead_in: int,
-              sublayer: bool, eq5_solver: str) -> TrackSummary:
+              sublayer: bool) -> TrackSummary:
     """:func:`assemble_shot` once it holds the output's lock."""
     writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
     summaries = []
     for req in requests:
         start = time.perf_counter()
         out_prim = output_prim(req)
-        fp = run_fingerprint(reader, req, eq5_solver, lead_in)
+        fp = run_fingerprint(reader, req, lead_in)
         chunks = _find_chunks(clip_dir, req, out_prim, fp)
         handle = writer.define(req.prim_path, out_prim, provenance(req), {})
         clips = blend_chunks(chunks, clip_dir, out_prim, fp)
@@ -101,4 +99,4 @@ def _find_chunks(clip_dir: str, req: Request, out_prim: str, fp: str) -> list[Cl
         expect = chunks[-1].last + 1
     why = f" ({stale} clips there were made by another run: other settings, shot or plates)" if stale else ""
     raise UsageError(f"{clip_dir}: no clip of {out_prim} from frame {expect} on for this run{why}; "
-                     f"run its `usdskin track --chunk` task first")
+                     f"run its `usdskin track-chunk` task first")

@@ -1,6 +1,6 @@
 """Checkpoints of a ``usdskin track`` run, so that ``--resume`` continues after a crash.
 
-Every ``--checkpoint-every N`` frames (default 25; 0 turns it off) the run saves what it
+Every ``--set checkpoint_every=N`` frames (default 25; 0 turns it off) the run saves what it
 has tracked so far into a folder beside the output, ``OUT`` → ``.OUT.checkpoint/``
 (``shot.skin.usda`` → ``.shot.skin.usda.checkpoint/``). ``usdskin track ... --resume``
 re-authors the saved frames, restores the tracker and goes on from the next frame, and
@@ -72,6 +72,7 @@ from typing import NoReturn
 import numpy as np
 
 from ._version import __version__
+from .config import RunOptions
 from .errors import UsageError
 from .run_files import check_own_folder, make_own_folder
 from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
@@ -81,8 +82,8 @@ log = logging.getLogger("usdskin")
 FORMAT = "usdskin-checkpoint"
 VERSION = 1
 MANIFEST = "manifest.json"
-#: Default of ``--checkpoint-every``.
-DEFAULT_EVERY = 25
+#: Default of ``--set checkpoint_every=N``.
+DEFAULT_EVERY: int = RunOptions.checkpoint_every  # the table of settings says it
 _STATE_KEYS = ("uv", "visible", "anchor_tri", "anchor_bary")
 #: Saved when the run has them (``slideMomentum`` on; the fingerprint holds the setting).
 _OPTIONAL_STATE_KEYS = MOMENTUM_KEYS
@@ -192,7 +193,7 @@ class Checkpoint:
 
     def __init__(self, out: str, fingerprint: dict, every: int = DEFAULT_EVERY) -> None:
         if every < 0:
-            raise UsageError(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {every}")
+            raise UsageError(f"checkpoint every must be >= 0 (0: no checkpoints), got {every}")
         self.folder = checkpoint_folder(out)
         self.fingerprint = plain(fingerprint)
         self.every = int(every)

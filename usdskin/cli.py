@@ -16,7 +16,7 @@ import sys
 from collections.abc import Sequence
 
 from ._version import __version__
-from .config import PRESETS, preset_eq5_solver
+from .config import PRESETS, RunOptions, parse_assignments, to_assignments
 from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
 from .run_files import WRITTEN, uninterruptible_now
 
@@ -36,53 +36,32 @@ def _frames(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"frames must be A:B (e.g. 1001:1100), got {text!r}") from None
 
 
-def _flow_scale(text: str) -> float:
-    """``--flow-scale``: a fraction, or ``auto`` (0: chosen from the plate size)."""
-    if text.strip().lower() == "auto":
-        return 0.0
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"flow scale must be 'auto' or a number in (0, 1], got {text!r}") from None
+class _ListSettings(argparse.Action):
+    """``--list-settings``: print the table of settings and exit, like ``--help``."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:  # noqa: ANN001
+        from .config import format_table
+
+        print(format_table())
+        parser.exit()
 
 
 def _add_settings(p: argparse.ArgumentParser) -> None:
-    """The tracking settings, the same for `track` and `assemble` (and baked into farm jobs)."""
-    p.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
-    p.add_argument("--lambda", dest="lambda_", type=float, metavar="X", help="λ of Eq. 5 (>= 0)")
-    p.add_argument("--no-drift-correction", action="store_true", help="skip the corrective flow w_c")
-    p.add_argument("--body-map", choices=("raycast", "linear", "natural"), help="how M_t is built")
-    p.add_argument(
-        "--init-image", choices=("plate", "synthesized"), help="I_0: first plate or warped texture"
-    )
-    p.add_argument("--correction-iterations", type=int, metavar="N", help="warp-and-correct passes per frame")
-    p.add_argument(
-        "--prediction", choices=("body", "flow"), help="u*_t from plate-to-plate flow or from the body"
-    )
-    p.add_argument(
-        "--correction", choices=("mesh", "flow"), help="w_c by the flow backend or by mesh registration"
-    )
+    """The tracking settings, the same for every command that reads a shot (and baked into
+    farm jobs): a preset, the few a user gives often, and every other through ``--set``
+    (:mod:`usdskin.config` is the table)."""
+    p.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default",
-                   help="a named set of settings (default: the shot's own); flags given with it win")
-    p.add_argument("--smoothness", type=float, metavar="A", help="mesh registration's smoothness α (>= 0)")
-    p.add_argument("--significance", type=float, metavar="K",
-                   help="keep a registration pass only if it beats fitting noise by K standard deviations")
-    p.add_argument("--refine-edge", type=float, metavar="PX",
-                   help="split skin triangles internally to at most PX on the plate (0: off)")
-    p.add_argument("--flow-scale", type=_flow_scale, metavar="S",
-                   help="run the flows and the registration at this fraction (0-1] of the plate's "
-                        "resolution; 'auto' (the default): 1 up to 2048 px plates, 0.5 for 4K")
-    p.add_argument("--slide-momentum", type=float, metavar="G",
-                   help="motion prior: continue this fraction (0-1) of each vertex's last slide as the "
-                        "body moves on (0: off; 0.7 for fast-sliding skin, docs/accuracy.md)")
-    p.add_argument("--grid-spacing", type=float, metavar="PX",
-                   help="pixels of the registered image (the plate at the flow scale) between the "
-                        "registration's lattice nodes on dense meshes (0: one per vertex)")
+                   help="a named set of settings (default: the shot's own); settings given with it win")
+    p.add_argument("--flow", help="optical-flow backend (see `usdskin flows`)")
     p.add_argument("--landmarks-model", metavar="MODEL",
                    help="eyelid-margin model (`usdskin landmarks train`): bound vertices follow its margins")
-    p.add_argument("--landmarks-radius", type=float, metavar="PX",
-                   help="falloff radius around the bound vertices, px of the first plate (> 0; default 12)")
+    p.add_argument("--set", dest="settings", action="append", metavar="NAME=VALUE",
+                   help="any other setting (repeatable; `usdskin track --list-settings` lists them)")
+    p.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,52 +72,40 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("track", help="track the skin of a shot and write the skin layer")
     t.add_argument("shot", help="shot layer (.usda/.usdc/.usd) following the shot contract")
     t.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
-    t.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
     _add_settings(t)
-    t.add_argument(
-        "--prim", action="append", metavar="PATH", help="track only this reference mesh (repeatable)"
-    )
-    t.add_argument(
-        "--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer"
-    )
+    t.add_argument("--list-settings", action=_ListSettings,
+                   help="print every setting (name, default, range, help) and exit")
     t.add_argument("--preview", metavar="DIR", help="also write QC images of the result into DIR")
-    t.add_argument(
-        "--checkpoint-every", type=int, metavar="N",
-        help="save progress every N frames beside the output, for --resume (0: never; default 25)",
-    )
     t.add_argument(
         "--resume", action="store_true", help="continue from the checkpoint an interrupted run left"
     )
     t.add_argument(
-        "--clip-frames", type=int, metavar="N",
-        help="stream the time samples to value clips of N frames in OUT.clips/, so memory does not "
-        "grow with the shot (0: all in the output layer; default: clips of 100 above 250 frames)",
-    )
-    t.add_argument(
-        "--chunk", type=_frames, metavar="A:B",
-        help="farm task: track only frames A..B of the shot's range into a clip in --clip-dir "
-        "(no output layer; `usdskin assemble` stitches the chunks)",
-    )
-    t.add_argument("--clip-dir", metavar="DIR", help="with --chunk: folder of the chunk clips")
-    t.add_argument("--vectors", metavar="DIR",
-                   help="motion-vector cache (`usdskin vectors`) read by --prediction flow")
-    t.add_argument(
-        "--lead-in", type=int, metavar="K",
-        help="with --chunk: frames tracked before A from the body and blended (default 8)",
+        "--no-sublayer", action="store_true", help="write a bare overlay without the shot as sublayer"
     )
     t.add_argument("-q", "--quiet", action="store_true", help="no progress, only errors and the summary")
     t.add_argument("-v", "--verbose", action="store_true", help="debug log; tracebacks on errors")
 
-    a = sub.add_parser("assemble", help="stitch the clips of `track --chunk` tasks into the skin layer")
+    a = sub.add_parser("assemble", help="stitch the clips of `track-chunk` tasks into the skin layer")
     a.add_argument("shot", help="the shot layer the chunks were tracked from")
     a.add_argument("--clip-dir", required=True, metavar="DIR", help="folder of the chunk clips")
     a.add_argument("-o", "--output", help="output layer (default: SHOT.skin.usda beside the shot)")
-    a.add_argument("--frames", type=_frames, metavar="A:B", help="the tracked range, as given to the chunks")
     _add_settings(a)
-    a.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
     a.add_argument("--no-sublayer", action="store_true", help="write a bare overlay layer")
     a.add_argument("--lead-in", type=int, metavar="K", help="the chunks' --lead-in (default 8)")
     a.add_argument("-v", "--verbose", action="store_true")
+
+    c = sub.add_parser("track-chunk", help="farm task (`usdskin farm` writes it): track a chunk into a clip")
+    c.add_argument("shot", help="shot layer following the shot contract")
+    c.add_argument("--chunk", required=True, type=_frames, metavar="A:B",
+                   help="track only frames A..B of the shot's range (`usdskin assemble` stitches the chunks)")
+    c.add_argument("--clip-dir", required=True, metavar="DIR", help="folder of the chunk clips")
+    c.add_argument("--lead-in", type=int, metavar="K",
+                   help="frames tracked before A from the body and blended (default 8)")
+    c.add_argument("--vectors", metavar="DIR",
+                   help="motion-vector cache (`usdskin vectors`) read by prediction flow")
+    _add_settings(c)
+    c.add_argument("-q", "--quiet", action="store_true", help="only errors and the summary")
+    c.add_argument("-v", "--verbose", action="store_true")
 
     v = sub.add_parser("preview", help="draw a tracked result over its plates, and a contact sheet")
     v.add_argument("result", help="a layer written by `usdskin track`")
@@ -152,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", metavar="FILE", help="also write every figure as JSON")
     e.add_argument("--plots", metavar="DIR", help="write error-vs-frame plots and a heat map (PNG)")
     e.add_argument(
-        "--compare", metavar="RESULT2", help="a second result (e.g. --no-drift-correction) to set beside"
+        "--compare", metavar="RESULT2",
+        help="a second result (e.g. tracked with --set drift_correction=false) to set beside"
     )
     e.add_argument("--prim", metavar="PATH", help="the tracked prim to score (default: found by point count)")
     e.add_argument("--per-frame", action="store_true", help="a row for every frame, not only Table I's")
@@ -162,9 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     mv.add_argument("shot", help="shot layer following the shot contract")
     mv.add_argument("-o", "--output", required=True, metavar="DIR", help="cache folder (DIR/<flow>.####.exr)")
     mv.add_argument("--chunk", type=_frames, metavar="A:B", help="only these frames (a farm task)")
-    mv.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
     _add_settings(mv)
-    mv.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
     mv.add_argument("-v", "--verbose", action="store_true")
 
     fm = sub.add_parser("farm", help="write an Open Job Description job that tracks shots on a farm")
@@ -173,9 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="job bundle folder: template.yaml, parameter_values.yaml; clips and outputs go here")
     fm.add_argument("--chunk", type=int, metavar="N", help="frames per Track task (default 50)")
     fm.add_argument("--lead-in", type=int, metavar="K", help="frames tracked before each chunk (default 8)")
-    fm.add_argument("--frames", type=_frames, metavar="A:B", help="first and last frame, inclusive")
     _add_settings(fm)
-    fm.add_argument("--prim", action="append", metavar="PATH", help="only this reference mesh (repeatable)")
     fm.add_argument("--no-sublayer", action="store_true", help="outputs as bare overlay layers")
     fm.add_argument("-v", "--verbose", action="store_true")
     _landmarks_parser(sub)
@@ -358,50 +322,25 @@ def main_entry() -> None:
 
 
 # ------------------------------------------------------------------- commands
-def _overrides(args: argparse.Namespace) -> dict[str, object]:
-    given = dict(
-        flow=args.flow,
-        lambda_=args.lambda_,
-        body_map=args.body_map,
-        frame_range=args.frames,
-        init_image=args.init_image,
-        correction_iterations=args.correction_iterations,
-        prediction=args.prediction,
-        correction=args.correction,
-        smoothness=args.smoothness,
-        significance=args.significance,
-        grid_spacing=args.grid_spacing,
-        refine_edge=args.refine_edge,
-        flow_scale=args.flow_scale,
-        landmarks_model=args.landmarks_model,
-        landmarks_radius=args.landmarks_radius,
-        slide_momentum=args.slide_momentum,
-        drift_correction=False if args.no_drift_correction else None,
-    )
+def _settings(args: argparse.Namespace, *, run: bool = False) -> tuple[dict[str, object], RunOptions]:
+    """The ``TrackingConfig`` overrides of the command line (its preset, then ``--set``, then
+    the direct flags) and, for ``track`` (``run``), its run options."""
+    given, options = parse_assignments(args.settings)
+    if options and not run:
+        raise UsageError(f"usdskin {args.command}: --set {next(iter(options))} is an option of "
+                         "`usdskin track` only")
     overrides = dict(PRESETS[args.preset])
-    overrides.update({k: v for k, v in given.items() if v is not None})
-    return overrides
+    overrides.update(given)
+    direct = dict(flow=args.flow, frame_range=args.frames, landmarks_model=args.landmarks_model)
+    overrides.update({k: v for k, v in direct.items() if v is not None})
+    return overrides, RunOptions(**options)  # type: ignore[arg-type]
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from .checkpoint import DEFAULT_EVERY
-    from .pipeline import DEFAULT_LEAD_IN, track_chunk, track_shot
+    from .pipeline import track_shot
     from .progress import Progress
 
-    overrides = _overrides(args)
-    if args.chunk is not None or args.clip_dir is not None or args.lead_in is not None:
-        if args.chunk is None or args.clip_dir is None:
-            raise UsageError("usdskin track: --chunk and --clip-dir go together (a farm task)")
-        if args.output or args.resume or args.preview or args.clip_frames is not None:
-            raise UsageError("usdskin track --chunk writes a clip, not an output: no -o, --resume, "
-                             "--preview or --clip-frames")
-        done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
-                           lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
-                           eq5_solver=preset_eq5_solver(args.preset), vectors=args.vectors)
-        for c in done:
-            how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
-            print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
-        return EXIT_OK
+    overrides, options = _settings(args, run=True)
     bars: dict[str, Progress] = {}
 
     def on_frame(prim: str, done: int, total: int, res) -> None:
@@ -417,11 +356,10 @@ def _cmd_track(args: argparse.Namespace) -> int:
         overrides=overrides,
         sublayer=not args.no_sublayer,
         on_frame=on_frame,
-        checkpoint_every=DEFAULT_EVERY if args.checkpoint_every is None else args.checkpoint_every,
+        checkpoint_every=options.checkpoint_every,
         resume=args.resume,
-        eq5_solver=preset_eq5_solver(args.preset),
-        clip_frames=args.clip_frames,
-        vectors=args.vectors,
+        clip_frames=options.clip_frames,
+        vectors=options.vectors,
     )
     for r in summary.requests:
         spf = r.seconds / max(1, r.frames)
@@ -445,11 +383,24 @@ def _cmd_track(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_track_chunk(args: argparse.Namespace) -> int:
+    from .pipeline import DEFAULT_LEAD_IN, track_chunk
+
+    overrides, _ = _settings(args)
+    done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
+                       lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
+                       vectors=args.vectors)
+    for c in done:
+        how = "reused" if c.reused else f"{c.seconds / max(1, c.frames):.3f} s/frame"
+        print(f"{c.prim}: {c.frames} frames ({how}) in {c.clip}")
+    return EXIT_OK
+
+
 def _cmd_vectors(args: argparse.Namespace) -> int:
     from .pipeline import shot_vectors
 
     done, reused = shot_vectors(args.shot, args.output, args.chunk, prims=args.prim,
-                                overrides=_overrides(args))
+                                overrides=_settings(args)[0])
     print(f"{done} motion-vector frames computed, {reused} reused, in {args.output}")
     return EXIT_OK
 
@@ -459,38 +410,22 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
     from .run_record import DEFAULT_LEAD_IN
 
     summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
-                            overrides=_overrides(args),
+                            overrides=_settings(args)[0],
                             lead_in=DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in,
-                            sublayer=not args.no_sublayer, eq5_solver=preset_eq5_solver(args.preset))
+                            sublayer=not args.no_sublayer)
     for r in summary.requests:
         print(f"{r.output_prim}: {r.frames} frames stitched")
     print(f"wrote {summary.output}")
     return EXIT_OK
 
 
-#: How each tracking setting is given on the command line, to bake into farm commands.
-_SETTING_FLAGS = (
-    ("frames", "--frames"), ("flow", "--flow"), ("lambda_", "--lambda"), ("body_map", "--body-map"),
-    ("init_image", "--init-image"), ("correction_iterations", "--correction-iterations"),
-    ("prediction", "--prediction"), ("correction", "--correction"), ("smoothness", "--smoothness"),
-    ("significance", "--significance"), ("preset", "--preset"), ("refine_edge", "--refine-edge"),
-    ("flow_scale", "--flow-scale"), ("grid_spacing", "--grid-spacing"),
-    ("landmarks_model", "--landmarks-model"), ("landmarks_radius", "--landmarks-radius"),
-    ("slide_momentum", "--slide-momentum"),
-)
-
-
-def _settings_argv(args: argparse.Namespace) -> list[str]:
+def _settings_argv(overrides: dict[str, object], prims: list[str] | None) -> list[str]:
+    """The resolved settings (the preset applied) as the job's ``--set`` arguments, so every
+    task of a farm job tracks with exactly the settings ``usdskin farm`` was given."""
     argv: list[str] = []
-    for dest, flag in _SETTING_FLAGS:
-        value = getattr(args, dest)
-        if dest == "preset" and value == "default":
-            continue  # the shot's own settings: nothing to say
-        if value is not None:
-            argv += [flag, f"{value[0]}:{value[1]}" if dest == "frames" else str(value)]
-    if args.no_drift_correction:
-        argv.append("--no-drift-correction")
-    for prim in args.prim or []:
+    for item in to_assignments(overrides):
+        argv += ["--set", item]
+    for prim in prims or []:
         argv += ["--prim", prim]
     return argv
 
@@ -503,13 +438,16 @@ def _cmd_farm(args: argparse.Namespace) -> int:
     lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in
     if chunk < 1 or lead_in < 0:
         raise UsageError(f"usdskin farm: --chunk must be >= 1 and --lead-in >= 0, got {chunk}, {lead_in}")
+    overrides, _ = _settings(args)
+    if overrides.get("landmarks_model"):
+        overrides["landmarks_model"] = os.path.abspath(str(overrides["landmarks_model"]))
     shots = []
     for path, work in zip(args.shots, work_names(args.shots), strict=True):
-        first, last = check_shot(path, prims=args.prim, overrides=_overrides(args))
+        first, last = check_shot(path, prims=args.prim, overrides=overrides)
         shots.append(FarmShot(os.path.abspath(path), work, first, last))
-    template = build_template(shots, chunk, _settings_argv(args), lead_in,
+    template = build_template(shots, chunk, _settings_argv(overrides, args.prim), lead_in,
                               ["--no-sublayer"] if args.no_sublayer else [],
-                              vectors=args.prediction == "flow")
+                              vectors=overrides.get("prediction") == "flow")
     tasks = write_bundle(args.output, template)
     template_path = os.path.join(args.output, "template.yaml")
     print(f"wrote {template_path}: {len(shots)} shots, {tasks} tasks "
@@ -606,6 +544,7 @@ def _cmd_landmarks(args: argparse.Namespace) -> int:
 _COMMANDS = {
     "landmarks": _cmd_landmarks,
     "track": _cmd_track,
+    "track-chunk": _cmd_track_chunk,
     "assemble": _cmd_assemble,
     "farm": _cmd_farm,
     "vectors": _cmd_vectors,

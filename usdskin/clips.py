@@ -249,7 +249,7 @@ def write_manifest(path: str, prim_path: str) -> str:
     return path
 
 
-#: ``usdskin track`` without ``--clip-frames`` writes one layer up to this many frames and
+#: ``usdskin track`` without ``--set clip_frames=N`` writes one layer up to this many frames and
 #: clips of :data:`DEFAULT_CLIP_FRAMES` frames beyond (memory then stays that of one block).
 AUTO_CLIP_ABOVE = 250
 DEFAULT_CLIP_FRAMES = 100
@@ -291,7 +291,7 @@ class ClipStream:
                  fingerprint: str = "", staged: list[tuple[str, str]] | None = None,
                  made: list[str] | None = None) -> None:
         if block < 1:
-            raise UsageError(f"--clip-frames must be >= 1 (0: one layer), got {block}")
+            raise UsageError(f"clip frames must be >= 1 (0: one layer), got {block}")
         made = made if made is not None else []
         if make_own_folder(folder, "clip folder"):
             made.append(folder)

@@ -1,14 +1,29 @@
-"""Every tracking setting in one frozen dataclass, validated once and recorded as used.
+"""Every tracking setting in one table: a frozen dataclass whose fields say everything about them.
+
+Each field of :class:`TrackingConfig` carries a :class:`Setting` in its metadata: the name
+``usdskin track --set NAME=VALUE`` takes, the request's ``skinTracking:*`` property, the USD
+type, the choices or range, and the help with its units. The command line, the shot reader,
+the layer writer's record, the farm job and ``schemas/schema.usda`` (checked by
+tests/test_schema.py) all come from this table, and :meth:`TrackingConfig.__post_init__` is the
+one place that validates a value. :class:`RunOptions` is a second, smaller table of the same
+kind for what changes how a run is carried out but never its result (checkpoints, clips, the
+motion-vector cache), given the same way and not recorded.
 
 The values come, in increasing priority, from the schema's fallbacks, the request prim's
-``skinTracking:*`` attributes and the command line. The output prim's ``SkinTrackingAPI``
-records the resolved dataclass, so a result says how it was made.
+``skinTracking:*`` attributes, a preset and the command line. The output prim's
+``SkinTrackingAPI`` records the resolved settings, so a result says how it was made.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+import math
+import numbers
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
 
 from .errors import UsageError
 
@@ -16,6 +31,12 @@ BODY_MAPS = ("raycast", "linear", "natural")
 INIT_IMAGES = ("plate", "synthesized")
 PREDICTIONS = ("body", "flow")
 CORRECTIONS = ("mesh", "flow")
+#: Eq. 5 solvers (:func:`usdskin.reconstruct.solve_eq5`): Gauss-Newton, or the paper's
+#: per-vertex quasi-Newton minimisation.
+EQ5_SOLVERS = ("gauss-newton", "bfgs")
+#: What a reference skin off the body at the first tracked frame gets: ``register`` aligns it
+#: to the body first (:mod:`usdskin.reference_alignment`), ``strict`` refuses the shot.
+REFERENCE_ALIGNMENTS = ("register", "strict")
 #: ``flow_scale`` of 0 (the default) means "from the plate size": :func:`auto_flow_scale`.
 AUTO_FLOW_SCALE = 0.0
 #: The longest plate side, in pixels, that the automatic flow scale registers at full
@@ -24,148 +45,200 @@ AUTO_FLOW_SCALE = 0.0
 #: outruns the registration's reach, which has no coarse-to-fine pyramid).
 AUTO_FLOW_PIXELS = 2048
 
-#: Named sets of settings (``usdskin track --preset``); flags given beside one win over it.
-#: ``fast`` gives up some accuracy for speed (docs/speed.md and docs/accuracy.md measure
-#: both); ``paper`` is the paper's pipeline (its per-vertex quasi-Newton Eq. 5 is the
-#: pipeline's ``eq5_solver="bfgs"``).
-PRESETS: dict[str, dict[str, object]] = {
-    "default": {},
-    "fast": {"refine_edge": 0.0, "grid_spacing": 8.0, "flow_scale": 0.5, "correction_iterations": 1,
-             "significance": 3.0},
-    "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
-              "refine_edge": 0.0, "correction_iterations": 1},
+
+def _finite_at_least(low: float) -> Callable[[Any], bool]:
+    return lambda v: low <= v < math.inf
+
+
+@dataclass(frozen=True)
+class Setting:
+    """How one setting is named, typed, bounded and explained, everywhere it appears.
+
+    Parameters
+    ----------
+    name
+        The name ``--set NAME=VALUE`` and ``--list-settings`` use (the field's, without a
+        trailing underscore).
+    prop
+        The property on the request and the output prim, without ``skinTracking:``; empty for
+        a setting that has none.
+    usd_type
+        The property's ``Sdf`` value type name (``token``, ``float``, ``int``, ``bool``,
+        ``int2``, ``asset``).
+    help
+        One line for ``--list-settings``, with the unit.
+    choices
+        The values a token takes (empty: any, e.g. a flow backend checked by name elsewhere).
+    range
+        The valid values in words, as errors and ``--list-settings`` say them.
+    valid
+        Whether a value lies in ``range``.
+    flag
+        The ``usdskin track`` option that sets it directly, if it has one.
+    recorded
+        Whether the output prim records it from the table (the frame range and the landmarks
+        model are recorded as used, by the writer itself).
+    """
+
+    name: str
+    prop: str
+    usd_type: str
+    help: str
+    choices: tuple[str, ...] = ()
+    range: str = ""
+    valid: Callable[[Any], bool] | None = None
+    flag: str | None = None
+    recorded: bool = True
+
+    def describe(self) -> str:
+        """The valid values in words: the choices or the range."""
+        return " | ".join(self.choices) if self.choices else self.range
+
+    def parse(self, text: str) -> object:
+        """The value of ``text`` (as given to ``--set``), of this setting's type; raises
+        :class:`UsageError` in one line when it is not one."""
+        t = text.strip()
+        try:
+            if self.usd_type == "bool":
+                low = t.lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError
+            if self.usd_type == "int":
+                if self.name == "clip_frames" and t.lower() == "auto":
+                    return None
+                return int(t)
+            if self.usd_type == "float":
+                if self.name == "flow_scale" and t.lower() == "auto":
+                    return AUTO_FLOW_SCALE
+                return float(t)
+            if self.usd_type == "int2":
+                a, b = t.split(":")
+                return int(a), int(b)
+        except ValueError:
+            raise UsageError(f"--set {self.name}: {text!r} is not {_KINDS[self.usd_type]}") from None
+        return t
+
+    def check(self, value: object) -> None:
+        """Raise :class:`UsageError` naming the setting when ``value`` is not valid."""
+        label = self.name.replace("_", " ")
+        if not _TYPES[self.usd_type](value):
+            raise UsageError(f"{label} must be {self.range or _KINDS[self.usd_type]}, got {value!r}")
+        if self.usd_type == "int2" and value[1] < value[0]:  # type: ignore[index]
+            raise UsageError(f"{label} {value[0]}:{value[1]} ends before it starts")  # type: ignore[index]
+        if self.choices and value not in self.choices:
+            raise UsageError(f"{label} {value!r} is not one of {', '.join(self.choices)}")
+        if self.valid is not None and not self.valid(value):
+            raise UsageError(f"{label} must be {self.range}, got {value}")
+
+
+#: Whether a value is of a setting's type, by its USD type (a bool is no number here).
+_TYPES: dict[str, Callable[[Any], bool]] = {
+    "token": lambda v: isinstance(v, str),
+    "asset": lambda v: isinstance(v, str),
+    "bool": lambda v: isinstance(v, (bool, np.bool_)),
+    "int": lambda v: isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)),
+    "float": lambda v: isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)),
+    "int2": lambda v: isinstance(v, tuple) and len(v) == 2
+    and all(isinstance(x, numbers.Integral) for x in v),
 }
+_KINDS = {"bool": "true or false", "int": "an integer", "float": "a number", "int2": "A:B (two frames)",
+          "token": "a name", "asset": "a path"}
 
 
-def preset_eq5_solver(preset: str) -> str:
-    """The Eq. 5 solver of ``preset``: the paper's per-vertex quasi-Newton (``bfgs``) for
-    ``paper``, Gauss-Newton otherwise. Every command that tracks or fingerprints a run
-    (``track``, a farm task, ``assemble``) asks this one function, so a farm job tracks
-    exactly as ``usdskin track`` does with the same preset."""
-    return "bfgs" if preset == "paper" else "gauss-newton"
+def _setting(default: object, **meta: Any) -> Any:
+    return field(default=default, metadata={"setting": Setting(**meta)})
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    """Settings of one tracking run.
+    """Settings of one tracking run: the table of settings (see the module docstring).
 
-    flow:
-        Name of the optical-flow backend (``usdskin.flow.available()``) for both the
-        predictive flow ``w_p`` and the corrective flow ``w_c``.
-    lambda_:
-        λ of Eq. 5, weight of the body-surface term against the reprojection term;
-        reprojection is in pixels², the body term in scene units². ``>= 0``.
-    drift_correction:
-        Compute the corrective flow ``w_c`` against the warped texture ``I*_t``.
-    body_map:
-        How ``M_t`` lifts pixels to the body: ``raycast`` (exact, default), or the
-        paper's ``linear`` / ``natural``-neighbour interpolation of projected body vertices.
-    frame_range:
-        First and last frame, inclusive, or ``None`` for the stage's range.
-    init_image:
-        ``plate``: ``I_0`` is the first plate. ``synthesized``: ``I_0`` is the texture
-        warped to ``u_0`` (the paper's initialisation).
-    correction_iterations:
-        How many times the warp-and-correct step runs per frame (``>= 1``).
-    prediction:
-        ``flow``: ``u*_t = u_{t-1} + w_p`` with the flow backend from plate to plate
-        (Algorithm 1). ``body``: each vertex follows its body-surface point from ``t-1``
-        to ``t`` (the slide so far is kept, the new slide is left to the correction).
-    correction:
-        ``flow``: ``w_c`` by the flow backend between ``I*_t`` and the plate (the paper).
-        ``mesh``: ``w_c`` by registering the atlas to the plate directly on the skin mesh
-        (:mod:`usdskin.mesh_registration`).
-    smoothness:
-        Mesh registration's α, relative to the data weight per unknown (``>= 0``; 15, measured
-        against 5-50 in docs/accuracy.md).
-    significance:
-        The mesh registration keeps a Gauss-Newton pass only when it lowers the cost by more
-        than fitting pure noise would, plus this many standard deviations of that (``>= 0``;
-        ``0``: every pass is kept). Lower follows the plate more closely, higher holds the skin
-        on the body where the plate says little (docs/accuracy.md measures 0, 1 and 3).
-    grid_spacing:
-        Pixels of the image registered (the plate at ``flow_scale``: twice as many plate
-        pixels at 0.5) between the nodes of the atlas lattice that carries the mesh
-        registration's unknowns when the skin mesh is denser than that
-        (:mod:`usdskin.control_grid`); ``0``: one unknown per vertex whatever the mesh.
-    refine_edge:
-        The tracker splits the skin's triangles (internally; the output keeps the
-        reference's topology) until their median edge on the first plate is at most this
-        many pixels, so the affine atlas warp follows the curved body
-        (:mod:`usdskin.refine`); ``0``: track the reference mesh as it is.
-    flow_scale:
-        Resolution, as a fraction of the plate's (``0 < s <= 1``), at which the flows and
-        the mesh registration run: 2K and 4K plates can be registered at half or quarter
-        size; the points come back in full-resolution pixels. ``0`` (the default): chosen
-        from the plate size by :func:`auto_flow_scale` when the shot is read, and recorded
-        as chosen (:meth:`at_plate_size`).
-    landmarks_model:
-        Absolute path of an eyelid-margin model (``usdskin landmarks train``), or ``None``
-        (off). With one, the vertices the shot binds to the margin control points follow
-        the margins the model predicts on each plate (:mod:`usdskin.landmarks.constraint`).
-    landmarks_radius:
-        Radius (px of the first plate, along the skin mesh's edges) within which the
-        vertices around the bound ones blend towards the margins; ``> 0``.
-    slide_momentum:
-        Gain in ``[0, 1]`` of a motion prior on the slide (:mod:`usdskin.slide_momentum`):
-        each vertex is predicted to continue this fraction of its last frame's slide, as
-        far as the body moves on as it did; ``0``: off (the default). Only used when
-        ``prediction`` is ``body``. It helps skin that slides fast and turns away from the
-        camera, and costs accuracy on noisy plates (docs/accuracy.md measures 0.7).
+    The fields are in the order the output prim records them. Each field's ``Setting``
+    (``dataclasses.fields(TrackingConfig)[i].metadata["setting"]``, or :func:`settings`)
+    gives its name, property, type, range and help; ``usdskin track --list-settings``
+    prints them.
     """
 
-    flow: str = "dis"
-    lambda_: float = 0.1
-    drift_correction: bool = True
-    body_map: str = "raycast"
-    frame_range: tuple[int, int] | None = None
-    init_image: str = "plate"
-    correction_iterations: int = 2
-    prediction: str = "body"
-    correction: str = "mesh"
-    smoothness: float = 15.0
-    significance: float = 1.0
-    grid_spacing: float = 10.0
-    refine_edge: float = 4.0
-    flow_scale: float = AUTO_FLOW_SCALE
-    landmarks_model: str | None = None
-    landmarks_radius: float = 12.0
-    slide_momentum: float = 0.0
+    flow: str = _setting(
+        "dis", name="flow", prop="flow", usd_type="token", flag="--flow",
+        range="a backend of `usdskin flows`",
+        help="optical-flow backend for the predictive flow w_p and the corrective flow w_c")
+    lambda_: float = _setting(
+        0.1, name="lambda", prop="lambda", usd_type="float", range="a finite number >= 0",
+        valid=_finite_at_least(0.0),
+        help="λ of Eq. 5: weight of the body term (scene units²) against reprojection (px²)")
+    drift_correction: bool = _setting(
+        True, name="drift_correction", prop="driftCorrection", usd_type="bool", range="true | false",
+        help="compute the corrective step w_c against the warped texture I*_t")
+    body_map: str = _setting(
+        "raycast", name="body_map", prop="bodyMap", usd_type="token", choices=BODY_MAPS,
+        help="how M_t lifts pixels to the body: exact ray cast, or the paper's interpolations")
+    init_image: str = _setting(
+        "plate", name="init_image", prop="initImage", usd_type="token", choices=INIT_IMAGES,
+        help="I_0 of the flow predictor: the first plate, or the texture warped to u_0 (the paper's)")
+    correction_iterations: int = _setting(
+        2, name="correction_iterations", prop="correctionIterations", usd_type="int", range="an integer >= 1",
+        valid=lambda v: v >= 1, help="warp-and-correct passes per frame")
+    prediction: str = _setting(
+        "body", name="prediction", prop="prediction", usd_type="token", choices=PREDICTIONS,
+        help="u*_t: each vertex follows the body from t-1 (keeping its slide), or plate-to-plate flow")
+    correction: str = _setting(
+        "mesh", name="correction", prop="correction", usd_type="token", choices=CORRECTIONS,
+        help="w_c: the atlas registered to the plate on the skin mesh, or the flow backend (the paper's)")
+    smoothness: float = _setting(
+        15.0, name="smoothness", prop="smoothness", usd_type="float", range="a finite number >= 0",
+        valid=_finite_at_least(0.0),
+        help="mesh registration's α, relative to the data weight per unknown (dimensionless)")
+    significance: float = _setting(
+        1.0, name="significance", prop="significance", usd_type="float", range="a finite number >= 0",
+        valid=_finite_at_least(0.0),
+        help="keep a registration pass only if it beats fitting noise by K standard deviations")
+    grid_spacing: float = _setting(
+        10.0, name="grid_spacing", prop="gridSpacing", usd_type="float",
+        range="a finite number of pixels >= 0", valid=_finite_at_least(0.0),
+        help="px of the registered image between the registration's lattice nodes (0: one per vertex)")
+    refine_edge: float = _setting(
+        4.0, name="refine_edge", prop="refineEdge", usd_type="float",
+        range="0 (off) or a finite number of pixels >= 1", valid=lambda v: v == 0.0 or 1.0 <= v < math.inf,
+        help="split the skin's triangles internally to median edges of at most this many px (0: off)")
+    flow_scale: float = _setting(
+        AUTO_FLOW_SCALE, name="flow_scale", prop="flowScale", usd_type="float",
+        range="0 (from the plate size) or in (0, 1]", valid=lambda v: 0.0 <= v <= 1.0,
+        help="fraction of the plate's resolution the flows and registration run at (0 or auto: "
+             f"1 up to {AUTO_FLOW_PIXELS} px, 0.5 for 4K)")
+    slide_momentum: float = _setting(
+        0.0, name="slide_momentum", prop="slideMomentum", usd_type="float", range="in [0, 1]",
+        valid=lambda v: 0.0 <= v <= 1.0,
+        help="with prediction body: continue this fraction of each vertex's last slide (0: off)")
+    eq5_solver: str = _setting(
+        "gauss-newton", name="eq5_solver", prop="eq5Solver", usd_type="token", choices=EQ5_SOLVERS,
+        help="Eq. 5's solver: Gauss-Newton, or the paper's per-vertex quasi-Newton (slower)")
+    reference_alignment: str = _setting(
+        "register", name="reference_alignment", prop="referenceAlignment", usd_type="token",
+        choices=REFERENCE_ALIGNMENTS,
+        help="a reference skin off the body: aligned to it first, or refused (exit 3)")
+    frame_range: tuple[int, int] | None = _setting(
+        None, name="frame_range", prop="frameRange", usd_type="int2", flag="--frames", recorded=False,
+        range="A:B, A <= B",
+        help="first and last frame tracked, inclusive (default: the stage's range)")
+    landmarks_model: str | None = _setting(
+        None, name="landmarks_model", prop="landmarks:model", usd_type="asset", flag="--landmarks-model",
+        recorded=False, range="a model file",
+        help="eyelid-margin model (`usdskin landmarks train`): bound vertices follow its margins")
+    landmarks_radius: float = _setting(
+        12.0, name="landmarks_radius", prop="landmarks:radius", usd_type="float", recorded=False,
+        range="a finite number of px > 0", valid=lambda v: 0.0 < v < math.inf,
+        help="falloff radius around the landmark-bound vertices, px of the first plate")
 
     def __post_init__(self) -> None:
-        if not (self.lambda_ >= 0.0) or self.lambda_ == float("inf"):
-            raise UsageError(f"lambda must be a finite number >= 0, got {self.lambda_}")
-        if self.body_map not in BODY_MAPS:
-            raise UsageError(f"body map {self.body_map!r} is not one of {', '.join(BODY_MAPS)}")
-        if self.init_image not in INIT_IMAGES:
-            raise UsageError(f"init image {self.init_image!r} is not one of {', '.join(INIT_IMAGES)}")
-        if self.prediction not in PREDICTIONS:
-            raise UsageError(f"prediction {self.prediction!r} is not one of {', '.join(PREDICTIONS)}")
-        if self.correction not in CORRECTIONS:
-            raise UsageError(f"correction {self.correction!r} is not one of {', '.join(CORRECTIONS)}")
-        if not (0.0 <= self.smoothness < float("inf")):
-            raise UsageError(f"smoothness must be a finite number >= 0, got {self.smoothness}")
-        if not (0.0 <= self.significance < float("inf")):
-            raise UsageError(f"significance must be a finite number >= 0, got {self.significance}")
-        if not (0.0 <= self.grid_spacing < float("inf")):
-            raise UsageError(f"grid spacing must be a finite number of pixels >= 0, got {self.grid_spacing}")
-        if not (0.0 <= self.refine_edge < float("inf")) or 0.0 < self.refine_edge < 1.0:
-            raise UsageError(
-                f"refine edge must be 0 (off) or a finite number of pixels >= 1, got {self.refine_edge}")
-        if not (0.0 <= self.flow_scale <= 1.0):
-            raise UsageError(
-                f"flow scale must be 0 (from the plate size) or in (0, 1], got {self.flow_scale}")
-        if not (0.0 < self.landmarks_radius < float("inf")):
-            raise UsageError(f"landmarks radius must be a finite number of px > 0, "
-                             f"got {self.landmarks_radius}")
-        if not (0.0 <= self.slide_momentum <= 1.0):
-            raise UsageError(f"slide momentum must be in [0, 1], got {self.slide_momentum}")
-        if self.correction_iterations < 1:
-            raise UsageError(f"correction iterations must be >= 1, got {self.correction_iterations}")
-        if self.frame_range is not None:
-            a, b = self.frame_range
-            if b < a:
-                raise UsageError(f"frame range {a}:{b} ends before it starts")
+        for f, s in settings():
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            s.check(value)
 
     def at_plate_size(self, width: int, height: int) -> TrackingConfig:
         """This configuration for plates of ``width`` × ``height`` pixels: an automatic flow
@@ -177,6 +250,116 @@ class TrackingConfig:
     def replace(self, **changes: object) -> TrackingConfig:
         """A copy with ``changes`` applied (``None`` values are ignored), validated again."""
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run is carried out, never what it computes: not recorded, not fingerprinted.
+
+    Given like the settings (``--set NAME=VALUE``) and listed beside them.
+    """
+
+    checkpoint_every: int = _setting(
+        25, name="checkpoint_every", prop="", usd_type="int", range="an integer >= 0",
+        valid=lambda v: v >= 0, recorded=False,
+        help="save progress every N frames beside the output, for --resume (0: never)")
+    clip_frames: int | None = _setting(
+        None, name="clip_frames", prop="", usd_type="int", range="auto or an integer >= 0",
+        valid=lambda v: v >= 0, recorded=False,
+        help="stream the samples to value clips of N frames in OUT.clips/ (0: all in the layer; "
+             "auto: clips of 100 above 250 frames)")
+    vectors: str | None = _setting(
+        None, name="vectors", prop="", usd_type="asset", range="a folder", recorded=False,
+        help="motion-vector cache (`usdskin vectors`) that prediction flow reads instead of computing")
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if value is not None:
+                f.metadata["setting"].check(value)
+
+
+#: Named sets of settings (``usdskin track --preset``); settings given beside one win over it.
+#: ``fast`` gives up some accuracy for speed (docs/speed.md and docs/accuracy.md measure
+#: both); ``paper`` is the paper's pipeline, its per-vertex quasi-Newton Eq. 5 included.
+PRESETS: dict[str, dict[str, object]] = {
+    "default": {},
+    "fast": {"refine_edge": 0.0, "grid_spacing": 8.0, "flow_scale": 0.5, "correction_iterations": 1,
+             "significance": 3.0},
+    "paper": {"prediction": "flow", "correction": "flow", "flow": "deepflow", "body_map": "natural",
+              "refine_edge": 0.0, "correction_iterations": 1, "eq5_solver": "bfgs"},
+}
+
+
+def settings(table: type = TrackingConfig) -> Iterator[tuple[dataclasses.Field, Setting]]:
+    """Each field of ``table`` (:class:`TrackingConfig` or :class:`RunOptions`) with its
+    :class:`Setting`, in the table's order."""
+    for f in dataclasses.fields(table):
+        yield f, f.metadata["setting"]
+
+
+def _by_name() -> dict[str, tuple[type, str, Setting]]:
+    return {s.name: (table, f.name, s) for table in (TrackingConfig, RunOptions) for f, s in settings(table)}
+
+
+def parse_assignments(items: list[str] | None) -> tuple[dict[str, object], dict[str, object]]:
+    """``--set NAME=VALUE`` items as ``(TrackingConfig fields, RunOptions fields)``, each
+    value parsed and checked; a bad name or value is one :class:`UsageError`."""
+    table = _by_name()
+    tracking: dict[str, object] = {}
+    run: dict[str, object] = {}
+    for item in items or []:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in table:
+            what = f"unknown setting {name!r}" if sep else f"{item!r} is not NAME=VALUE"
+            raise UsageError(f"--set: {what} (`usdskin track --list-settings` lists them)")
+        owner, key, s = table[name]
+        value: object = s.parse(text)
+        if value is not None:
+            try:
+                s.check(value)
+            except UsageError as exc:
+                raise UsageError(f"--set {name}: {exc}") from None
+        (run if owner is RunOptions else tracking)[key] = value
+    return tracking, run
+
+
+def format_value(s: Setting, value: object) -> str:
+    """``value`` as ``--set`` reads it back (:meth:`Setting.parse`), exactly."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if s.usd_type == "int2":
+        return f"{value[0]}:{value[1]}"  # type: ignore[index]
+    return str(value)
+
+
+def to_assignments(overrides: dict[str, object]) -> list[str]:
+    """``TrackingConfig`` field overrides as ``NAME=VALUE`` items for ``--set``, in the table's
+    order (what a farm job bakes into its commands)."""
+    return [f"{s.name}={format_value(s, overrides[f.name])}" for f, s in settings()
+            if overrides.get(f.name) is not None]
+
+
+def format_table() -> str:
+    """The table of settings as ``usdskin track --list-settings`` prints it."""
+    rows = []
+    tables = (("tracking settings (recorded; skinTracking:PROPERTY on a request)", TrackingConfig),
+              ("run options (not recorded: the result is the same)", RunOptions))
+    for title, table in tables:
+        rows.append(title + ":")
+        defaults = table()
+        for f, s in settings(table):
+            default = getattr(defaults, f.name)
+            shown = "auto" if default is None and s.name == "clip_frames" else (
+                "none" if default is None else format_value(s, default))
+            where = f"  skinTracking:{s.prop}" if s.prop else ""
+            flag = f"  (also {s.flag})" if s.flag else ""
+            rows.append(f"  {s.name} = {shown}  [{s.describe()}]{where}{flag}")
+            rows.append(f"      {s.help}")
+    rows.append("presets (--preset): " + "; ".join(
+        f"{name}: {', '.join(to_assignments(values)) or 'the defaults'}" for name, values in PRESETS.items()))
+    return "\n".join(rows)
 
 
 def auto_flow_scale(width: int, height: int) -> float:

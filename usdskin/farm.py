@@ -15,7 +15,7 @@ subcommand, so a worker needs nothing but the installed package:
     predictive flow as EXR motion vectors that the Track tasks read.
 ``Track``
     one task per chunk of frames of each shot (task parameters ``Shot``, ``Work`` and
-    ``Frames`` zipped together): ``usdskin track SHOT --chunk A:B --clip-dir
+    ``Frames`` zipped together): ``usdskin track-chunk SHOT --chunk A:B --clip-dir
     JOBDIR/WORK/clips``. Tasks are independent: run them on as many workers as there are.
 ``Assemble``
     depends on ``Track``; one task per shot: ``usdskin assemble SHOT --clip-dir ... -o
@@ -122,7 +122,8 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
                    assemble_only: list[str], vectors: bool = False) -> dict:
     """The job template (an Open Job Description ``jobtemplate-2023-09`` document).
 
-    ``settings`` are the ``usdskin`` tracking flags given to both steps; ``assemble_only``
+    ``settings`` are the ``usdskin`` tracking arguments (``--set NAME=VALUE``, ``--prim``)
+    given to every step; ``assemble_only``
     flags only to the assemble step (e.g. ``--no-sublayer``). ``vectors`` (for the flow
     predictor) adds a ``Vectors`` step before ``Track`` that fills each shot's
     motion-vector cache chunk by chunk.
@@ -141,8 +142,8 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
         raise UsageError(f"the job would have {len(frames_col)} Track tasks of {chunk} frames; a step holds "
                          f"at most {MAX_TASKS_PER_STEP}: give --chunk {least} or more")
     clip_dir = "{{Param.JobDir}}/{{Task.Param.Work}}/clips"
-    track_args = ["track", "{{Task.Param.Shot}}", "--chunk", "{{Task.Param.Frames}}", "--clip-dir", clip_dir,
-                  "--lead-in", str(lead_in), "--quiet", *settings]
+    track_args = ["track-chunk", "{{Task.Param.Shot}}", "--chunk", "{{Task.Param.Frames}}",
+                  "--clip-dir", clip_dir, "--lead-in", str(lead_in), "--quiet", *settings]
     assemble_args = ["assemble", "{{Task.Param.Shot}}", "--clip-dir", clip_dir,
                      "-o", "{{Param.JobDir}}/{{Task.Param.Work}}/{{Task.Param.Work}}.skin.usda",
                      "--lead-in", str(lead_in), *settings, *assemble_only]

@@ -21,7 +21,7 @@ from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 from ._version import __version__
 from .clips import FrameSample, discard_staged, export_layer, frame_values, move_staged, reanchor, stitch
 from .colour import ColourSpace
-from .config import TrackingConfig
+from .config import TrackingConfig, settings
 from .errors import OutputError
 from .run_files import WRITTEN, remove_if_empty, temp_path, uninterruptible
 from .shot_reader import API, Asset, usd_diagnostics
@@ -31,6 +31,8 @@ log = logging.getLogger("usdskin")
 #: The output prim's ``customData`` key under which the registration step's record goes (a
 #: reference that was aligned to the body before tracking; :mod:`usdskin.reference_alignment`).
 ALIGNMENT_KEY = "usdskin:referenceAlignment"
+#: How each setting's value is recorded, by its USD type (:class:`usdskin.config.Setting`).
+_RECORD_CASTS = {"token": str, "float": float, "int": int, "bool": bool}
 
 #: Topology and subdivision attributes copied verbatim when the reference authors them.
 _COPIED_ATTRS = (
@@ -318,19 +320,9 @@ class SkinLayerWriter:
         if prov.flow_params:
             # a key path: customData {usdskin: {params: {...}}}, read back with GetCustomDataByKey
             flow.SetCustomDataByKey("usdskin:params", {k: _plain(v) for k, v in prov.flow_params.items()})
-        attr("lambda", t.Float, float(config.lambda_))
-        attr("driftCorrection", t.Bool, bool(config.drift_correction))
-        attr("bodyMap", t.Token, config.body_map)
-        attr("initImage", t.Token, config.init_image)
-        attr("correctionIterations", t.Int, int(config.correction_iterations))
-        attr("prediction", t.Token, config.prediction)
-        attr("correction", t.Token, config.correction)
-        attr("smoothness", t.Float, float(config.smoothness))
-        attr("significance", t.Float, float(config.significance))
-        attr("gridSpacing", t.Float, float(config.grid_spacing))
-        attr("refineEdge", t.Float, float(config.refine_edge))
-        attr("flowScale", t.Float, float(config.flow_scale))
-        attr("slideMomentum", t.Float, float(config.slide_momentum))
+        for f, s in settings():  # the table of settings, in its order (flow first, above)
+            if s.recorded and f.name != "flow":
+                attr(s.prop, t.Find(s.usd_type), _RECORD_CASTS[s.usd_type](getattr(config, f.name)))
         attr("frameRange", t.Int2, Gf.Vec2i(int(frames[0]), int(frames[-1])))
         if prov.landmark_vertices is not None and config.landmarks_model is not None:
             attr("landmarks:vertexIndices", t.IntArray,

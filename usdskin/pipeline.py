@@ -31,7 +31,7 @@ from .clips import (
     manifest_path,
     read_clip_info,
 )
-from .config import TrackingConfig
+from .config import RunOptions, TrackingConfig
 from .errors import ShotError, UsageError, UsdSkinError
 from .flow.cache import CachedFlow, compute_vectors
 from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
@@ -94,7 +94,6 @@ def track_shot(
     checkpoint_every: int = DEFAULT_EVERY,
     resume: bool = False,
     times: StageTimes | None = None,
-    eq5_solver: str = "gauss-newton",
     clip_frames: int | None = None,
     vectors: str | None = None,
 ) -> TrackSummary:
@@ -104,30 +103,25 @@ def track_shot(
     layer's ``skinTracking:*`` values (the command line's flags). Every
     ``checkpoint_every`` frames (0: never) the progress is saved beside the output
     (:mod:`usdskin.checkpoint`); ``resume`` continues from such a checkpoint. ``times``
-    collects seconds per stage; ``eq5_solver`` picks the Eq. 5 solver (``gauss-newton``
-    or the paper's ``bfgs``). ``clip_frames`` > 0 streams the time samples to value clips
+    collects seconds per stage. ``clip_frames`` > 0 streams the time samples to value clips
     of that many frames (:mod:`usdskin.clips`), 0 writes them all into the output layer,
     None picks by the shot's length (:func:`~usdskin.clips.auto_clip_frames`). ``vectors``
     is a motion-vector cache folder (``usdskin vectors``) that the flow predictor reads.
     """
     ensure_schema_registered()
-    if clip_frames is not None and (isinstance(clip_frames, bool) or clip_frames < 0):
-        raise UsageError(f"--clip-frames must be an integer >= 0 (0: one layer), got {clip_frames}")
-    TrackingConfig().replace(**(overrides or {}))  # a bad flag is a usage error, whatever the shot says
-    if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 0:
-        raise UsageError(f"--checkpoint-every must be an integer >= 0 (0: none), got {checkpoint_every}")
+    RunOptions(checkpoint_every=checkpoint_every, clip_frames=clip_frames, vectors=vectors)
+    TrackingConfig().replace(**(overrides or {}))  # a bad setting is a usage error, whatever the shot says
     reader = ShotReader(shot)  # a missing shot is reported as such, not as its missing output folder
     out = out or default_output_path(shot)
     check_output_path(out, shot)
     with OutputLock(out):  # a second run on this output is refused until this one ends
         return _track_locked(reader, shot, out, prims, overrides, sublayer, on_frame, checkpoint_every,
-                             resume, times if times is not None else StageTimes(), eq5_solver, clip_frames,
-                             vectors)
+                             resume, times if times is not None else StageTimes(), clip_frames, vectors)
 
 
 def _track_locked(reader: ShotReader, shot: str, out: str, prims: list[str] | None,
                   overrides: dict[str, object] | None, sublayer: bool, on_frame: FrameCallback | None,
-                  checkpoint_every: int, resume: bool, times: StageTimes, eq5_solver: str,
+                  checkpoint_every: int, resume: bool, times: StageTimes,
                   clip_frames: int | None, vectors: str | None) -> TrackSummary:
     """:func:`track_shot` once it holds the output's lock."""
     clips = clip_folder(out)
@@ -137,7 +131,7 @@ def _track_locked(reader: ShotReader, shot: str, out: str, prims: list[str] | No
     requests = [reader.read_request(p, overrides) for p in find_requests(reader.stage, shot, prims)]
     # the fingerprint hashes every layer file: only when a checkpoint may be written or read
     needed = resume or checkpoint_every > 0
-    ckpt = Checkpoint(out, fingerprint(reader, requests, out, sublayer, eq5_solver) if needed else {},
+    ckpt = Checkpoint(out, fingerprint(reader, requests, out, sublayer) if needed else {},
                       checkpoint_every)
     ckpt.check()
     progress = [RequestProgress(r.prim_path, r.frames, [r.plates.path(f) for f in r.frames],
@@ -153,7 +147,7 @@ def _track_locked(reader: ShotReader, shot: str, out: str, prims: list[str] | No
     try:
         summaries = [
             _track_request(reader, writer, req, i, progress, restored[i] if restored else [], ckpt, on_frame,
-                           times, eq5_solver, clip_frames, vectors)
+                           times, clip_frames, vectors)
             for i, req in enumerate(requests)
         ]
         writer.commit()
@@ -190,7 +184,7 @@ class _Run:
     vectors: CachedFlow | None = None
 
 
-def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes, eq5_solver: str,
+def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTimes,
            vectors: str | None = None) -> _Run:
     """Camera of each of ``frames``, texture, tracker and guard of ``req`` (the request's
     first frame is always set up: the tracker starts from the rest pose there).
@@ -199,7 +193,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     size = req.plates.check()
     if req.flow_scale_chosen and cfg.flow_scale < 1.0:
         log.info("%s: %dx%d plates: registering at flow scale %g, chosen from the plate size "
-                 "(--flow-scale 1: full resolution)", req.prim_path, size[0], size[1], cfg.flow_scale)
+                 "(--set flow_scale=1: full resolution)", req.prim_path, size[0], size[1], cfg.flow_scale)
     first = req.frames[0]
     cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
     to_world = reader.skin_to_world(req, first)
@@ -233,7 +227,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     uses_flow = cfg.prediction == "flow" or (cfg.drift_correction and cfg.correction == "flow")
     checked = ForwardBackwardFlow(backend) if uses_flow else None
     tracker = SkinTracker(cfg, skin, texture.image, checked or backend, times=times)
-    tracker.eq5_solver = eq5_solver
+    tracker.eq5_solver = cfg.eq5_solver
     # on the skin the tracker works on: the reference's vertices first, so the binding holds
     tracker.constraint = _landmark_constraint(reader, req, cameras[first], fine.points, fine.triangles, size,
                                               body0)
@@ -273,11 +267,11 @@ def _warn(prim: str, f: int, g: GuardedFrame) -> None:
 def _track_request(
     reader: ShotReader, writer: SkinLayerWriter, req: Request, index: int,
     progress: list[RequestProgress], restored: Iterable[FrameRecord], ckpt: Checkpoint,
-    on_frame: FrameCallback | None, times: StageTimes, eq5_solver: str, clip_frames: int | None,
+    on_frame: FrameCallback | None, times: StageTimes, clip_frames: int | None,
     vectors: str | None,
 ) -> RequestSummary:
     prog = progress[index]
-    run = _setup(reader, req, req.frames, times, eq5_solver, vectors)
+    run = _setup(reader, req, req.frames, times, vectors)
     tracker, guard, out_prim = run.tracker, run.guard, run.out_prim
     to_local = {f: reader.world_to_skin(req, f) for f in req.frames}
     handle = writer.define(req.prim_path, out_prim, run.provenance, to_local)
@@ -398,7 +392,8 @@ def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np
     """``None`` when the reference lies on the body at the first frame (the contract's case);
     else its rigid 3D alignment to the body (:func:`~usdskin.reference_alignment.align_to_body`).
 
-    Raises ``ShotError`` naming the distance when the reference is too far off to align
+    Raises ``ShotError`` naming the distance when the settings ask for the strict contract
+    (``reference_alignment`` ``strict``), when the reference is too far off to align
     (:data:`~usdskin.reference_alignment.REACH`) or, once aligned, still off the body by more
     than :data:`ON_BODY_TOLERANCE` of its size (it does not have this body's shape)."""
     _, _, dist = body_coordinates(body, rest)
@@ -408,6 +403,10 @@ def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np
         return None
     where = (f"{reader.path}: {req.prim_path}: reference points lie up to {worst:.4g} scene units off the "
              f"body {req.body_path} at frame {req.frames[0]}")
+    if req.config.reference_alignment == "strict":
+        raise ShotError(f"{where} (skinTracking:referenceAlignment is strict: the reference must lie on "
+                        f"the body, within {ON_BODY_TOLERANCE * scale:.4g}, {ON_BODY_TOLERANCE:.0%} of the "
+                        "skin's size)")
     if worst > REACH * scale:
         raise ShotError(f"{where}: too far to align (at most {REACH * scale:.4g}, {REACH:.0%} of the skin's "
                         f"size); place the reference on the body, or check the frame range and its transform")
@@ -526,7 +525,6 @@ def track_chunk(
     overrides: dict[str, object] | None = None,
     lead_in: int = DEFAULT_LEAD_IN,
     times: StageTimes | None = None,
-    eq5_solver: str = "gauss-newton",
     vectors: str | None = None,
 ) -> list[ChunkSummary]:
     """Track frames ``chunk`` (inclusive) of every request into one clip layer each in
@@ -554,7 +552,7 @@ def track_chunk(
         if not own:  # a request with a shorter range than the shot's
             continue
         out_prim = output_prim(req)
-        fp = run_fingerprint(reader, req, eq5_solver, lead_in)
+        fp = run_fingerprint(reader, req, lead_in)
         path = os.path.join(os.path.abspath(clip_dir), clip_name(out_prim, own[0], own[-1]))
         info = read_clip_info(path)
         if info is not None and (info.fingerprint, info.first, info.last) == (fp, own[0], own[-1]):
@@ -564,7 +562,7 @@ def track_chunk(
         i0 = req.frames.index(own[0])
         begin = max(0, i0 - lead_in)
         frames = req.frames[begin:i0 + len(own)]
-        run = _setup(reader, req, frames, times, eq5_solver, vectors)
+        run = _setup(reader, req, frames, times, vectors)
         clip = ClipWriter(path, out_prim, own[0], own[-1], lead_in=i0 - begin, fingerprint=fp)
         start = time.perf_counter()
         if begin > 0:  # the rest pose at the first frame, then straight to the lead-in

@@ -109,7 +109,7 @@ def flow_backend(cfg: TrackingConfig) -> FlowBackend:
     return ReducedResolution(backend, cfg.flow_scale) if cfg.flow_scale < 1.0 else backend
 
 
-def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer: bool, eq5: str) -> dict:
+def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer: bool) -> dict:
     """What a checkpoint must match to be resumed (see :mod:`usdskin.checkpoint`)."""
     reqs = {}
     for r in requests:
@@ -133,16 +133,15 @@ def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer:
         "shot layers": {p: sha256_file(p) for p in reader.layer_files()},
         "output": os.path.abspath(out),
         "sublayer": bool(sublayer),
-        "eq5 solver": eq5,
         "results revision": RESULTS_REVISION,
         "requests": reqs,
     }
 
 
-def run_fingerprint(reader: ShotReader, req: Request, eq5_solver: str, lead_in: int) -> str:
+def run_fingerprint(reader: ShotReader, req: Request, lead_in: int) -> str:
     """A digest of everything a farm chunk's samples depend on, but not the chunk itself:
     every chunk and the assemble step of one run compute the same one."""
-    fp = fingerprint(reader, [req], "", True, eq5_solver)
+    fp = fingerprint(reader, [req], "", True)
     fp.pop("output")
     fp.pop("sublayer")
     fp["lead in"] = int(lead_in)

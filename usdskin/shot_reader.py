@@ -23,7 +23,7 @@ from pxr import Pcp, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from .camera import PinholeCamera
 from .colour import ColourSpace, plate_space, texture_space
-from .config import AUTO_FLOW_SCALE, TrackingConfig
+from .config import AUTO_FLOW_SCALE, TrackingConfig, settings
 from .errors import MediaError, ShotError
 from .image_io import data_size, read_data
 from .lens import COEFFICIENTS, FISHEYE, PINHOLE, STMAP, Calibration, LensMap, PlateLens, lens_disagreement
@@ -159,6 +159,10 @@ class SkinTopology:
     corner_st: np.ndarray  # (F, 3, 2)
 
 
+#: How a ``skinTracking:*`` setting's USD value becomes the ``TrackingConfig`` field's.
+_CASTS = {"token": str, "float": float, "int": int, "bool": bool}
+
+
 @dataclass(frozen=True)
 class Request:
     """Everything read for one request prim; per-frame data comes from ``ShotReader``."""
@@ -260,39 +264,24 @@ class ShotReader:
         return idx
 
     def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
-        def get(name: str) -> object:
-            a = prim.GetAttribute(f"skinTracking:{name}")
-            return a.Get() if a else None
-
+        """The request's settings: each ``skinTracking:*`` property of the table of settings
+        (:func:`usdskin.config.settings`) authored on ``prim`` (or the schema's fallback), with
+        ``overrides`` winning; validated once, by :class:`TrackingConfig`."""
         values: dict[str, object] = {}
-        for key, name, cast in (
-            ("flow", "flow", str),
-            ("lambda_", "lambda", float),
-            ("drift_correction", "driftCorrection", bool),
-            ("body_map", "bodyMap", str),
-            ("init_image", "initImage", str),
-            ("correction_iterations", "correctionIterations", int),
-            ("prediction", "prediction", str),
-            ("correction", "correction", str),
-            ("smoothness", "smoothness", float),
-            ("significance", "significance", float),
-            ("grid_spacing", "gridSpacing", float),
-            ("refine_edge", "refineEdge", float),
-            ("flow_scale", "flowScale", float),
-            ("slide_momentum", "slideMomentum", float),
-            ("landmarks_radius", "landmarks:radius", float),
-        ):
-            v = get(name)
-            if v is not None:
-                values[key] = cast(v)
-        fr = get("frameRange")
-        if fr is not None:
-            values["frame_range"] = (int(fr[0]), int(fr[1]))
-        model = prim.GetAttribute("skinTracking:landmarks:model")
-        if model and model.HasAuthoredValue():
-            asset = anchored_asset(model, Usd.TimeCode.Default())
-            if asset is not None:
-                values["landmarks_model"] = asset.absolute
+        for f, s in settings():
+            a = prim.GetAttribute(f"skinTracking:{s.prop}")
+            if not a:
+                continue
+            if s.usd_type == "asset":
+                if a.HasAuthoredValue():
+                    asset = anchored_asset(a, Usd.TimeCode.Default())
+                    if asset is not None:
+                        values[f.name] = asset.absolute
+                continue
+            v = a.Get()
+            if v is None:
+                continue
+            values[f.name] = (int(v[0]), int(v[1])) if s.usd_type == "int2" else _CASTS[s.usd_type](v)
         values.update({k: v for k, v in overrides.items() if v is not None})
         if values.get("landmarks_model"):
             values["landmarks_model"] = os.path.abspath(str(values["landmarks_model"]))

@@ -1,7 +1,7 @@
 """A cache of plate-to-plate flow as EXR motion vectors, so the predictive flow ``w_p``
 (which depends only on the plates) is computed once, in parallel farm tasks, and reused.
 
-Only the flow predictor uses it (``--prediction flow``); the default predictor is the
+Only the flow predictor uses it (``--set prediction=flow``); the default predictor is the
 body (each vertex follows its body-surface point) and computes no plate-to-plate flow.
 
 Layout: ``DIR/<backend>.<frame>.exr`` (``dis.1001.exr``), one file per plate frame ``f``,
