@@ -44,7 +44,6 @@ CONFIGS: dict[str, dict[str, object]] = {
     "no refinement (reference mesh as it is)": {"refine_edge": 0.0},
     "per-vertex unknowns (no lattice)": {"grid_spacing": 0.0},
     "flow scale 0.5": {"flow_scale": 0.5},
-    "slide momentum 0.7": {"slide_momentum": 0.7},
     "fast preset": dict(PRESETS["fast"]),
 }
 

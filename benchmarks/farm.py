@@ -135,7 +135,7 @@ def cmd_memory(args: argparse.Namespace) -> None:
     for label, frames in (("short", args.short), ("long", last - first + 1)):
         out = os.path.join(work, f"{label}.usda")
         argv = [usdskin, "track", shot, "-o", out, "-q", "--frames", f"{first}:{first + frames - 1}",
-                "--clip-frames", str(clip), "--checkpoint-every", str(args.checkpoint_every)]
+                "--set", f"clip_frames={clip}", "--set", f"checkpoint_every={args.checkpoint_every}"]
         wall, _, rss = _run(argv)
         rows.append((frames, rss, wall))
         print(f"{frames:5d} frames, --clip-frames {clip}: peak RSS {rss:.0f} MiB, {wall:.0f} s wall",
@@ -185,7 +185,7 @@ def cmd_lead_in(args: argparse.Namespace) -> None:
         cpu = 0.0
         for a in range(first, last + 1, args.chunk):
             b = min(a + args.chunk - 1, last)
-            cpu += _run([usdskin, "track", args.shot, "--chunk", f"{a}:{b}", "--clip-dir", clips,
+            cpu += _run([usdskin, "track-chunk", args.shot, "--chunk", f"{a}:{b}", "--clip-dir", clips,
                          "--lead-in", str(k), "-q"])[1]
         out = os.path.join(work, f"farm{k}.usda")
         _run([usdskin, "assemble", args.shot, "--clip-dir", clips, "-o", out, "--lead-in", str(k)])

@@ -10,7 +10,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUMERICAL_CORE = [
     "usdskin.camera", "usdskin.mesh", "usdskin.raster", "usdskin.reconstruct", "usdskin.body_surface",
-    "usdskin.body_view", "usdskin.banded", "usdskin.control_grid", "usdskin.slide_momentum",
+    "usdskin.body_view", "usdskin.banded", "usdskin.control_grid",
     "usdskin.body_map", "usdskin.drift_correction", "usdskin.mesh_registration", "usdskin.tracker",
     "usdskin.flow", "usdskin.plates", "usdskin.texture", "usdskin.image_io", "usdskin.config",
     "usdskin.frame_quality", "usdskin.checkpoint", "usdskin.timing", "usdskin.colour",
@@ -25,6 +25,35 @@ def test_numerical_core_never_imports_pxr():
         + "assert 'pxr' not in sys.modules, sorted(m for m in sys.modules if m.startswith('pxr'))\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_import_usdskin_is_cheap_and_its_api_lazy():
+    """``import usdskin`` imports neither pxr nor the tracker (PEP 562); each public name
+    then resolves to its internal module's object, and only what it needs is imported."""
+    code = """
+import sys
+import usdskin
+loaded = sorted(m for m in sys.modules if m.startswith(("usdskin", "pxr", "numpy", "cv2")))
+assert loaded == ["usdskin", "usdskin._version", "usdskin.errors", "usdskin.schema"], loaded
+from usdskin import config, errors, schema
+assert usdskin.TrackingConfig is config.TrackingConfig and usdskin.PRESETS is config.PRESETS
+assert usdskin.ShotError is errors.ShotError and usdskin.schema_properties is schema.schema_properties
+assert "pxr" not in sys.modules and "usdskin.pipeline" not in sys.modules
+import usdskin.pipeline, usdskin.run_record
+assert usdskin.track_shot is usdskin.pipeline.track_shot
+assert usdskin.TrackSummary is usdskin.run_record.TrackSummary
+assert set(usdskin.__all__) <= set(dir(usdskin))
+for name in usdskin.__all__:
+    getattr(usdskin, name)
+try:
+    usdskin.SkinTracker
+except AttributeError as exc:
+    assert "SkinTracker" in str(exc)
+else:
+    raise AssertionError("internal names are not the API")
+"""
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
 
 
 def test_only_the_reader_and_writer_author_or_read_usd():

@@ -223,7 +223,7 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
-        assert args[0] in ("track", "assemble") and args[-2:] == ["--set", "lambda=0.2"]
+        assert args[0] in ("track-chunk", "assemble") and args[-2:] == ["--set", "lambda=0.2"]
 
 
 def test_farm_commands_carry_every_tracking_setting(tmp_path: Path) -> None:
@@ -233,15 +233,14 @@ def test_farm_commands_carry_every_tracking_setting(tmp_path: Path) -> None:
     import yaml
 
     argv = ["--preset", "fast", "--set", "refine_edge=2", "--set", "grid_spacing=12", "--flow", "klt",
-            "--set", "significance=2", "--set", "smoothness=5", "--set", "slide_momentum=0.7"]
+            "--set", "significance=2", "--set", "smoothness=5", "--set", "lambda=0.25"]
     job = tmp_path / "job"
     r = run_script("farm", SHOT, "-o", job, "--chunk", 8, *argv)
     assert r.code == 0, r.err
     with open(job / "template.yaml", encoding="utf-8") as fh:
         steps = yaml.safe_load(fh)["steps"]
-    expected = ["flow=klt", "correction_iterations=1", "smoothness=5.0", "significance=2.0",
-                "grid_spacing=12.0",
-                "refine_edge=2.0", "flow_scale=0.5", "slide_momentum=0.7"]
+    expected = ["flow=klt", "lambda=0.25", "correction_iterations=1", "smoothness=5.0", "significance=2.0",
+                "grid_spacing=12.0", "refine_edge=2.0", "flow_scale=0.5"]
     for step in steps:
         args = step["script"]["actions"]["onRun"]["args"]
         given = [args[i + 1] for i, a in enumerate(args) if a == "--set"]

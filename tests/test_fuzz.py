@@ -334,7 +334,7 @@ flags = st.sampled_from([
     ["--flow", "klt"], ["--flow", "ünïcode"], ["--set", "body_map=linear"], ["--prim", "/World"],
     ["--prim", "not a path"], ["--prim", "/World/Finger/Skin"], ["--set", "drift_correction=false"],
     ["-o", "/"],
-    ["-o", "out.txt"], ["--resume"], ["--set", "init_image=plate"], ["--bogus"], ["-q"]])
+    ["-o", "out.txt"], ["--resume"], ["--set", "eq5_solver=bfgs"], ["--bogus"], ["-q"]])
 
 
 @settings(max_examples=14, deadline=None, derandomize=True, database=None,

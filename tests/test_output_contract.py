@@ -43,7 +43,7 @@ GOLDEN = "finger_nodrift"
 POINTS_ATOL = 1e-3
 #: Golden visibility: at most this fraction of (frame, vertex) flags may flip.
 VISIBLE_FLIPS = 0.01
-SETTINGS = ("flow", "lambda", "driftCorrection", "bodyMap", "initImage", "correctionIterations",
+SETTINGS = ("flow", "lambda", "driftCorrection", "bodyMap", "eq5Solver", "correctionIterations",
             "prediction", "correction", "smoothness", "frameRange", "textureSource", "version",
             "plates", "texture")
 
@@ -190,7 +190,7 @@ def test_every_setting_is_recorded(tracked: Tracked, out: Usd.Stage, shot_stage:
     ref = shot_stage.GetPrimAtPath(REFERENCE)
     cfg = TrackingConfig()
     expected = dict(flow=cfg.flow, bodyMap=cfg.body_map, driftCorrection=cfg.drift_correction,
-                    initImage=cfg.init_image, correctionIterations=cfg.correction_iterations,
+                    eq5Solver=cfg.eq5_solver, correctionIterations=cfg.correction_iterations,
                     prediction=cfg.prediction, correction=cfg.correction)
     for name in expected:
         a = ref.GetAttribute(f"skinTracking:{name}")

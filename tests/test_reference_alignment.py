@@ -18,7 +18,7 @@ import shutil
 
 import numpy as np
 import pytest
-from pxr import Usd, UsdGeom, Vt
+from pxr import Sdf, Usd, UsdGeom, Vt
 
 from usdskin.body_surface import BodySurface
 from usdskin.errors import ShotError, UsageError
@@ -204,3 +204,42 @@ def test_a_baked_texture_keeps_the_3d_fit(shots, tmp_path, caplog):
     record = _prim(summary.output, TRACKED).GetCustomDataByKey(ALIGNMENT_KEY)
     assert record["stages"] == "body" and "plateSlidePixels" not in record
 
+
+
+def test_strict_refuses_a_reference_off_the_body_with_its_distance(shots, tmp_path, cli):
+    """``reference_alignment`` ``strict`` (``--set`` or the request's
+    ``skinTracking:referenceAlignment``) keeps the contract's refusal: a reference 1.5 mm off
+    the body is exit 3 naming the distance, nothing written; the default aligns it."""
+    _, off = shots
+    out = tmp_path / "strict.usda"
+    for run in cli.both("track", off.shot, "-o", out, "--set", "reference_alignment=strict"):
+        assert run.code == ShotError.exit_code, run.err
+        assert "scene units off the body" in run.message and "referenceAlignment is strict" in run.message
+        assert len(run.err.strip().splitlines()) == 1 and not out.exists()
+    folder = tmp_path / "authored"
+    shutil.copytree(os.path.dirname(off.shot), folder)
+    path = str(folder / os.path.basename(off.shot))
+    stage = Usd.Stage.Open(path)
+    stage.GetPrimAtPath(SKIN).CreateAttribute("skinTracking:referenceAlignment",
+                                              Sdf.ValueTypeNames.Token).Set("strict")
+    stage.GetRootLayer().Save()
+    run = cli.inproc("track", path, "-o", out, "--frames", "1001:1002")
+    assert run.code == ShotError.exit_code and "referenceAlignment is strict" in run.message
+    assert not out.exists()
+    # the command line wins over the request: register aligns it and records what it did
+    run = cli.inproc("track", path, "-o", out, "--frames", "1001:1002",
+                     "--set", "reference_alignment=register")
+    assert run.code == 0, run.err
+    assert _prim(str(out), TRACKED).GetAttribute("skinTracking:referenceAlignment").Get() == "register"
+    assert _prim(str(out), TRACKED).GetCustomDataByKey(ALIGNMENT_KEY) is not None
+
+
+def test_strict_tracks_a_reference_on_the_body_as_register_does(shots, tmp_path):
+    on, _ = shots
+    a = track_shot(on.shot, str(tmp_path / "register.usda"), checkpoint_every=0,
+                   overrides={"frame_range": (1001, 1002)})
+    b = track_shot(on.shot, str(tmp_path / "strict.usda"), checkpoint_every=0,
+                   overrides={"frame_range": (1001, 1002), "reference_alignment": "strict"})
+    pa, pb = _points(a.output), _points(b.output)
+    assert all(np.array_equal(pa[f], pb[f]) for f in pa) and sorted(pa) == [1001, 1002]
+    assert _prim(b.output, TRACKED).GetAttribute("skinTracking:referenceAlignment").Get() == "strict"

@@ -249,8 +249,8 @@ def test_the_format_is_plain_data(copy: str) -> None:
 
 
 def test_checkpoint_every_default_is_documented(cli: Cli) -> None:
-    r = cli.inproc("track", "--help")
-    assert f"default {DEFAULT_EVERY})" in " ".join(r.out.split())
+    r = cli.inproc("track", "--list-settings")
+    assert f"  checkpoint_every = {DEFAULT_EVERY}  [" in r.out
 
 
 def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
@@ -268,7 +268,6 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
                "_reduced_texture", "constraint", "_prev_plate"}
     rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
     saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS}
-    saved |= {"momentum"}  # the slide prior's memory: its momentum_* arrays (tests/test_slide_momentum.py)
     unknown = set(vars(tracker)) - rebuilt - saved
     assert not unknown, (f"SkinTracker has new state {sorted(unknown)}: save it in export_state/import_state "
                          "(and usdskin.checkpoint) or list it here as rebuilt on resume")

@@ -42,7 +42,6 @@ FALLBACKS = {
     "skinTracking:lambda": pytest.approx(0.1, abs=1e-7),  # a float32 fallback
     "skinTracking:driftCorrection": True,
     "skinTracking:bodyMap": "raycast",
-    "skinTracking:initImage": "plate",
     "skinTracking:correctionIterations": 2,
     "skinTracking:prediction": "body",
     "skinTracking:correction": "mesh",
@@ -51,7 +50,6 @@ FALLBACKS = {
     "skinTracking:gridSpacing": 10.0,
     "skinTracking:refineEdge": 4.0,
     "skinTracking:flowScale": 0.0,
-    "skinTracking:slideMomentum": 0.0,
     "skinTracking:eq5Solver": "gauss-newton",
     "skinTracking:referenceAlignment": "register",
     "skinTracking:textureSource": "attribute",
@@ -74,7 +72,6 @@ RELATIONSHIPS = ("skinTracking:body", "skinTracking:camera", "skinTracking:sourc
 ALLOWED_TOKENS = {
     "skinTracking:flow": ["dis", "deepflow", "tvl1", "farneback", "rlof", "klt"],
     "skinTracking:bodyMap": ["raycast", "linear", "natural"],
-    "skinTracking:initImage": ["plate", "synthesized"],
     "skinTracking:textureSource": ["attribute", "material", "baked"],
     "skinTracking:prediction": ["body", "flow"],
     "skinTracking:correction": ["mesh", "flow"],
@@ -366,7 +363,7 @@ def test_schema_declares_every_setting_of_the_table():
     props = schema_properties()
     cfg = TrackingConfig()
     table = list(settings())
-    assert len(table) == len({s.prop for _, s in table}) >= 19
+    assert len(table) == len({s.prop for _, s in table}) == 17
     for f, s in table:
         prop = props[f"skinTracking:{s.prop}"]
         assert (prop.type_name, prop.variability) == (s.usd_type, "uniform"), s.name

@@ -84,12 +84,12 @@ def test_skin_slides_where_the_normals_turn_sideways(tmp_path):
 @pytest.mark.parametrize(
     ("overrides", "bound"),
     [({"body_map": "natural"}, 0.5), ({"body_map": "linear"}, 0.5),
-     ({"init_image": "synthesized", "prediction": "flow"}, 1.0),
+     ({"prediction": "flow"}, 1.0),
      ({"prediction": "flow", "correction": "flow", "flow": "klt"}, 1.0),
      # the paper's pipeline with Farneback flow ends worse than the baseline here (5.6 px
      # against 4.4): measured, not hidden; it must still run and stay finite
      ({"prediction": "flow", "correction": "flow", "flow": "farneback"}, None)],
-    ids=["natural", "linear", "synthesized-I0", "klt", "farneback"],
+    ids=["natural", "linear", "flow-prediction", "klt", "farneback"],
 )
 def test_every_selectable_method_tracks(finger, tmp_path, overrides, bound):
     """The paper's alternatives run end to end and stay finite."""

@@ -32,9 +32,7 @@ the shot says, and nothing is ever unpickled. A chunk holds ``frames (K,)`` int6
 correction in pixels, fraction of vertices tracked) and ``flags (K,)`` int8 (0 a good
 frame, 1 flagged, 2 flagged and fell back to the body). A state holds the arrays of
 :meth:`usdskin.tracker.SkinTracker.export_state` (``uv``, ``visible``, ``anchor_tri``,
-``anchor_bary``, and with ``skinTracking:slideMomentum`` on the prior's
-``momentum_points``, ``momentum_slide``, ``momentum_motion`` and ``momentum_known``), one
-row per vertex the tracker works on (the reference's first, then those of
+``anchor_bary``), one row per vertex the tracker works on (the reference's first, then those of
 :mod:`usdskin.refine`); the previous plate is read again from disk.
 
 The fingerprint is the shot's path and the SHA-256 of every layer file the stage uses,
@@ -75,7 +73,6 @@ from ._version import __version__
 from .config import RunOptions
 from .errors import UsageError
 from .run_files import check_own_folder, make_own_folder
-from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
 
 log = logging.getLogger("usdskin")
 
@@ -85,8 +82,6 @@ MANIFEST = "manifest.json"
 #: Default of ``--set checkpoint_every=N``.
 DEFAULT_EVERY: int = RunOptions.checkpoint_every  # the table of settings says it
 _STATE_KEYS = ("uv", "visible", "anchor_tri", "anchor_bary")
-#: Saved when the run has them (``slideMomentum`` on; the fingerprint holds the setting).
-_OPTIONAL_STATE_KEYS = MOMENTUM_KEYS
 _CHUNK_KEYS = ("frames", "points", "visible", "confidence", "stats", "flags")
 _SMALL_KEYS = ("frames", "confidence", "stats", "flags")
 
@@ -332,14 +327,11 @@ class Checkpoint:
             self.damaged(f"{p.prim}: previous plate frame {_short(prev)} was not tracked")
         if isinstance(reference, bool) or not isinstance(reference, (int, float)) or not -1 <= reference <= 1:
             self.damaged(f"{p.prim}: reference agreement {_short(reference)} is not a number in [-1, 1]")
-        state = self._npz(st, _STATE_SPEC, _STATE_KEYS, _OPTIONAL_STATE_KEYS)
-        has = [k in state for k in _OPTIONAL_STATE_KEYS]
-        if any(has) and not all(has):
-            self.damaged(f"{st['file']} holds only some of the motion prior's arrays")
+        state = self._npz(st, _STATE_SPEC, _STATE_KEYS)
         rows = len(state["uv"])
         if rows < p.vertices:
             self.damaged(f"{st['file']}: tracker state of {rows} vertices, the reference has {p.vertices}")
-        floats = [state[k] for k in ("uv", "anchor_bary", *_OPTIONAL_STATE_KEYS[:3]) if k in state]
+        floats = [state[k] for k in ("uv", "anchor_bary")]
         if not all(np.all(np.isfinite(a)) for a in floats):
             self.damaged(f"{st['file']} holds NaN or infinite values")
         tri = state["anchor_tri"]
@@ -446,8 +438,7 @@ class Checkpoint:
             if p.state is not None and 0 < p.done < len(p.frames):
                 name = f"r{i}-state-{p.frames[p.done - 1]}.npz"
                 written.append(name)
-                saved = _STATE_KEYS + tuple(k for k in _OPTIONAL_STATE_KEYS if k in p.state)
-                digest = self._write_npz(name, {k: p.state[k] for k in saved})
+                digest = self._write_npz(name, {k: p.state[k] for k in _STATE_KEYS})
                 entry["state"] = {"file": name, "sha256": digest, "prev_plate_frame": p.prev_plate_frame,
                                   "reference": float(p.reference)}
             if p.done:
@@ -528,8 +519,7 @@ _SAFE_NAME = re.compile(r"r\d+-(frames-\d+-\d+|state-\d+)\.npz")
 #: tracker works on, the same in every array of a state; ints in a shape are exact).
 _STATE_SPEC: dict[str, tuple[tuple, str]] = {
     "uv": (("N", 2), "f"), "visible": (("N",), "b"), "anchor_tri": (("N",), "iu"),
-    "anchor_bary": (("N", 3), "f"), "momentum_points": (("N", 3), "f"),
-    "momentum_slide": (("N", 3), "f"), "momentum_motion": (("N", 3), "f"), "momentum_known": ((), "b"),
+    "anchor_bary": (("N", 3), "f"),
 }
 
 

@@ -28,7 +28,6 @@ import numpy as np
 from .errors import UsageError
 
 BODY_MAPS = ("raycast", "linear", "natural")
-INIT_IMAGES = ("plate", "synthesized")
 PREDICTIONS = ("body", "flow")
 CORRECTIONS = ("mesh", "flow")
 #: Eq. 5 solvers (:func:`usdskin.reconstruct.solve_eq5`): Gauss-Newton, or the paper's
@@ -176,9 +175,6 @@ class TrackingConfig:
     body_map: str = _setting(
         "raycast", name="body_map", prop="bodyMap", usd_type="token", choices=BODY_MAPS,
         help="how M_t lifts pixels to the body: exact ray cast, or the paper's interpolations")
-    init_image: str = _setting(
-        "plate", name="init_image", prop="initImage", usd_type="token", choices=INIT_IMAGES,
-        help="I_0 of the flow predictor: the first plate, or the texture warped to u_0 (the paper's)")
     correction_iterations: int = _setting(
         2, name="correction_iterations", prop="correctionIterations", usd_type="int", range="an integer >= 1",
         valid=lambda v: v >= 1, help="warp-and-correct passes per frame")
@@ -209,10 +205,6 @@ class TrackingConfig:
         range="0 (from the plate size) or in (0, 1]", valid=lambda v: 0.0 <= v <= 1.0,
         help="fraction of the plate's resolution the flows and registration run at (0 or auto: "
              f"1 up to {AUTO_FLOW_PIXELS} px, 0.5 for 4K)")
-    slide_momentum: float = _setting(
-        0.0, name="slide_momentum", prop="slideMomentum", usd_type="float", range="in [0, 1]",
-        valid=lambda v: 0.0 <= v <= 1.0,
-        help="with prediction body: continue this fraction of each vertex's last slide (0: off)")
     eq5_solver: str = _setting(
         "gauss-newton", name="eq5_solver", prop="eq5Solver", usd_type="token", choices=EQ5_SOLVERS,
         help="Eq. 5's solver: Gauss-Newton, or the paper's per-vertex quasi-Newton (slower)")

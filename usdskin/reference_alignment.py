@@ -226,7 +226,7 @@ def align_in_plate(config: TrackingConfig, skin: SkinMesh, texture: np.ndarray, 
     (``kept`` is false).
     """
     cam = first.camera
-    cfg = config.replace(prediction="body", correction="mesh", slide_momentum=0.0)
+    cfg = config.replace(prediction="body", correction="mesh")
     cfg = dataclasses.replace(cfg, drift_correction=True, landmarks_model=None, flow_scale=1.0)
     start = np.asarray(skin.rest_points, np.float64)
     uv_start, _ = cam.project(start)

@@ -31,8 +31,6 @@ from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
-from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
-from .slide_momentum import SlideMomentum
 from .timing import StageTimes
 
 #: A vertex whose surface is seen more obliquely than this (cosine of the angle between
@@ -136,8 +134,6 @@ class SkinTracker:
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
-        gain = config.slide_momentum if config.prediction == "body" else 0.0
-        self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
         #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
         self.constraint: PointConstraint | None = None
@@ -156,12 +152,7 @@ class SkinTracker:
         visible = self._visibility(first.camera, first.body)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
-        self.momentum.reset(x0)
-        if self.config.init_image == "synthesized":
-            synth = self._synthesize(first.camera, first.body, uv, visible)
-            self._prev_plate = np.where(synth.raster.covered, synth.image, first.plate).astype(np.float32)
-        else:
-            self._prev_plate = first.plate
+        self._prev_plate = first.plate
         return FrameResult(first.frame, x0.copy(), uv, visible, np.zeros(len(x0)))
 
     def step(self, fin: FrameInput) -> FrameResult:
@@ -179,13 +170,6 @@ class SkinTracker:
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
         uv_star = anchor_uv.copy()
-        if self.momentum.enabled:  # the slide continues as the body moves on (slide_momentum.py)
-            with times("body map"):
-                pred = self.momentum.predict(cam, body, anchor_pts, self._anchor_tri, self._visible)
-                if pred is not None:
-                    pred_uv, _ = cam.project(pred)
-                    sel = tracked & np.all(np.isfinite(pred_uv), axis=1)
-                    uv_star[sel] = pred_uv[sel]
         if tracked.any() and self.config.prediction == "flow":
             with times("predictive flow"):
                 wp, ok = self.flow.flow_at(self._prev_plate, plate, self._uv[tracked])
@@ -258,7 +242,6 @@ class SkinTracker:
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
-        self.momentum.observe(points, anchor_pts, visible)
         correction = np.where(visible, correction, 0.0)
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
@@ -350,8 +333,7 @@ class SkinTracker:
         return tri, bary
 
     # ------------------------------------------ state, confidence and fallback (issue 5)
-    #: Everything ``step`` carries from one frame to the next, besides the previous plate
-    #: (and, with ``slide_momentum``, :class:`SlideMomentum`'s ``momentum_*`` arrays).
+    #: Everything ``step`` carries from one frame to the next, besides the previous plate.
     STATE_ARRAYS = ("uv", "visible", "anchor_tri", "anchor_bary")
 
     def export_state(self) -> dict[str, np.ndarray]:
@@ -359,9 +341,7 @@ class SkinTracker:
 
         ``uv (N, 2)`` pixels ``u_{t-1}``; ``visible (N,)`` bool; ``anchor_tri (N,)``
         body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
-        body-surface coordinates; with ``slide_momentum`` on, also the prior's memory
-        (``momentum_points``, ``momentum_slide``, ``momentum_motion`` ``(N, 3)``,
-        ``momentum_known`` 0-d bool). The previous plate is not included: it is a plate on
+        body-surface coordinates. The previous plate is not included: it is a plate on
         disk (:meth:`previous_plate` gives it).
         """
         assert self._uv is not None, "call start() first"
@@ -370,7 +350,6 @@ class SkinTracker:
             "visible": np.array(self._visible),
             "anchor_tri": np.array(self._anchor_tri),
             "anchor_bary": np.array(self._anchor_bary),
-            **self.momentum.state(),
         }
 
     def import_state(self, state: dict[str, np.ndarray], prev_plate: np.ndarray) -> None:
@@ -380,8 +359,6 @@ class SkinTracker:
         """
         n = len(self.skin.rest_points)
         shapes = {"uv": (n, 2), "visible": (n,), "anchor_tri": (n,), "anchor_bary": (n, 3)}
-        if MOMENTUM_KEYS[0] in state:
-            shapes.update(zip(MOMENTUM_KEYS, ((n, 3), (n, 3), (n, 3), ()), strict=True))
         for key, shape in shapes.items():
             if key not in state or np.shape(state[key]) != shape:
                 raise ValueError(f"tracker state {key!r} must have shape {shape}")
@@ -390,7 +367,6 @@ class SkinTracker:
         self._visible = np.array(state["visible"], bool)
         self._anchor_tri = np.array(state["anchor_tri"])
         self._anchor_bary = np.array(state["anchor_bary"])
-        self.momentum.load(state)
         self._prev_plate = prev_plate
 
     def previous_plate(self) -> np.ndarray:
@@ -413,7 +389,6 @@ class SkinTracker:
         uv, _ = fin.camera.project(points)
         none = np.zeros(len(points), bool)
         self._uv, self._visible, self._prev_plate = uv, none, fin.plate
-        self.momentum.reset(points)
         return FrameResult(fin.frame, points, uv, none.copy(), np.zeros(len(points)))
 
 
