@@ -30,7 +30,7 @@ from conftest import BODY, CAMERA, FIRST_FRAME, LAST_FRAME, REFERENCE, SHOT_PARA
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdValidation, Vt
 
 from usdskin import __version__
-from usdskin.config import TrackingConfig
+from usdskin.config import TrackingConfig, settings
 from usdskin.flow import get_backend
 from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
@@ -43,8 +43,8 @@ GOLDEN = "finger_nodrift"
 POINTS_ATOL = 1e-3
 #: Golden visibility: at most this fraction of (frame, vertex) flags may flip.
 VISIBLE_FLIPS = 0.01
-SETTINGS = ("flow", "lambda", "driftCorrection", "bodyMap", "eq5Solver", "correctionIterations",
-            "prediction", "correction", "smoothness", "frameRange", "textureSource", "version",
+#: Every setting the table of settings records (usdskin.config), and what the writer adds.
+SETTINGS = (*(s.prop for _, s in settings() if s.recorded), "frameRange", "textureSource", "version",
             "plates", "texture")
 
 
@@ -189,17 +189,13 @@ def test_every_setting_is_recorded(tracked: Tracked, out: Usd.Stage, shot_stage:
     # the values used: the request's authored values over the schema fallbacks
     ref = shot_stage.GetPrimAtPath(REFERENCE)
     cfg = TrackingConfig()
-    expected = dict(flow=cfg.flow, bodyMap=cfg.body_map, driftCorrection=cfg.drift_correction,
-                    eq5Solver=cfg.eq5_solver, correctionIterations=cfg.correction_iterations,
-                    prediction=cfg.prediction, correction=cfg.correction)
-    for name in expected:
-        a = ref.GetAttribute(f"skinTracking:{name}")
-        if a and a.HasAuthoredValue():
-            expected[name] = a.Get()
-    for name, value in expected.items():
-        assert prim.GetAttribute(f"skinTracking:{name}").Get() == value, name
-    assert prim.GetAttribute("skinTracking:lambda").Get() == pytest.approx(
-        ref.GetAttribute("skinTracking:lambda").Get())
+    for f, s in settings():  # every recorded setting: the request's authored value, else the default
+        if not s.recorded or f.name == "flow_scale":  # the flow scale is recorded as chosen (below)
+            continue
+        a = ref.GetAttribute(f"skinTracking:{s.prop}")
+        value = a.Get() if a and a.HasAuthoredValue() else getattr(cfg, f.name)
+        got = prim.GetAttribute(f"skinTracking:{s.prop}").Get()
+        assert got == (pytest.approx(value) if isinstance(value, float) else value), s.name
     assert prim.GetAttribute("skinTracking:smoothness").Get() == pytest.approx(cfg.smoothness)
     assert prim.GetAttribute("skinTracking:frameRange").Get() == Gf.Vec2i(FIRST_FRAME, LAST_FRAME)
     assert prim.GetAttribute("skinTracking:textureSource").Get() == "attribute"
