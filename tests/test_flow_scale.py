@@ -96,7 +96,7 @@ def test_the_command_line_takes_auto_and_refuses_a_word(cli, tracked, tmp_path):
     assert r.code == EXIT_OK, r.err
     assert _recorded(out) == 1.0
     r = cli.inproc("track", tracked.shot.shot, "-o", str(tmp_path / "x.usda"), "--set", "flow_scale=half")
-    assert r.code == EXIT_USAGE and "flow scale must be 'auto' or a number" in r.err
+    assert r.code == EXIT_USAGE and "flow_scale: 'half' is not auto or a number" in r.err
     assert len(r.err.strip().splitlines()) == 1
 
 

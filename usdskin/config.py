@@ -117,7 +117,10 @@ class Setting:
                 a, b = t.split(":")
                 return int(a), int(b)
         except ValueError:
-            raise UsageError(f"--set {self.name}: {text!r} is not {_KINDS[self.usd_type]}") from None
+            kind = _KINDS[self.usd_type]
+            if self.name in ("flow_scale", "clip_frames"):
+                kind = f"auto or {kind}"
+            raise UsageError(f"--set {self.name}: {text!r} is not {kind}") from None
         return t
 
     def check(self, value: object) -> None:
