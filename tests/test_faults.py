@@ -494,7 +494,7 @@ def test_a_full_disk_is_no_space_left_on_device(full_disk_copy: ShotCopy, tmp_pa
     out = disk / "out.usda"
     script = (f"mount -t tmpfs -o size=48k tmpfs {shlex.quote(str(disk))} && "
               f"{shlex.quote(script_path())} track {shlex.quote(c.shot)} -o {shlex.quote(str(out))} "
-              f"--checkpoint-every 2 -q; echo \"exit $?\"; ls -A {shlex.quote(str(disk))}")
+              f"--set checkpoint_every=2 -q; echo \"exit $?\"; ls -A {shlex.quote(str(disk))}")
     r = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=300,
                        check=False)
     assert r.stdout.splitlines() == ["exit 5"], (r.stdout, r.stderr)  # and nothing left on the disk
