@@ -10,7 +10,7 @@ subcommand, so a worker needs nothing but the installed package:
     worker's first task does not compile them one by one; with the ``KernelCache`` job
     parameter (a folder on shared storage) the cache is the farm's, compiled by the first
     worker of the first job and only loaded by every later one.
-``Vectors`` (only with ``--prediction flow``)
+``Vectors`` (only with ``--set prediction=flow``)
     one task per chunk: ``usdskin vectors SHOT --chunk A:B -o JOBDIR/WORK/vectors``, the
     predictive flow as EXR motion vectors that the Track tasks read.
 ``Track``
@@ -21,8 +21,10 @@ subcommand, so a worker needs nothing but the installed package:
     depends on ``Track``; one task per shot: ``usdskin assemble SHOT --clip-dir ... -o
     JOBDIR/WORK/WORK.skin.usda``.
 
-The tracking settings given to ``usdskin farm`` are written into both commands, so the
-chunks and the assemble step agree (the assemble step checks each clip's fingerprint).
+The tracking settings given to ``usdskin farm`` are resolved (the preset applied) and written
+into every command as ``--set NAME=VALUE`` (:func:`usdskin.config.to_assignments`), so the
+chunks and the assemble step track exactly as ``usdskin track`` would (the assemble step checks
+each clip's fingerprint).
 The template is validated with ``openjd-model`` before anything is written; the bundle is
 written into a temporary folder and renamed into place.
 """
