@@ -243,7 +243,7 @@ def test_the_format_is_plain_data(copy: str) -> None:
         assert z["frames"].tolist() == [1004, 1005, 1006] and z["stats"].shape == (3, 3)
         assert np.all((z["confidence"] >= 0) & (z["confidence"] <= 1))
     with np.load(os.path.join(folder, "r0-state-1006.npz"), allow_pickle=False) as z:
-        assert sorted(z.files) == ["anchor_bary", "anchor_tri", "uv", "visible"]
+        assert sorted(z.files) == ["anchor_bary", "anchor_tri", "last_agreement", "uv", "visible"]
         tracked = len(z["uv"])  # the reference's vertices first, then the refined skin's
         assert tracked > n and z["uv"].shape == (tracked, 2) and z["anchor_bary"].shape == (tracked, 3)
 
@@ -267,7 +267,8 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     rebuilt = {"config", "skin", "texture", "flow", "times", "eq5_solver", "_laplacian", "_registrar",
                "_reduced_texture", "constraint", "_prev_plate"}
     rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
-    saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS}
+    rebuilt |= {"plate_motion"}  # its OpenCV solvers, made again; nothing carried between frames
+    saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS} | {"last_agreement"}  # export_state's 0-d array
     unknown = set(vars(tracker)) - rebuilt - saved
     assert not unknown, (f"SkinTracker has new state {sorted(unknown)}: save it in export_state/import_state "
                          "(and usdskin.checkpoint) or list it here as rebuilt on resume")

@@ -33,7 +33,9 @@ correction in pixels, fraction of vertices tracked) and ``flags (K,)`` int8 (0 a
 frame, 1 flagged, 2 flagged and fell back to the body). A state holds the arrays of
 :meth:`usdskin.tracker.SkinTracker.export_state` (``uv``, ``visible``, ``anchor_tri``,
 ``anchor_bary``), one row per vertex the tracker works on (the reference's first, then those of
-:mod:`usdskin.refine`); the previous plate is read again from disk.
+:mod:`usdskin.refine`), and ``last_agreement`` (0-d float64, NaN while unknown: the plate-motion
+start's gate; a state without it resumes with the gate open); the previous plate is read again
+from disk.
 
 The fingerprint is the shot's path and the SHA-256 of every layer file the stage uses,
 the output path and ``--no-sublayer``, and for every request its prim, resolved
@@ -327,7 +329,7 @@ class Checkpoint:
             self.damaged(f"{p.prim}: previous plate frame {_short(prev)} was not tracked")
         if isinstance(reference, bool) or not isinstance(reference, (int, float)) or not -1 <= reference <= 1:
             self.damaged(f"{p.prim}: reference agreement {_short(reference)} is not a number in [-1, 1]")
-        state = self._npz(st, _STATE_SPEC, _STATE_KEYS)
+        state = self._npz(st, _STATE_SPEC, _STATE_KEYS, _OPTIONAL_STATE_KEYS)
         rows = len(state["uv"])
         if rows < p.vertices:
             self.damaged(f"{st['file']}: tracker state of {rows} vertices, the reference has {p.vertices}")
@@ -438,7 +440,8 @@ class Checkpoint:
             if p.state is not None and 0 < p.done < len(p.frames):
                 name = f"r{i}-state-{p.frames[p.done - 1]}.npz"
                 written.append(name)
-                digest = self._write_npz(name, {k: p.state[k] for k in _STATE_KEYS})
+                digest = self._write_npz(name, {k: p.state[k] for k in _STATE_KEYS + _OPTIONAL_STATE_KEYS
+                                                if k in p.state})
                 entry["state"] = {"file": name, "sha256": digest, "prev_plate_frame": p.prev_plate_frame,
                                   "reference": float(p.reference)}
             if p.done:
@@ -519,8 +522,10 @@ _SAFE_NAME = re.compile(r"r\d+-(frames-\d+-\d+|state-\d+)\.npz")
 #: tracker works on, the same in every array of a state; ints in a shape are exact).
 _STATE_SPEC: dict[str, tuple[tuple, str]] = {
     "uv": (("N", 2), "f"), "visible": (("N",), "b"), "anchor_tri": (("N",), "iu"),
-    "anchor_bary": (("N", 3), "f"),
+    "anchor_bary": (("N", 3), "f"), "last_agreement": ((), "f"),
 }
+#: State a checkpoint may hold (the tracker continues without it: its plate-motion check runs).
+_OPTIONAL_STATE_KEYS = ("last_agreement",)
 
 
 def _chunk_spec(frames: int, vertices: int) -> dict[str, tuple[tuple, str]]:

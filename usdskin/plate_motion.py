@@ -23,8 +23,10 @@ against the truth's own ``u_{t-1}`` and ``u_t``):
 Restricting the flow to the skin's outline (the background mid-grey) measured worse on the
 blink (0.68 px worst frame against 0.42), so the crop is flowed whole.
 
-The flow costs more than a frame's registration, so it runs only where it is needed: a cheap
-check (DIS ``ultrafast``, forward and backward, the same images) counts the tracked vertices
+The flow costs more than a frame's registration, so it runs only where it is needed: the tracker
+asks for it only where the body's start has :func:`lost` the skin (its first registration agrees
+with the plate clearly worse than the last frame did); then a cheap check (DIS ``ultrafast``,
+forward and backward, the same images) counts the tracked vertices
 whose confirmed motion lands farther than :data:`CAPTURE_PX` from the prediction, and only past
 :data:`TRIGGER_SHARE` of them is the full flow computed (and must say the same). The start then
 moves from the prediction to the flow's only where the two disagree by more than
@@ -43,10 +45,10 @@ from .drift_correction import masked_normalize
 from .flow.sampling import sample_bilinear
 
 #: The registration's reach, pixels: a vertex whose plate motion is farther than this from the
-#: prediction is beyond what the registration finds from that start (from the body it follows
-#: ``finger-far``'s 4.6 px a frame; triggered at 3 px there, the second start cost time and,
-#: kept on a few frames, 0.29 -> 0.34 px at the last frame).
-CAPTURE_PX = 5.0
+#: prediction is beyond what the registration finds from that start (asked only where the body's
+#: start :func:`lost` the skin; at 5 px the ultrafast check missed the small blink's first 12 px
+#: frame, and the lid was lost: 21.7 px).
+CAPTURE_PX = 3.0
 #: The full flow runs when more than this share of the tracked vertices is beyond the reach.
 TRIGGER_SHARE = 0.01
 #: Forward and backward flow agreeing within this many pixels: the flow is trusted there.

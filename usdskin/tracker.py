@@ -383,7 +383,8 @@ class SkinTracker:
 
         ``uv (N, 2)`` pixels ``u_{t-1}``; ``visible (N,)`` bool; ``anchor_tri (N,)``
         body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
-        body-surface coordinates. The previous plate is not included: it is a plate on
+        body-surface coordinates; ``last_agreement`` (0-d, NaN while unknown) the last
+        registered frame's fit agreement. The previous plate is not included: it is a plate on
         disk (:meth:`previous_plate` gives it).
         """
         assert self._uv is not None, "call start() first"
@@ -392,6 +393,8 @@ class SkinTracker:
             "visible": np.array(self._visible),
             "anchor_tri": np.array(self._anchor_tri),
             "anchor_bary": np.array(self._anchor_bary),
+            # 0-d, NaN while unknown: the plate-motion start's gate (plate_motion.lost)
+            "last_agreement": np.array(np.nan if self.last_agreement is None else self.last_agreement),
         }
 
     def import_state(self, state: dict[str, np.ndarray], prev_plate: np.ndarray) -> None:
@@ -409,6 +412,8 @@ class SkinTracker:
         self._visible = np.array(state["visible"], bool)
         self._anchor_tri = np.array(state["anchor_tri"])
         self._anchor_bary = np.array(state["anchor_bary"])
+        agreement = float(state["last_agreement"]) if "last_agreement" in state else np.nan
+        self.last_agreement = agreement if np.isfinite(agreement) else None
         self._prev_plate = prev_plate
 
     def previous_plate(self) -> np.ndarray:
