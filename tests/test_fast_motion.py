@@ -144,7 +144,7 @@ def test_a_fast_blink_is_followed_and_the_lid_opens_where_it_was(tmp_path):
     frames). A start from the body alone loses it (measured: worst frame 21.7 px against the
     baseline's 24.2); the plate's own motion as a second start (usdskin/plate_motion.py) and a
     lift that lets the skin slide into the socket follow it down and back up (measured: worst
-    frame 0.28 px, last 0.28)."""
+    frame 0.42 px, last 0.40)."""
     from usdskin.evaluation import evaluate_layer
     from usdskin.pipeline import track_shot
 

@@ -46,9 +46,10 @@ from .flow.sampling import sample_bilinear
 
 #: The registration's reach, pixels: a vertex whose plate motion is farther than this from the
 #: prediction is beyond what the registration finds from that start (asked only where the body's
-#: start :func:`lost` the skin; at 5 px the ultrafast check missed the small blink's first 12 px
-#: frame, and the lid was lost: 21.7 px).
-CAPTURE_PX = 3.0
+#: start :func:`lost` the skin). Measured: at 5 px the check missed the small blink's first 12 px
+#: frame and the lid was lost (21.7 px); at 3 px ``finger-far`` kept the flow's start on frames
+#: where it was worse (last frame 0.289 -> 0.344 px, ∞ 0.37 -> 0.89 mm); at 4 px neither.
+CAPTURE_PX = 4.0
 #: The full flow runs when more than this share of the tracked vertices is beyond the reach.
 TRIGGER_SHARE = 0.01
 #: Forward and backward flow agreeing within this many pixels: the flow is trusted there.
