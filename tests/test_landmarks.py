@@ -13,10 +13,12 @@ import os
 import shutil
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
-from pxr import Usd, Vt
+from pxr import Gf, Sdf, Usd, Vt
 
 from usdskin.body_surface import BodySurface
+from usdskin.colour import interop_id
 from usdskin.errors import MediaError, ShotError, UsageError
 from usdskin.image_io import read_grey
 from usdskin.landmarks import annotations as ann_mod
@@ -24,9 +26,10 @@ from usdskin.landmarks.commands import parse_range, train
 from usdskin.landmarks.constraint import MarginConstraint, graph_falloff
 from usdskin.landmarks.features import crop_features
 from usdskin.landmarks.model import LandmarkModel, TrainSettings
+from usdskin.lens import PINHOLE, pinhole_matrix
 from usdskin.pipeline import track_shot
 from usdskin.plates import frame_path
-from usdskin.shot_reader import ShotReader
+from usdskin.shot_reader import ShotReader, find_requests
 from usdskin.synthetic import make_shot
 from usdskin.synthetic.eyelid_margins import LASH_HALF_BAND, margin_y
 from usdskin.tracker import FrameInput, body_coordinates
@@ -213,6 +216,75 @@ def test_bad_input_to_the_landmarks_commands(cli, model, annotated, plates, tmp_
     assert script.code == 2 and "fewer than 30 folds" in script.message
     with pytest.raises(UsageError):
         parse_range("1010-1001")
+
+
+def _retag(path: str, space: str) -> None:
+    """Rewrite plate ``path`` with its ``oiio:ColorSpace`` tag naming ``space`` (an EXR holds
+    the space's interop ID there)."""
+    buf = oiio.ImageBuf(path)
+    assert buf.read(force=True), buf.geterror()
+    for name in ("oiio:ColorSpace", "colorInteropID"):  # the header OIIO writes the tag as
+        buf.specmod().attribute(name, space)
+    tmp = path + ".tmp.exr"
+    assert buf.write(tmp), buf.geterror()
+    os.replace(tmp, path)
+
+
+def _author_lens(shot: str, k1: float) -> None:
+    """A barrel calibration on the shot's camera that agrees with its lens attributes."""
+    reader = ShotReader(shot)
+    req = reader.read_request(find_requests(reader.stage, shot)[0])
+    k = pinhole_matrix(reader.camera(req.camera_path, req.frames[0], req.plates.first_size()))
+    layer = Sdf.Layer.FindOrOpen(shot)
+    stage = Usd.Stage.Open(layer)
+    cam = stage.GetPrimAtPath(req.camera_path)
+    ns = "omni:lensdistortion"
+    cam.CreateAttribute(f"{ns}:model", Sdf.ValueTypeNames.Token).Set(PINHOLE)
+    for name, value in (("fx", k[0, 0]), ("fy", k[1, 1]), ("cx", k[0, 2]), ("cy", k[1, 2]), ("k1", k1)):
+        cam.CreateAttribute(f"{ns}:{PINHOLE}:{name}", Sdf.ValueTypeNames.Float).Set(float(value))
+    cam.CreateAttribute(f"{ns}:{PINHOLE}:imageSize", Sdf.ValueTypeNames.Int2).Set(
+        Gf.Vec2i(*req.plates.first_size()))
+    assert layer.Save()
+
+
+def test_the_commands_read_plates_as_the_tracker_does(cli, eye, annotated, model, tmp_path):
+    """``--plates`` reads what ``usdskin track`` reads: a plate pattern in its first plate's
+    tagged colour space, a shot layer through its camera's lens as well; the model is
+    trained and predicts on those plates, not on the files' raw pixels."""
+    copy = tmp_path / "shot"
+    shutil.copytree(os.path.dirname(eye.shot), copy)
+    shot = str(copy / "shot.usda")
+    pattern = str(copy / "plates" / "eye-long.####.exr")
+    for f in range(1001, 1001 + EYE["frames"]):
+        _retag(frame_path(pattern, f), interop_id("ACEScct"))
+    _author_lens(shot, -1.0)
+    reader = ShotReader(shot)
+    req = reader.read_request(find_requests(reader.stage, shot)[0])
+    assert req.plates.space.name == "ACEScct" and req.plates.lens is not None
+    m = LandmarkModel.load(model[0])
+    todo = range(1010, 1014)
+
+    def predicted(plates: str) -> np.ndarray:
+        out = tmp_path / "pred.json"
+        run = cli.inproc("landmarks", "predict", model[0], "--plates", plates, "--frames", "1010-1013",
+                         "-o", out)
+        assert run.code == 0, run.err
+        return ann_mod.load(str(out)).points["eye"]
+
+    tracked = np.stack([m.predict(req.plates.read(f))["eye"] for f in todo])
+    graded = np.stack([m.predict(req.plates.read_original(f))["eye"] for f in todo])
+    raw = np.stack([m.predict(read_grey(frame_path(pattern, f)))["eye"] for f in todo])
+    # both change what the model sees, by far more than the JSON rounding (1e-4 px)
+    assert np.abs(tracked - graded).max() > 0.02 and np.abs(graded - raw).max() > 0.02
+    np.testing.assert_allclose(predicted(shot), tracked, atol=1e-3)
+    np.testing.assert_allclose(predicted(pattern), graded, atol=1e-3)  # a pattern has no lens
+    out = tmp_path / "m.npz"
+    run = cli.inproc("landmarks", "train", annotated, "--plates", shot, "-o", out, "--pca-dims", 5,
+                     "--feature-width", 16, "--iterations", 50, "--restarts", 1, "--folds", 3)
+    assert run.code == 0, run.err
+    ann = ann_mod.load(annotated)
+    mean = np.mean([crop_features(req.plates.read(f), ann.eyes[0].crop, 16) for f in ann.frames], axis=0)
+    np.testing.assert_allclose(LandmarkModel.load(str(out)).regressors[0].mean, mean, atol=1e-5)
 
 
 # ------------------------------------------------------------------ track-time constraint

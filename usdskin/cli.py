@@ -194,12 +194,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_LANDMARK_PLATES = ("the shot layer (its plates as `usdskin track` reads them: colour space, lens) "
+                    "or a plate path with a frame token (####)")
+
+
 def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
     lm = sub.add_parser("landmarks", help="eyelid margins: train, predict, annotate from truth, score")
     ls = lm.add_subparsers(dest="landmarks_command", metavar="ACTION", parser_class=_Parser, required=True)
     tr = ls.add_parser("train", help="cross-validate and train the margin regressor (PCA + network)")
     tr.add_argument("annotations", help="annotation JSON (docs/landmarks.md)")
-    tr.add_argument("--plates", required=True, metavar="PATTERN", help="plate path with a frame token (####)")
+    tr.add_argument("--plates", required=True, metavar="PLATES", help=_LANDMARK_PLATES)
     tr.add_argument("-o", "--output", required=True, metavar="MODEL", help="model file to write (.npz)")
     tr.add_argument("--pca-dims", type=int, default=110, metavar="K", help="PCA dimensions (default 110)")
     tr.add_argument("--hidden", type=int, default=5, metavar="N", help="hidden neurons (default 5)")
@@ -215,7 +219,7 @@ def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--unlabelled-every", type=int, default=1, metavar="N", help="every N-th of them")
     pr = ls.add_parser("predict", help="predict the margins of a frame range, as annotation JSON")
     pr.add_argument("model", help="a model file written by `usdskin landmarks train`")
-    pr.add_argument("--plates", required=True, metavar="PATTERN", help="plate path with a frame token (####)")
+    pr.add_argument("--plates", required=True, metavar="PLATES", help=_LANDMARK_PLATES)
     pr.add_argument("--frames", required=True, metavar="A-B", help="first and last frame, inclusive")
     pr.add_argument("-o", "--output", required=True, metavar="OUT.json")
     an = ls.add_parser("annotate", help="an annotation set from a synthetic eye scene's truth folder")

@@ -24,11 +24,12 @@ from pxr import Pcp, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdUtils
 from .camera import PinholeCamera
 from .colour import ColourSpace, plate_space, texture_space
 from .config import AUTO_FLOW_SCALE, TrackingConfig
-from .errors import MediaError, ShotError
+from .errors import MediaError, ShotError, UsageError
 from .image_io import data_size, read_data
 from .lens import COEFFICIENTS, FISHEYE, PINHOLE, STMAP, Calibration, LensMap, PlateLens, lens_disagreement
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
 from .plates import PlateSequence, frame_path, frame_tokens, has_frame_token
+from .schema import ensure_schema_registered
 from .skinned_body import SkinnedBody, check_deformers
 
 API = "SkinTrackingAPI"
@@ -144,6 +145,32 @@ def find_requests(stage: Usd.Stage, shot: str, prim_paths: list[str] | None = No
     return prims
 
 
+def plates_as_tracked(source: str, frames: list[int]) -> PlateSequence:
+    """The plates of ``frames`` as ``usdskin track`` sees them, for the commands that read
+    plates beside it (``usdskin landmarks``).
+
+    ``source`` is a shot layer: its requests' plates, read with their colour space and lens
+    (:meth:`ShotReader.tracked_plates`; every request must read the same plates), or a plate
+    path with a frame token: those files, their colour space from the first plate's
+    ``oiio:ColorSpace`` else the format rule (as for a request that names none), no lens.
+    """
+    if Sdf.FileFormat.FindByExtension(source) is None:
+        seq = PlateSequence(os.path.abspath(source), frames)
+        seq.space = plate_space(None, seq.path(frames[0]), source)
+        return seq
+    ensure_schema_registered()
+    reader = ShotReader(source)
+    seqs = [(str(p.GetPath()), reader.request_plates(p, frames)) for p in find_requests(reader.stage, source)]
+    (first, seq), rest = seqs[0], seqs[1:]
+    for other, s in rest:
+        if (s.path(frames[0]), s.space, s.lens and s.lens.record) != (
+                seq.path(frames[0]), seq.space, seq.lens and seq.lens.record):
+            raise UsageError(f"{source}: requests {first} and {other} read different plates "
+                             f"({seq.path(frames[0])}, {s.path(frames[0])}): name a shot whose requests "
+                             "share their plates, or the plates themselves")
+    return seq
+
+
 @dataclass(frozen=True)
 class Asset:
     """An asset path as authored, and where it points on disk (anchored to its layer)."""
@@ -212,9 +239,7 @@ class ShotReader:
             )
         skin = self._skin(prim, frames[0], where)
         body_tris, body_n = self._body_topology(body, frames)
-        plates, plates_asset = self._plates(prim, camera, frames, where)
-        lens, stmap = self._lens(prim, str(camera.GetPath()), frames, plates, where)
-        plates = plates.with_lens(lens)
+        plates, plates_asset, stmap = self.tracked_plates(prim, camera, frames, where)
         # an automatic flow scale is chosen, and recorded, from the first plate's header
         chosen = config.flow_scale == AUTO_FLOW_SCALE
         if chosen:
@@ -401,6 +426,22 @@ class ShotReader:
         return tri.triangles, len(first)
 
     # ---------------------------------------------------------------- assets
+    def tracked_plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str
+                       ) -> tuple[PlateSequence, Asset | None, Asset | None]:
+        """The plates of ``frames`` as the tracker sees them: their files, colour space and
+        lens (what ``track``, ``preview``, ``vectors`` and ``landmarks`` read), with the plates'
+        asset and the STMap's (``skinTracking:undistortMap``) when they are authored."""
+        plates, asset = self._plates(prim, camera, frames, where)
+        lens, stmap = self._lens(prim, str(camera.GetPath()), frames, plates, where)
+        return plates.with_lens(lens), asset, stmap
+
+    def request_plates(self, prim: Usd.Prim, frames: list[int]) -> PlateSequence:
+        """The plates of request ``prim`` at ``frames`` (any frames, not only its range), as
+        :meth:`tracked_plates` reads them."""
+        where = f"{self.path}: {prim.GetPath()}"
+        camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
+        return self.tracked_plates(prim, camera, frames, where)[0]
+
     def _plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
         seq, asset = self._plate_files(prim, camera, frames, where)
         space = prim.GetAttribute("skinTracking:platesColorSpace")
@@ -780,9 +821,7 @@ class ResultReader(ShotReader):
             edges = np.sort(np.stack([indices, indices[nxt]], axis=1), axis=1)
             camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
             body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
-            plates, _ = self._plates(prim, camera, frames, where)
-            lens, _ = self._lens(prim, str(camera.GetPath()), frames, plates, where)
-            plates = plates.with_lens(lens)
+            plates, _, _ = self.tracked_plates(prim, camera, frames, where)
             body_tris, _ = self._body_topology(body, frames)
             out.append(
                 TrackedResult(

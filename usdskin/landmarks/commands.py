@@ -1,8 +1,10 @@
 """What ``usdskin landmarks train / predict / annotate`` do; the CLI only parses arguments.
 
-Plates are read through :class:`usdskin.plates.PlateSequence` (OpenImageIO, the
-tracker's own grey conversion), so the features of training, prediction and tracking
-are the same. A plate pattern holds a frame token (``####``, ``%04d``, ``$F4``).
+Plates are read as ``usdskin track`` sees them (:func:`usdskin.shot_reader.plates_as_tracked`:
+OpenImageIO, the plates' colour space through OCIO, the tracker's grey conversion, and
+with a shot layer its lens), so the features of training, prediction and tracking are
+the same. ``--plates`` is the shot layer, or a plate pattern with a frame token
+(``####``, ``%04d``, ``$F4``).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..plates import PlateSequence
+from ..shot_reader import plates_as_tracked
 from .annotations import Annotations, Eye, from_truth, load
 from .features import crop_features
 from .model import EyeRegressor, LandmarkModel, TrainSettings, cross_validate
@@ -61,14 +64,14 @@ def train(annotations: str, plates: str, output: str, settings: TrainSettings,
                          f"{settings.folds} folds")
     if unlabelled_every < 1:
         raise UsageError(f"--unlabelled-every must be >= 1, got {unlabelled_every}")
-    seq = PlateSequence(os.path.abspath(plates), list(ann.frames))
+    seq = plates_as_tracked(plates, list(ann.frames))
     _check_size(seq, ann.frames[0], ann.image_size, annotations)
     x = _features(seq, list(ann.frames), ann.eyes, settings.feature_width)
     extra: list[np.ndarray | None] = [None] * len(ann.eyes)
     if unlabelled is not None:
         more = [f for f in range(unlabelled[0], unlabelled[1] + 1, unlabelled_every) if f not in ann.frames]
         if more:
-            seq_u = PlateSequence(os.path.abspath(plates), more)
+            seq_u = plates_as_tracked(plates, more)
             extra = list(_features(seq_u, more, ann.eyes, settings.feature_width))
     regs = []
     summary = {}
@@ -105,7 +108,7 @@ def predict(model_path: str, plates: str, frames: tuple[int, int], output: str,
     """Predict the control points of every frame in ``frames`` and write them as JSON."""
     model = LandmarkModel.load(model_path)
     todo = list(range(frames[0], frames[1] + 1))
-    seq = PlateSequence(os.path.abspath(plates), todo)
+    seq = plates_as_tracked(plates, todo)
     seq.check()  # every plate exists before any is predicted
     points: dict[str, list[np.ndarray]] = {e.name: [] for e in model.eyes}
     for f in todo:
