@@ -28,7 +28,6 @@ from pxr import Gf, Sdf, Usd
 from test_cli import ShotCopy, assert_one_line_error
 
 from usdskin.camera import PinholeCamera
-from usdskin.checkpoint import file_stat
 from usdskin.errors import EXIT_MEDIA, EXIT_SHOT
 from usdskin.evaluation import evaluate
 from usdskin.flow.cache import CachedFlow, vectors_path
@@ -358,7 +357,7 @@ def test_vectors_are_in_plate_pixels_and_read_back_undistorted(barrel, tmp_path)
     inner = (slice(8, -8), slice(8, -8))
     assert np.abs(written - flow)[inner].max() > 0.3  # plate pixels, not the undistorted image's
 
-    cached = CachedFlow(backend, folder, req.frames, lambda f: file_stat(req.plates.path(f)), req.plates.lens)
+    cached = CachedFlow(backend, folder, req.frames, req.plates.identity, req.plates.lens)
     cached.bind(1002, a)
     cached.bind(1003, b)
     back = cached.compute(a, b)
@@ -366,6 +365,43 @@ def test_vectors_are_in_plate_pixels_and_read_back_undistorted(barrel, tmp_path)
     err = np.abs(back - flow)[inner]
     # resampled twice (bilinear): exact where the flow is smooth, a little off at its edges
     assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05, (np.median(err), np.percentile(err, 95))
+
+
+def test_a_changed_lens_or_plate_space_invalidates_the_cached_vectors(barrel, tmp_path) -> None:
+    """The cached vectors are the flow between the plates as the tracker reads them: a new
+    STMap file, another calibration or another plate colour space computes them again."""
+    shot = _copy(barrel, tmp_path)
+    folder = str(tmp_path / "vectors")
+    n = PARAMS["frames"]
+    assert shot_vectors(shot, folder) == (n, 0)
+    assert shot_vectors(shot, folder) == (0, n)  # nothing changed: every entry reused
+    stmap = os.path.join(os.path.dirname(shot), "lens", "finger-flexing_stmap.exr")
+    buf = oiio.ImageBuf(stmap)
+    st = buf.get_pixels(oiio.FLOAT)
+    out = oiio.ImageOutput.create(stmap)  # the same path, a lens a little stronger towards the edge
+    out.open(stmap, buf.spec())
+    out.write_image(np.ascontiguousarray((st - 0.5) * 1.002 + 0.5, np.float32))
+    out.close()
+    assert shot_vectors(shot, folder) == (n, 0)
+    _strip_lens(shot)  # the calibration on the camera now gives the lens
+    assert shot_vectors(shot, folder) == (n, 0)
+    assert shot_vectors(shot, folder) == (0, n)
+    c = ShotCopy(os.path.dirname(os.path.dirname(shot)))
+    c.edit(_set("k1", K1 * 0.98))
+    assert shot_vectors(shot, folder) == (n, 0)
+    c.edit(lambda stage: stage.GetPrimAtPath(SKIN).CreateAttribute(
+        "skinTracking:platesColorSpace", Sdf.ValueTypeNames.String, False, Sdf.VariabilityUniform
+    ).Set("ACEScct"))
+    assert shot_vectors(shot, folder) == (n, 0)
+    reader = ResultReader(shot)
+    req = reader.read_request(reader.stage.GetPrimAtPath(SKIN))
+    backend = flow_backend(req.config)
+    cached = CachedFlow(backend, folder, req.frames, req.plates.identity, req.plates.lens)
+    a, b = req.plates.read(1002), req.plates.read(1003)
+    cached.bind(1002, a)
+    cached.bind(1003, b)
+    cached.compute(a, b)
+    assert cached.hits == 1  # the tracker reads what the last run wrote
 
 
 # ------------------------------------------------------------------ part three: bad input

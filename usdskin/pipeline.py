@@ -19,7 +19,6 @@ from .checkpoint import (
     CheckpointError,
     FrameRecord,
     RequestProgress,
-    file_stat,
 )
 from .clips import (
     ClipStream,
@@ -225,7 +224,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
     backend = flow_backend(cfg)
     cache = None
     if vectors is not None and cfg.prediction == "flow" and backend.dense:
-        cache = backend = CachedFlow(backend, vectors, req.frames, lambda f: file_stat(req.plates.path(f)),
+        cache = backend = CachedFlow(backend, vectors, req.frames, req.plates.identity,
                                      req.plates.lens)
     elif vectors is not None:
         log.info("%s: the motion-vector cache serves only the flow predictor of a dense backend; "
@@ -511,7 +510,7 @@ def shot_vectors(
         req.plates.check()
         wanted = req.frames if chunk is None else chunk_frames(req, chunk)
         d, r = compute_vectors(backend, req.frames, req.plates.read,
-                               lambda f, req=req: file_stat(req.plates.path(f)), folder, wanted,
+                               req.plates.identity, folder, wanted,
                                req.plates.lens)
         done, reused = done + d, reused + r
     return done, reused

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .checkpoint import file_stat
 from .errors import MediaError
 from .image_io import image_size, read_grey
 from .lens import PlateLens
@@ -117,6 +118,17 @@ class PlateSequence:
                 )
         assert size is not None
         return size
+
+    def identity(self, frame: int) -> list[object]:
+        """What the plate of ``frame`` reads as depends on, JSON-ready: the file's size and
+        mtime, the colour space and the lens of the frame (the STMap file's size and mtime
+        too). What is cached from the plates (motion vectors) is keyed on it, so a changed
+        calibration, map or colour space is computed again, not trusted."""
+        lens: object = None
+        if self.lens is not None:
+            key = self.lens.lenses[frame]
+            lens = [key, file_stat(key)] if isinstance(key, str) else repr(key)
+        return [file_stat(self.path(frame)), repr(self.space) if self.space is not None else None, lens]
 
     def read(self, frame: int) -> np.ndarray:
         """Display-encoded grey plate ``(H, W)`` float32, undistorted when there is a lens."""

@@ -15,8 +15,10 @@ like Nuke's motion vectors (``VectorGenerator``, SmartVectors), in plate pixels:
 
 ``u`` grows to the right; ``v`` grows **up**, as in Nuke, so ``v = -dv`` of usdskin's flow
 convention (:mod:`usdskin.flow.base`, ``v`` down). Metadata ``usdskin:flow`` holds the
-backend and its parameters and ``usdskin:plates`` the size and mtime of the plates used;
-an entry whose metadata does not match the run is computed again, not trusted.
+backend and its parameters and ``usdskin:plates`` what the three plates used read as
+(:meth:`usdskin.plates.PlateSequence.identity`: each file's size and mtime, the colour
+space, the lens calibration or the STMap's file); an entry whose metadata does not match
+the run is computed again, not trusted.
 
 Plates shot through a distorting lens (:mod:`usdskin.lens`) are tracked undistorted; their
 vectors are still written on the plate's grid in plate pixels, so that they line up with
@@ -64,7 +66,8 @@ def compute_vectors(backend: FlowBackend, frames: list[int], read: Callable[[int
                     lens: PlateLens | None = None) -> tuple[int, int]:
     """Write the cache entries of ``wanted`` frames (of the shot's ``frames``); returns
     ``(computed, reused)``. ``read(f)`` gives the grey plate (undistorted through ``lens``
-    when there is one: the flow is then mapped to plate pixels), ``stat(f)`` its file stat."""
+    when there is one: the flow is then mapped to plate pixels), ``stat(f)`` what it reads as
+    (:meth:`usdskin.plates.PlateSequence.identity`)."""
     os.makedirs(folder, exist_ok=True)
     key = flow_key(backend)
     done = reused = 0
@@ -105,7 +108,7 @@ class CachedFlow(FlowBackend):
 
     The pipeline :meth:`bind`\\ s each plate array to its frame; :meth:`compute` between the
     plates of two neighbouring frames reads the entry (checked against the backend and
-    the plates' stats), anything else (a synthesized image, a missing entry) is computed
+    what the plates read as), anything else (a synthesized image, a missing entry) is computed
     by ``inner``. :attr:`hits` and :attr:`misses` count the answers. With a ``lens`` the
     entries (plate pixels) are mapped to the undistorted images the tracker works on.
     """
