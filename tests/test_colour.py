@@ -19,6 +19,7 @@ import OpenImageIO as oiio
 import pytest
 from conftest import REFERENCE, SHOT_PARAMS, TRACKED
 from pxr import Sdf, Usd, UsdGeom, UsdShade
+from test_cli import ShotCopy
 
 from usdskin import colour
 from usdskin.errors import ShotError, UsageError
@@ -202,12 +203,13 @@ def test_a_space_the_config_lacks_is_one_line_exit_3(where, name, shot, tmp_path
     layer = _copy(shot, tmp_path)
     _author(layer, where, name, "LogC9 (EI1600)")
     out = tmp_path / "out.usda"
+    before = ShotCopy(str(tmp_path)).snapshot()
     for run in cli.both("track", layer, "-o", out):
         assert run.code == 3, (run.how, run.err)
         assert len(run.err_lines) == 1, run.err
         assert where in run.message and name in run.message and "'LogC9 (EI1600)'" in run.message
         assert "ocio://studio-config" in run.message
-        assert not out.exists()
+        assert ShotCopy(str(tmp_path)).snapshot() == before, "a refused shot left or changed files"
 
 
 @pytest.mark.parametrize("content, word", [(None, "not found"), ("ocio_profile_version: [\n", "unreadable")])

@@ -28,7 +28,7 @@ from pxr import Gf, Sdf, Usd
 from test_cli import ShotCopy, assert_one_line_error
 
 from usdskin.camera import PinholeCamera
-from usdskin.errors import EXIT_MEDIA, EXIT_SHOT
+from usdskin.errors import EXIT_MEDIA, EXIT_SHOT, ShotError
 from usdskin.evaluation import evaluate
 from usdskin.flow.cache import CachedFlow, vectors_path
 from usdskin.image_io import read_channels, read_grey
@@ -231,6 +231,56 @@ def test_calibration_tracks_like_the_plain_shot_and_ignoring_it_does_not(barrel,
     ignored_out = os.path.join(os.path.dirname(shot), "ignored.usda")  # not the open output layer
     ignored = _px(track_shot(shot, ignored_out, clip_frames=0).output, barrel.truth)
     assert ignored > px + 0.1, (ignored, px)
+
+
+def test_an_stmap_sequence_gives_each_frame_its_map(barrel, tmp_path, cli: Cli) -> None:
+    """``skinTracking:undistortMap`` with a frame token: one map per frame (a zoom). Frame
+    1003's map is the identity, so that plate reads as the file is; the others read as
+    the single map does. A frame of the sequence that is missing is exit 4 naming it."""
+    shot = _copy(barrel, tmp_path)
+    lens = os.path.join(os.path.dirname(shot), "lens")
+    single = os.path.join(lens, "finger-flexing_stmap.exr")
+    w, h = PARAMS["width"], PARAMS["height"]
+    x, y = np.meshgrid((np.arange(w) + 0.5) / w, 1.0 - (np.arange(h) + 0.5) / h)
+    for f in range(1001, 1006):
+        path = os.path.join(lens, f"zoom.{f:04d}.exr")
+        if f != 1003:
+            shutil.copy(single, path)
+            continue
+        out = oiio.ImageOutput.create(path)
+        out.open(path, oiio.ImageSpec(w, h, 2, "float"))
+        out.write_image(np.stack([x, y], -1).astype(np.float32))
+        out.close()
+    c = ShotCopy(os.path.dirname(os.path.dirname(shot)))
+    c.edit(lambda stage: stage.GetPrimAtPath(SKIN).GetAttribute("skinTracking:undistortMap").Set(
+        Sdf.AssetPath("./lens/zoom.####.exr")))
+    reader = ResultReader(shot)
+    seq = reader.read_request(reader.stage.GetPrimAtPath(SKIN)).plates
+    assert np.abs(seq.read(1003) - seq.read_original(1003)).max() < 1e-5
+    assert np.abs(seq.read(1002) - seq.read_original(1002)).max() > 0.05
+    os.remove(os.path.join(lens, "zoom.1004.exr"))
+    before = c.snapshot()
+    run = cli.inproc("track", shot)
+    assert run.code == EXIT_MEDIA, run.err
+    assert_one_line_error([run], SKIN, "undistortMap of frame 1004", "zoom.1004.exr")
+    assert c.snapshot() == before
+
+
+@pytest.mark.parametrize("factor, refused", [(1.004, False), (0.996, False), (1.006, True), (0.994, True)])
+def test_the_calibration_may_be_half_a_percent_off_the_lens(barrel, tmp_path, factor, refused) -> None:
+    """fx 0.4 % off the focal length the camera's lens attributes give is read; 0.6 % off
+    is exit 3 naming both figures."""
+    shot = _copy(barrel, tmp_path)
+    _strip_lens(shot)
+    c = ShotCopy(os.path.dirname(os.path.dirname(shot)))
+    c.edit(lambda s: _set("fx", s.GetPrimAtPath(CAMERA).GetAttribute(f"{NS}:fx").Get() * factor)(s))
+    reader = ResultReader(shot)
+    if not refused:
+        assert reader.read_request(reader.stage.GetPrimAtPath(SKIN)).plates.lens is not None
+        return
+    with pytest.raises(ShotError, match=r"fx .* px but the camera's focal length and apertures give .* "
+                                        r"\(0\.60% apart, at most 0\.5%\)"):
+        reader.read_request(reader.stage.GetPrimAtPath(SKIN))
 
 
 def test_a_scaled_plate_uses_the_scaled_calibration(barrel, tmp_path) -> None:

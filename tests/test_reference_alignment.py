@@ -19,6 +19,7 @@ import shutil
 import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, Vt
+from test_cli import ShotCopy
 
 from usdskin.body_surface import BodySurface
 from usdskin.errors import ShotError, UsageError
@@ -159,11 +160,12 @@ def test_an_off_body_shot_tracks_like_the_on_body_shot(shots, tmp_path, caplog):
 def test_a_hopeless_reference_is_refused_with_its_distance(tmp_path, cli):
     far = make_shot(tmp_path / "far", **dict(SHOT, frames=2), reference_offset=(20.0, 30.0))
     out = tmp_path / "far.usda"
+    before = ShotCopy(str(tmp_path)).snapshot()
     for run in cli.both("track", far.shot, "-o", out):
         assert run.code == ShotError.exit_code, run.err
         assert "scene units off the body" in run.message and "too far to align" in run.message
-        assert "Traceback" not in run.err
-        assert not out.exists()
+        assert len(run.err_lines) == 1 and "Traceback" not in run.err
+        assert ShotCopy(str(tmp_path)).snapshot() == before, "a refused shot left or changed files"
 
 
 def _reshaped(shot: str, folder) -> str:
