@@ -154,7 +154,21 @@ def test_an_off_body_shot_tracks_like_the_on_body_shot(shots, tmp_path, caplog):
     assert record["residual"] <= record["tolerance"] and record["stages"] == "body, plate"
     assert record["plateAgreement"] > 0.5 and isinstance(record["plateKept"], bool)
     assert record["offBody"] * MM > 1.5
+    # the recorded transform (world space, p' = p M) takes the reference to where it lies on the body
+    ref_off, ref_on = _world_reference(off.shot), _world_reference(on.shot)
+    moved = np.c_[ref_off, np.ones(len(ref_off))] @ np.array(record["transform"])
+    d = np.linalg.norm(moved[:, :3] - ref_on, axis=1) * MM
+    assert np.sqrt(np.mean(d**2)) < 0.03 and d.max() < 0.15, (np.sqrt(np.mean(d**2)), d.max())
+    assert np.linalg.norm(ref_off - ref_on, axis=1).max() * MM > 1.5
     assert _prim(a.output, TRACKED).GetCustomDataByKey(ALIGNMENT_KEY) is None
+
+
+def _world_reference(shot: str) -> np.ndarray:
+    """The reference skin's points in world space, as authored in ``shot``."""
+    prim = _prim(shot, SKIN)
+    p = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64)
+    m = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
+    return p @ m[:3, :3] + m[3, :3]
 
 
 def test_a_hopeless_reference_is_refused_with_its_distance(tmp_path, cli):
