@@ -279,11 +279,7 @@ def test_motion_vectors_are_the_flow_and_are_read_back(tmp_path: Path) -> None:
     assert np.array_equal(ch["forward.u"], live[..., 0]) and np.array_equal(ch["forward.v"], -live[..., 1])
     assert json.loads(meta["usdskin:flow"])["name"] == "dis"
 
-    def stat(f: int) -> list[int]:
-        st = os.stat(plates.path(f))
-        return [st.st_size, st.st_mtime_ns]
-
-    cached = CachedFlow(dis, cache, list(range(1001, 1017)), stat)
+    cached = CachedFlow(dis, cache, list(range(1001, 1017)), plates.identity)  # what the entries are keyed on
     cached.bind(1004, a)
     cached.bind(1005, b)
     assert np.array_equal(cached.compute(a, b), live) and cached.hits == 1
