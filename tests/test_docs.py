@@ -23,7 +23,6 @@ CHECKED = ("docs", "usdskin", "tests", "benchmarks", "schemas", "studio_examples
 #: Files being rewritten elsewhere; each is added to the check once its rewrite lands.
 NOT_YET = frozenset({
     "docs/farm.md",
-    "docs/studio-shots.md",
     "usdskin/cli.py",
     "usdskin/config.py",
     "usdskin/shot_reader.py",
