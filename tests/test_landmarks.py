@@ -287,6 +287,24 @@ def test_the_commands_read_plates_as_the_tracker_does(cli, eye, annotated, model
     np.testing.assert_allclose(LandmarkModel.load(str(out)).regressors[0].mean, mean, atol=1e-5)
 
 
+def test_a_shot_the_tracker_refuses_is_refused_by_the_commands(cli, eye, model, tmp_path):
+    """The commands read the shot as ``usdskin track`` does, refusals included: a NaN
+    lens coefficient is the tracker's one line, exit 3, and no prediction is written."""
+    copy = tmp_path / "shot"
+    shutil.copytree(os.path.dirname(eye.shot), copy)
+    shot = str(copy / "shot.usda")
+    _author_lens(shot, float("nan"))
+    out = tmp_path / "pred.json"
+    runs = [cli.inproc("landmarks", "predict", model[0], "--plates", shot, "--frames", "1010-1011",
+                       "-o", out), cli.inproc("track", shot, "-o", tmp_path / "t.usda")]
+    assert [r.code for r in runs] == [ShotError.exit_code] * 2, runs[0].err
+    for run, frame in zip(runs, (1010, 1001), strict=True):  # each at its first frame
+        assert len(run.err_lines) == 1 and "Traceback" not in run.err
+        assert f"camera /World/Camera: omni:lensdistortion:opencvPinhole at frame {frame}: k1 not finite" \
+            in run.message, run.message
+    assert not out.exists()
+
+
 # ------------------------------------------------------------------ track-time constraint
 def test_falloff_is_one_at_bound_vertices_and_zero_beyond_the_radius():
     # a strip of unit squares along x, two triangles each; bound vertex 0 (at x = 0)
