@@ -19,6 +19,7 @@ import shutil
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom, Vt
+from test_cli import ShotCopy
 
 from usdskin.body_surface import BodySurface
 from usdskin.errors import ShotError, UsageError
@@ -153,17 +154,32 @@ def test_an_off_body_shot_tracks_like_the_on_body_shot(shots, tmp_path, caplog):
     assert record["residual"] <= record["tolerance"] and record["stages"] == "body, plate"
     assert record["plateAgreement"] > 0.5 and isinstance(record["plateKept"], bool)
     assert record["offBody"] * MM > 1.5
+    # the recorded transform (world space, p' = p M) takes the reference to where it lies on the body
+    ref_off, ref_on = _world_reference(off.shot), _world_reference(on.shot)
+    moved = np.c_[ref_off, np.ones(len(ref_off))] @ np.array(record["transform"])
+    d = np.linalg.norm(moved[:, :3] - ref_on, axis=1) * MM
+    assert np.sqrt(np.mean(d**2)) < 0.03 and d.max() < 0.15, (np.sqrt(np.mean(d**2)), d.max())
+    assert np.linalg.norm(ref_off - ref_on, axis=1).max() * MM > 1.5
     assert _prim(a.output, TRACKED).GetCustomDataByKey(ALIGNMENT_KEY) is None
+
+
+def _world_reference(shot: str) -> np.ndarray:
+    """The reference skin's points in world space, as authored in ``shot``."""
+    prim = _prim(shot, SKIN)
+    p = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64)
+    m = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
+    return p @ m[:3, :3] + m[3, :3]
 
 
 def test_a_hopeless_reference_is_refused_with_its_distance(tmp_path, cli):
     far = make_shot(tmp_path / "far", **dict(SHOT, frames=2), reference_offset=(20.0, 30.0))
     out = tmp_path / "far.usda"
+    before = ShotCopy(str(tmp_path)).snapshot()
     for run in cli.both("track", far.shot, "-o", out):
         assert run.code == ShotError.exit_code, run.err
         assert "scene units off the body" in run.message and "too far to align" in run.message
-        assert "Traceback" not in run.err
-        assert not out.exists()
+        assert len(run.err_lines) == 1 and "Traceback" not in run.err
+        assert ShotCopy(str(tmp_path)).snapshot() == before, "a refused shot left or changed files"
 
 
 def _reshaped(shot: str, folder) -> str:
