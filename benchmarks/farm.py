@@ -13,6 +13,18 @@
     # chunked runs at lead-ins 2, 4, 8 against the single process (the bundled example)
     python benchmarks/farm.py lead-in
 
+    # the critical path: each Track task alone on one core in its own `openjd run` session,
+    # then Assemble, against `usdskin track` on the same core; and the 2D RMSE per frame
+    python benchmarks/farm.py critical-path --shot OUT/osc240 --chunks 4
+
+    # a large job: `usdskin farm` of one 2,000-frame shot in 40 chunks and of 20 shots, its
+    # tasks run one after another, `assemble` of 40 chunks (time, peak RSS against 10 chunks)
+    # and opening the assembled layer, beside the single process's run of the shot
+    python benchmarks/farm.py large --shot OUT/long2000 --chunks 40 --shots 20
+
+    # items 1-4 of issue 18 in one table (runs cold, critical-path and large)
+    python benchmarks/farm.py table --critical-shot OUT/osc240 --large-shot OUT/long2000
+
 A shot folder holds ``shot/shot.usda`` and ``truth/`` as the generator writes them, e.g.
 ``python -m usdskin.synthetic --preset long --frames 200 --renderer raycast --out OUT/long200``
 (docs/farm.md has the exact commands behind the published figures).
@@ -197,6 +209,319 @@ def cmd_lead_in(args: argparse.Namespace) -> None:
               f"  {cpu:24.1f}", flush=True)
 
 
+def _frame_range(shot: str) -> tuple[int, int]:
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(shot)
+    return int(stage.GetStartTimeCode()), int(stage.GetEndTimeCode())
+
+
+def _template_tasks(template: str, step: str) -> list[dict[str, str]]:
+    import yaml
+
+    with open(template, encoding="utf-8") as fh:
+        steps = {s["name"]: s for s in yaml.safe_load(fh)["steps"]}
+    defs = steps[step]["parameterSpace"]["taskParameterDefinitions"]
+    return [dict(zip([d["name"] for d in defs], vals, strict=True))
+            for vals in zip(*[d["range"] for d in defs], strict=True)]
+
+
+def _openjd_env() -> dict[str, str]:
+    return {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
+
+
+#: One row of the table: (issue item, what, farm figure, single-process figure, target, met).
+Row = tuple[str, str, str, str, str, str]
+
+
+def critical_path(shot_dir: str, chunks: int, lead_in: int, core: int, work: str) -> list[Row]:
+    """Each Track task alone on core ``core`` in its own ``openjd run`` session (what a
+    fresh farm session pays: openjd's start, the step environment's ``usdskin warm``, the
+    task), then the Assemble session, against ``usdskin track`` on the same core."""
+    shot, truth = os.path.join(shot_dir, "shot", "shot.usda"), os.path.join(shot_dir, "truth")
+    usdskin, openjd, env = _tool("usdskin"), _tool("openjd"), _openjd_env()
+    pin = ["taskset", "-c", str(core)]
+    first, last = _frame_range(shot)
+    size = -(-(last - first + 1) // chunks)
+    single = os.path.join(work, "single.usda")
+    wall_s, cpu_s, _ = _run([*pin, usdskin, "track", shot, "-o", single, "-q"])
+    print(f"single process on core {core}: {wall_s:.1f} s wall, {cpu_s:.1f} s CPU", flush=True)
+    job = os.path.join(work, "job")
+    wall_farm, cpu_farm, _ = _run([usdskin, "farm", shot, "-o", job, "--chunk", str(size),
+                                   "--lead-in", str(lead_in)])
+    template = os.path.join(job, "template.yaml")
+    tasks = []
+    for task in _template_tasks(template, "Track"):
+        session = [*pin, openjd, "run", template, "--step", "Track", "--tasks", json.dumps([task])]
+        w, c, _ = _run(session, env=env)
+        tasks.append((task["Frames"], w, c))
+        print(f"  Track {task['Frames']}: {w:.1f} s wall, {c:.1f} s CPU", flush=True)
+    wall_a, cpu_a, _ = _run([*pin, openjd, "run", template, "--step", "Assemble", "--no-run-dependencies"],
+                            env=env)
+    print(f"  Assemble: {wall_a:.1f} s wall, {cpu_a:.1f} s CPU", flush=True)
+    crit_wall = max(w for _, w, _ in tasks) + wall_a
+    crit_cpu = max(c for _, _, c in tasks) + cpu_a
+    work_name = _template_tasks(template, "Track")[0]["Work"]
+    farm = os.path.join(job, work_name, f"{work_name}.skin.usda")
+    a = _rmse(single, truth, os.path.join(work, "single.json"))
+    b = _rmse(farm, truth, os.path.join(work, "farm.json"))
+    diffs = [(y - x, f) for (f, x), (_, y) in zip(a, b, strict=True)]
+    worse, worse_at = max(diffs)
+    better, better_at = min(diffs)
+    worst = max(abs(worse), abs(better))
+    n = last - first + 1
+    return [
+        ("3", f"critical path, {n} frames in {len(tasks)} chunks, lead-in {lead_in}, one core: slowest "
+              "Track session + Assemble session, wall s", f"{crit_wall:.1f}", f"{wall_s:.1f}", "<= 0.40x",
+         f"{crit_wall / wall_s:.2f}x {'met' if crit_wall <= 0.40 * wall_s else 'missed'}"),
+        ("3", "the same, CPU s", f"{crit_cpu:.1f}", f"{cpu_s:.1f}", "<= 0.40x",
+         f"{crit_cpu / cpu_s:.2f}x {'met' if crit_cpu <= 0.40 * cpu_s else 'missed'}"),
+        ("3", "each Track session wall s (CPU s); Assemble",
+         ", ".join(f"{w:.1f} ({c:.1f})" for _, w, c in tasks) + f"; {wall_a:.1f} ({cpu_a:.1f})", "", "", ""),
+        ("3", "per-frame 2D RMSE, farm minus single: worst worse (frame), worst better (frame)",
+         f"{worse:+.3f} ({worse_at}), {better:+.3f} ({better_at})", "0", "|diff| <= 0.05 px",
+         "met" if worst <= 0.05 else "missed"),
+        ("3", "mean 2D RMSE px", f"{sum(y for _, y in b) / len(b):.3f}",
+         f"{sum(x for _, x in a) / len(a):.3f}", "", ""),
+        ("2", "usdskin farm of this shot (check, crate copy, bundle), wall s (CPU s)",
+         f"{wall_farm:.1f} ({cpu_farm:.1f})", "", "", ""),
+    ]
+
+
+STAGE_KEYS = ("import", "open shot", "set-up", "frames and clip", "task")
+
+
+def task_costs(shot: str, chunk: str, lead_in: int, work: str) -> dict[str, float]:
+    """CPU seconds of one Track task's stages, in a fresh process: imports, opening the shot
+    (``read_requests``), set-up (cameras, body, texture, refinement, tracker: ``_setup``),
+    the frames, the task in all."""
+    script = f"""
+import json, time
+t0 = time.process_time()
+import usdskin.pipeline as p
+t1 = time.process_time()
+spent = {{"read": 0.0, "setup": 0.0}}
+def wrap(name, fn):
+    def inner(*a, **k):
+        s = time.process_time()
+        try:
+            return fn(*a, **k)
+        finally:
+            spent[name] += time.process_time() - s
+    return inner
+p.read_requests = wrap("read", p.read_requests)
+p._setup = wrap("setup", p._setup)
+a, b = (int(x) for x in {chunk!r}.split(":"))
+p.track_chunk({shot!r}, {os.path.join(work, 'clips-costs')!r}, (a, b), lead_in={lead_in})
+t2 = time.process_time()
+print(json.dumps({{"import": t1 - t0, "open shot": spent["read"], "set-up": spent["setup"],
+                   "frames and clip": t2 - t1 - spent["read"] - spent["setup"], "task": t2 - t0}}))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    shutil.rmtree(os.path.join(work, "clips-costs"), ignore_errors=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def cmd_critical_path(args: argparse.Namespace) -> None:
+    work = tempfile.mkdtemp(prefix="usdskin-critical-", dir=args.work)
+    rows = critical_path(args.shot, args.chunks, args.lead_in, args.core, work)
+    _print_table(rows)
+    print(f"outputs kept in {work}")
+
+
+def _copy_shot_folder(src: str, dest: str) -> str:
+    """A second shot: ``src``'s shot layer copied into ``dest``, its plates and texture
+    folders linked (the layer's relative asset paths then resolve as in ``src``)."""
+    os.makedirs(os.path.join(dest, "shot"))
+    for name in os.listdir(os.path.join(src, "shot")):
+        a, b = os.path.join(src, "shot", name), os.path.join(dest, "shot", name)
+        if os.path.isdir(a):
+            os.symlink(a, b)
+        else:
+            shutil.copy2(a, b)
+    return os.path.join(dest, "shot", "shot.usda")
+
+
+def large(shot_dir: str, chunks: int, shots: int, small: int, lead_in: int, work: str) -> list[Row]:
+    """``usdskin farm`` of one long shot in ``chunks`` chunks and of ``shots`` shots; the
+    shot's Track tasks run one after another as separate ``usdskin track`` processes (the
+    command each task runs); ``assemble`` of them (time and peak RSS) against ``assemble`` of
+    ``small`` chunks of the same size; opening the assembled layer; beside the single process
+    on the same shot."""
+    shot = os.path.join(shot_dir, "shot", "shot.usda")
+    usdskin = _tool("usdskin")
+    first, last = _frame_range(shot)
+    n = last - first + 1
+    size = -(-n // chunks)
+    single = os.path.join(work, "single.usda")
+    wall_s, cpu_s, rss_s = _run([usdskin, "track", shot, "-o", single, "-q"])
+    print(f"single process: {wall_s:.1f} s wall, {cpu_s:.1f} s CPU", flush=True)
+    job = os.path.join(work, "job")
+    wall_f, cpu_f, _ = _run([usdskin, "farm", shot, "-o", job, "--chunk", str(size),
+                             "--lead-in", str(lead_in)])
+    many = [shot] + [_copy_shot_folder(shot_dir, os.path.join(work, f"shots/{i:02d}"))
+                     for i in range(1, shots)]
+    wall_m, cpu_m, _ = _run([usdskin, "farm", *many, "-o", os.path.join(work, "job20"), "--chunk", str(size),
+                             "--lead-in", str(lead_in)])
+    print(f"farm: 1 shot {wall_f:.1f} s, {shots} shots {wall_m:.1f} s", flush=True)
+    template = os.path.join(job, "template.yaml")
+    task_times = []
+    clips = None
+    for task in _template_tasks(template, "Track"):
+        clips = os.path.join(job, task["Work"], "clips")
+        w, c, _ = _run([usdskin, "track", task["Shot"], "--chunk", task["Frames"], "--clip-dir", clips,
+                        "--lead-in", str(lead_in), "--quiet"])
+        task_times.append((w, c))
+    copy = task["Shot"]
+    print(f"{len(task_times)} Track tasks: slowest {max(w for w, _ in task_times):.1f} s wall", flush=True)
+
+    def assemble(shot_path: str, clip_dir: str, out: str, frames: str | None) -> tuple[float, float, float]:
+        extra = ["--frames", frames] if frames else []
+        return _run([usdskin, "assemble", shot_path, "--clip-dir", clip_dir, "-o", out,
+                     "--lead-in", str(lead_in), *extra])
+
+    out = os.path.join(job, "out", "shot.skin.usda")
+    os.makedirs(os.path.dirname(out))
+    wall_a, cpu_a, rss_a = assemble(copy, clips, out, None)
+    # the same chunk size, fewer chunks: the first `small` chunks' frames as their own run
+    few = f"{first}:{first + small * size - 1}"
+    clips_few = os.path.join(work, "few", "clips")
+    for a in range(first, first + small * size, size):
+        _run([usdskin, "track", copy, "--chunk", f"{a}:{a + size - 1}", "--clip-dir", clips_few,
+              "--lead-in", str(lead_in), "--frames", few, "--quiet"])
+    out_few = os.path.join(work, "few", "shot.skin.usda")
+    _, _, rss_few = assemble(copy, clips_few, out_few, few)
+    opener = ("import sys, time; from pxr import Usd; t = time.perf_counter(); "
+              "s = Usd.Stage.Open(sys.argv[1]); "
+              "p = s.GetPrimAtPath('/World/Finger/Skin_tracked').GetAttribute('points'); "
+              "p.Get(float(sys.argv[2])); p.Get(float(sys.argv[3])); print(time.perf_counter() - t)")
+
+    def open_time(path: str) -> float:
+        r = subprocess.run([sys.executable, "-c", opener, path, str(first), str(last)], capture_output=True,
+                           text=True, check=True)
+        return float(r.stdout.strip())
+
+    open_farm, open_single = open_time(out), open_time(single)
+    crit = max(w for w, _ in task_times) + wall_a
+    crit_cpu = max(c for _, c in task_times) + cpu_a
+    return [
+        ("4", f"usdskin farm: 1 shot of {n} frames in {len(task_times)} chunks, wall s (CPU s)",
+         f"{wall_f:.1f} ({cpu_f:.1f})", "", "< 5 s", "met" if wall_f < 5 else "missed"),
+        ("4", f"usdskin farm: {shots} such shots ({shots * len(task_times)} Track tasks), wall s (CPU s)",
+         f"{wall_m:.1f} ({cpu_m:.1f})", "", "< 5 s", "met" if wall_m < 5 else "missed"),
+        ("4", f"assemble of {len(task_times)} chunks, wall s (CPU s)", f"{wall_a:.1f} ({cpu_a:.1f})", "",
+         "< 10 s", "met" if wall_a < 10 else "missed"),
+        ("4", f"assemble peak RSS MiB: {len(task_times)} chunks / {small} chunks",
+         f"{rss_a:.0f} / {rss_few:.0f}", "", "flat", f"ratio {rss_a / rss_few:.2f}"),
+        ("4", "open the output layer and read points at the first and last frame, s",
+         f"{open_farm:.2f}", f"{open_single:.2f}", "< 1 s", "met" if open_farm < 1 else "missed"),
+        ("4", "tasks one after another: slowest task + assemble, wall s (CPU s); single process",
+         f"{crit:.1f} ({crit_cpu:.1f})", f"{wall_s:.1f} ({cpu_s:.1f})", "", f"{crit / wall_s:.2f}x wall"),
+    ]
+
+
+def cmd_large(args: argparse.Namespace) -> None:
+    work = tempfile.mkdtemp(prefix="usdskin-large-", dir=args.work)
+    _print_table(large(args.shot, args.chunks, args.shots, args.small, args.lead_in, work))
+    print(f"outputs kept in {work}")
+
+
+def cold_rows(work: str) -> list[Row]:
+    """Item 1: the bundled example with an empty numba cache (a fresh install), after the
+    job's ``usdskin warm``, and warm."""
+    usdskin = _tool("usdskin")
+    example = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "studio_examples",
+                           "finger", "shot", "shot.usda")
+    track = [usdskin, "track", example, "-o", os.path.join(work, "cold.usda"), "-q"]
+    out = {}
+    for label, cache, steps in (("empty", "a", [track]), ("warmed", "b", [[usdskin, "warm"], track]),
+                                ("warm", "b", [track]), ("stamp", "b", [[usdskin, "warm"]])):
+        env = {**os.environ, "NUMBA_CACHE_DIR": os.path.join(work, "numba-" + cache)}
+        out[label] = [_run(argv, env=env)[:2] for argv in steps]
+    (we, ce), = out["empty"]
+    (ww, cw), = out["warm"]
+    (wwarm, cwarm), (wt, ct) = out["warmed"]
+    (wst, cst), = out["stamp"]
+    return [
+        ("1", "bundled example, first run on a fresh install (empty kernel cache), wall s (CPU s)",
+         f"{we:.1f} ({ce:.1f})", f"{ww:.1f} ({cw:.1f})", "<= warm + 5 s",
+         "met" if we <= ww + 5 else f"missed (+{we - ww:.1f} s)"),
+        ("1", "the same after the job's usdskin warm: warm s (CPU s), then the track",
+         f"{wwarm:.1f} ({cwarm:.1f}), {wt:.1f} ({ct:.1f})", f"{ww:.1f} ({cw:.1f})", "<= warm + 5 s",
+         "met" if wt <= ww + 5 else f"missed (+{wt - ww:.1f} s)"),
+        ("1", "usdskin warm on a filled cache (its stamp), wall s (CPU s)", f"{wst:.1f} ({cst:.1f})",
+         "", "", ""),
+    ]
+
+
+def lead_in_rows(shot_dir: str, chunks: int, lead_ins: list[int], work: str) -> list[Row]:
+    """Item 2: chunked runs (tasks one after another, no openjd) at each lead-in, per-frame
+    2D RMSE against the single process's; and a task's set-up costs, text shot against copy."""
+    shot, truth = os.path.join(shot_dir, "shot", "shot.usda"), os.path.join(shot_dir, "truth")
+    usdskin = _tool("usdskin")
+    first, last = _frame_range(shot)
+    size = -(-(last - first + 1) // chunks)
+    single = os.path.join(work, "single.usda")
+    _run([usdskin, "track", shot, "-o", single, "-q"])
+    ref = _rmse(single, truth, os.path.join(work, "single.json"))
+    job = os.path.join(work, "job")
+    _run([usdskin, "farm", shot, "-o", job, "--chunk", str(size)])
+    copy = _template_tasks(os.path.join(job, "template.yaml"), "Track")[0]["Shot"]
+    rows: list[Row] = []
+    second = f"{first + size}:{first + 2 * size - 1}"
+    for label, path in (("text shot", shot), ("crate copy", copy)):
+        c = task_costs(path, second, 8, work)
+        rows.append(("2", f"a Track task's CPU s ({second}, lead-in 8), opening the {label}: import, open, "
+                          "set-up (cameras, body, texture, refinement), frames, all",
+                     ", ".join(f"{c[k]:.2f}" for k in STAGE_KEYS),
+                     "", "", ""))
+    for k in lead_ins:
+        clips = os.path.join(work, f"clips{k}")
+        cpu = 0.0
+        for a in range(first, last + 1, size):
+            cpu += _run([usdskin, "track", copy, "--chunk", f"{a}:{min(a + size - 1, last)}",
+                         "--clip-dir", clips, "--lead-in", str(k), "-q"])[1]
+        out = os.path.join(work, f"farm{k}.usda")
+        _run([usdskin, "assemble", copy, "--clip-dir", clips, "-o", out, "--lead-in", str(k)])
+        got = _rmse(out, truth, os.path.join(work, f"farm{k}.json"))
+        diffs = [(y - x, f) for (f, x), (_, y) in zip(ref, got, strict=True)]
+        worse, at = max(diffs)
+        better, bat = min(diffs)
+        worst = max(abs(worse), abs(better))
+        rows.append(("2", f"lead-in {k}, {chunks} chunks: per-frame 2D RMSE farm minus single, worst worse "
+                          f"(frame), worst better (frame); the chunks' CPU s",
+                     f"{worse:+.3f} ({at}), {better:+.3f} ({bat}); {cpu:.1f}", "0",
+                     "|diff| <= 0.05 px", "met" if worst <= 0.05 else "missed"))
+    return rows
+
+
+def cmd_table(args: argparse.Namespace) -> None:
+    work = tempfile.mkdtemp(prefix="usdskin-farm-table-", dir=args.work)
+    rows: list[Row] = []
+    for sub_dir in ("cold", "lead-in", "critical", "large"):
+        os.makedirs(os.path.join(work, sub_dir))
+    for name, fn in (("cold", lambda: cold_rows(os.path.join(work, "cold"))),
+                     ("lead-in", lambda: lead_in_rows(args.critical_shot, args.chunks, args.lead_ins,
+                                                      os.path.join(work, "lead-in"))),
+                     ("critical", lambda: critical_path(args.critical_shot, args.chunks, args.lead_in,
+                                                             args.core, os.path.join(work, "critical"))),
+                     ("large", lambda: large(args.large_shot, args.large_chunks, args.shots, args.small,
+                                             args.lead_in, os.path.join(work, "large")))):
+        if name in args.skip:
+            continue
+        rows += fn()
+        print(f"-- {name} done", flush=True)
+    _print_table(rows)
+    print(f"outputs kept in {work}")
+
+
+def _print_table(rows: list[Row]) -> None:
+    print("| item | measure | farm | single process | target | ratio / met |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print("| " + " | ".join(r) + " |")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -226,8 +551,36 @@ def main(argv: list[str] | None = None) -> None:
     li.add_argument("--chunk", type=int, default=6)
     li.add_argument("--lead-ins", type=int, nargs="+", default=[2, 4, 8])
     li.add_argument("--work", default=None)
+    cp = sub.add_parser("critical-path",
+                        help="each Track task alone on one core, then Assemble, vs one process")
+    cp.add_argument("--shot", required=True, help="folder with shot/shot.usda and truth/")
+    cp.add_argument("--chunks", type=int, default=4)
+    cp.add_argument("--lead-in", type=int, default=8)
+    cp.add_argument("--core", type=int, default=0, help="the core every process is pinned to (taskset)")
+    cp.add_argument("--work", default=None)
+    lg = sub.add_parser("large", help="farm, assemble and open of a long shot in many chunks, and many shots")
+    lg.add_argument("--shot", required=True, help="folder with shot/shot.usda")
+    lg.add_argument("--chunks", type=int, default=40)
+    lg.add_argument("--shots", type=int, default=20)
+    lg.add_argument("--small", type=int, default=10, help="chunks of the assemble whose peak RSS is compared")
+    lg.add_argument("--lead-in", type=int, default=8)
+    lg.add_argument("--work", default=None)
+    tb = sub.add_parser("table", help="items 1-4 of issue 18 in one table")
+    tb.add_argument("--critical-shot", required=True,
+                    help="the 240-frame shot folder (critical path, lead-in)")
+    tb.add_argument("--large-shot", required=True, help="the 2,000-frame shot folder")
+    tb.add_argument("--chunks", type=int, default=4)
+    tb.add_argument("--lead-in", type=int, default=8)
+    tb.add_argument("--lead-ins", type=int, nargs="+", default=[2, 4, 8])
+    tb.add_argument("--core", type=int, default=0)
+    tb.add_argument("--large-chunks", type=int, default=40)
+    tb.add_argument("--shots", type=int, default=20)
+    tb.add_argument("--small", type=int, default=10)
+    tb.add_argument("--skip", nargs="*", default=[], choices=["cold", "lead-in", "critical", "large"])
+    tb.add_argument("--work", default=None)
     args = ap.parse_args(argv)
-    {"job": cmd_job, "memory": cmd_memory, "cold": cmd_cold, "lead-in": cmd_lead_in}[args.cmd](args)
+    {"job": cmd_job, "memory": cmd_memory, "cold": cmd_cold, "lead-in": cmd_lead_in,
+     "critical-path": cmd_critical_path, "large": cmd_large, "table": cmd_table}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -32,9 +32,10 @@ def test_only_the_reader_and_writer_author_or_read_usd():
     of synthetic shots writes its own shots). The writer's time samples may go to value
     clips, written by clips.py: the write path's second half, allowed deliberately; and a
     body bound to a skeleton is skinned by skinned_body.py with UsdSkel's own queries: the
-    read path's second half, allowed deliberately too."""
+    read path's second half, allowed deliberately too; a farm job's crate copy of a shot is
+    one flattened layer that shot_copy.py writes and the reader reads, both sides allowed."""
     allowed = {"shot_reader.py", "layer_writer.py", "clips.py", "schema.py", "shot_writer.py",
-               "skinned_body.py"}
+               "skinned_body.py", "shot_copy.py"}
     offenders = []
     for folder, _, files in os.walk(os.path.join(ROOT, "usdskin")):
         for f in files:

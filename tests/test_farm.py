@@ -62,21 +62,24 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert r.code == 0, r.err
     template = str(jobdir / "template.yaml")
     env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
-    tasks = [{"Shot": SHOT, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    copy = str(jobdir / "shot" / "shot.shot.usdc")  # the tasks open the job's crate copy of the shot
+    tasks = [{"Shot": copy, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    # the second session with a kernel cache of its own, empty: its environment compiles into it
     sessions = [
-        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part)],
+        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part), *param],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for part in (tasks[:1] + tasks[2:], tasks[1:2])
+        for part, param in ((tasks[:1] + tasks[2:], []),
+                            (tasks[1:2], ["-p", f"KernelCache={jobdir.parent / 'kernels'}"]))
     ]
     for s in sessions:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
-        assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
-    # the Assemble session with a kernel cache of its own, empty: its environment compiles into it
-    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies",
-                        "-p", f"KernelCache={jobdir.parent / 'kernels'}"],
+        # the step environment, once a session: compiled, loaded, or found stamped in the cache
+        assert log.count("kernels compiled or loaded") + log.count("kernels already in the cache") == 1, log
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "usdskin warm" not in r.stdout and "kernels" not in r.stdout  # the Assemble step compiles nothing
     return jobdir
 
 
@@ -111,6 +114,8 @@ def test_clip_stream_reads_back_exactly_like_the_single_layer(single: str, tmp_p
 
 def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
     out = str(job / "shot" / "shot.skin.usda")
+    layer = Sdf.Layer.FindOrOpen(out)  # over the shot, not the job's copy of it
+    assert [layer.ComputeAbsolutePath(p) for p in layer.subLayerPaths] == [SHOT]
     ref, got = _attr(single, "points"), _attr(out, "points")
     frames = ref.GetTimeSamples()
     assert frames == got.GetTimeSamples() == [float(f) for f in range(1001, 1017)]
@@ -140,6 +145,7 @@ def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
 def test_a_retried_task_reuses_its_clip(job: Path) -> None:
     clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1007-1012.usdc"
     before = clip.stat().st_mtime_ns
+    # tracked from the job's copy of the shot; retried from the shot itself: the same run
     r = run_script("track", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
     assert r.code == 0, r.err
     assert "reused" in r.out and clip.stat().st_mtime_ns == before
@@ -220,8 +226,10 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
         "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
     [environment] = t["jobEnvironments"]
-    assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
     assert environment["variables"] == {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"}
+    [warm] = track["stepEnvironments"]  # only the Track step compiles kernels
+    assert warm["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
+    assert "stepEnvironments" not in assemble
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
@@ -344,7 +352,7 @@ def _cache_files(folder: Path) -> set[str]:
 
 
 def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> None:
-    """The job's Assemble session entered its environment with an empty ``KernelCache``:
+    """The job's second Track session entered its environment with an empty ``KernelCache``:
     ``usdskin warm`` filled it; the bundled example tracked with that cache compiles nothing
     (it would write the kernel to the cache), so a worker's first task starts at full speed."""
     cache = job.parent / "kernels"
@@ -354,7 +362,11 @@ def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> 
     r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
     assert r.code == 0, r.err
     assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
-    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
+    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action finds its stamp
+    assert again.code == 0 and "kernels already in the cache" in again.err and _cache_files(cache) == warmed
+    stamp = cache / "usdskin-warm.json"
+    stamp.write_text(stamp.read_text().replace('"cpu": "', '"cpu": "other-'))  # another CPU's stamp
+    again = run_script("warm", "--jobs", 1, env=env)  # loads every kernel again, compiles none
     assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed
 
 

@@ -57,7 +57,7 @@ def assemble_shot(
 def _assemble(reader: ShotReader, requests: list[Request], shot: str, clip_dir: str, out: str, lead_in: int,
               sublayer: bool, eq5_solver: str) -> TrackSummary:
     """:func:`assemble_shot` once it holds the output's lock."""
-    writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
+    writer = SkinLayerWriter(reader.stage, reader.source, out, sublayer=sublayer)
     summaries = []
     for req in requests:
         start = time.perf_counter()

@@ -8,6 +8,7 @@ unreadable; 5 the output cannot be written; 130 interrupted (SIGINT/SIGTERM).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import shlex
@@ -496,21 +497,46 @@ def _settings_argv(args: argparse.Namespace) -> list[str]:
 
 
 def _cmd_farm(args: argparse.Namespace) -> int:
-    from .farm import DEFAULT_CHUNK, FarmShot, build_template, check_shot, work_names, write_bundle
+    from .farm import (
+        DEFAULT_CHUNK,
+        FarmShot,
+        build_template,
+        check_job_folder,
+        check_shot,
+        copy_path,
+        work_names,
+        write_bundle,
+    )
+    from .run_files import remove_if_empty
     from .run_record import DEFAULT_LEAD_IN
 
     chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
     lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in
     if chunk < 1 or lead_in < 0:
         raise UsageError(f"usdskin farm: --chunk must be >= 1 and --lead-in >= 0, got {chunk}, {lead_in}")
-    shots = []
-    for path, work in zip(args.shots, work_names(args.shots), strict=True):
-        first, last = check_shot(path, prims=args.prim, overrides=_overrides(args))
-        shots.append(FarmShot(os.path.abspath(path), work, first, last))
-    template = build_template(shots, chunk, _settings_argv(args), lead_in,
-                              ["--no-sublayer"] if args.no_sublayer else [],
-                              vectors=args.prediction == "flow")
-    tasks = write_bundle(args.output, template)
+    job_dir = check_job_folder(args.output)
+    made = not os.path.isdir(job_dir)
+    shots: list[FarmShot] = []  # each task opens the shot's crate copy (usdskin.shot_copy)
+    new_copies: list[str] = []
+    try:
+        for path, work in zip(args.shots, work_names(args.shots), strict=True):
+            dest = copy_path(job_dir, work)
+            if not os.path.exists(dest):
+                new_copies.append(dest)
+            first, last = check_shot(path, prims=args.prim, overrides=_overrides(args), copy_to=dest)
+            shots.append(FarmShot(dest, work, first, last))
+        template = build_template(shots, chunk, _settings_argv(args), lead_in,
+                                  ["--no-sublayer"] if args.no_sublayer else [],
+                                  vectors=args.prediction == "flow")
+        tasks = write_bundle(job_dir, template)
+    except BaseException:  # no copy left behind by a job that was not written
+        for dest in new_copies:
+            with contextlib.suppress(OSError):
+                os.remove(dest)
+            remove_if_empty(os.path.dirname(dest))
+        if made:
+            remove_if_empty(job_dir)
+        raise
     template_path = os.path.join(args.output, "template.yaml")
     print(f"wrote {template_path}: {len(shots)} shots, {tasks} tasks "
           f"(run it here with `openjd run {shlex.quote(template_path)} --step Assemble --run-dependencies`)")
@@ -563,13 +589,18 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 def _cmd_warm(args: argparse.Namespace) -> int:
     import time
 
-    from .kernel_cache import warm
+    from .kernel_cache import stamp_path, warm
 
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be 1 or more, got {args.jobs}")
     start = time.perf_counter()
     count, cpu = warm(args.jobs)
-    log.info("%d kernels compiled or loaded in %.1f s (%.1f s CPU)", count, time.perf_counter() - start, cpu)
+    if count:
+        log.info("%d kernels compiled or loaded in %.1f s (%.1f s CPU)", count, time.perf_counter() - start,
+                 cpu)
+    else:
+        log.info("kernels already in the cache for this install and CPU (%s); nothing compiled or loaded",
+                 stamp_path())
     return EXIT_OK
 
 

@@ -5,11 +5,15 @@ The job bundle (``JOBDIR/template.yaml`` and ``JOBDIR/parameter_values.yaml``, t
 subcommand, so a worker needs nothing but the installed package:
 
 ``Usdskin`` (a job environment)
-    entered once per worker session: ``usdskin warm`` compiles the tracker's numba kernels
-    into numba's cache on all the worker's cores (:mod:`usdskin.kernel_cache`), so a fresh
-    worker's first task does not compile them one by one; with the ``KernelCache`` job
-    parameter (a folder on shared storage) the cache is the farm's, compiled by the first
-    worker of the first job and only loaded by every later one.
+    sets numba's cache folder to the ``KernelCache`` job parameter (a folder on shared
+    storage: the cache is the farm's, compiled by the first worker of the first job and only
+    loaded by every later one; empty: numba's own). The install itself is the studio's: a
+    queue environment entered before it activates a venv, rez or conda environment.
+``Kernels`` (the Track step's environment)
+    entered once per worker session before its first Track task: ``usdskin warm`` compiles
+    the tracker's numba kernels into the cache on all the worker's cores
+    (:mod:`usdskin.kernel_cache`), so a fresh worker's first task does not compile them one
+    by one.
 ``Vectors`` (only with ``--prediction flow``)
     one task per chunk: ``usdskin vectors SHOT --chunk A:B -o JOBDIR/WORK/vectors``, the
     predictive flow as EXR motion vectors that the Track tasks read.
@@ -17,6 +21,8 @@ subcommand, so a worker needs nothing but the installed package:
     one task per chunk of frames of each shot (task parameters ``Shot``, ``Work`` and
     ``Frames`` zipped together): ``usdskin track SHOT --chunk A:B --clip-dir
     JOBDIR/WORK/clips``. Tasks are independent: run them on as many workers as there are.
+    ``SHOT`` is the job's crate copy of the shot, ``JOBDIR/WORK/WORK.shot.usdc``
+    (:mod:`usdskin.shot_copy`), written by ``usdskin farm``: no task parses a long text shot.
 ``Assemble``
     depends on ``Track``; one task per shot: ``usdskin assemble SHOT --clip-dir ... -o
     JOBDIR/WORK/WORK.skin.usda``.
@@ -62,20 +68,22 @@ class FarmShot:
 
 
 def check_shot(shot: str, *, prims: list[str] | None = None,
-               overrides: dict[str, object] | None = None) -> tuple[int, int]:
+               overrides: dict[str, object] | None = None, copy_to: str | None = None) -> tuple[int, int]:
     """Check ``shot`` as its Track tasks would before their first frame, so a job is never
     written whose every task fails; returns the first and last frame its requests track.
 
     Every request is read with the settings (:func:`~usdskin.run_record.read_requests`),
     its flow backend made, its landmarks model loaded, and the shot's path checked as a
     USD asset path (:func:`~usdskin.layer_writer.check_asset_path`: the Assemble step's
-    output layer sublayers it) and as a job parameter value (:func:`check_job_value`)."""
+    output layer sublayers it) and as a job parameter value (:func:`check_job_value`).
+    ``copy_to``: then write the shot's crate copy there (:mod:`usdskin.shot_copy`), from
+    the stage this check opened, so the shot is parsed once for both."""
     from .layer_writer import check_asset_path
     from .run_record import flow_backend, read_requests
 
     path = os.path.abspath(shot)
     check_job_value(path, "shot")
-    _, requests = read_requests(shot, prims, overrides)
+    reader, requests = read_requests(shot, prims, overrides)
     check_asset_path(path, "shot")
     for req in requests:
         flow_backend(req.config)
@@ -83,7 +91,19 @@ def check_shot(shot: str, *, prims: list[str] | None = None,
             from .landmarks.model import LandmarkModel
 
             LandmarkModel.load(req.config.landmarks_model)
+    if copy_to is not None:
+        from .shot_copy import write_shot_copy
+
+        check_job_value(copy_to, "shot copy")
+        os.makedirs(os.path.dirname(copy_to), exist_ok=True)
+        write_shot_copy(reader.stage, reader.source, sorted(reader.layer_hashes()), copy_to)
     return min(r.frames[0] for r in requests), max(r.frames[-1] for r in requests)
+
+
+def copy_path(job_dir: str, work: str) -> str:
+    """Where ``usdskin farm`` writes the crate copy of shot ``work`` that its tasks open:
+    ``JOBDIR/WORK/WORK.shot.usdc``."""
+    return os.path.join(os.path.abspath(job_dir), work, f"{work}.shot.usdc")
 
 
 def check_job_value(value: str, what: str) -> None:
@@ -116,6 +136,18 @@ def work_names(paths: list[str]) -> list[str]:
     """A distinct folder name per shot: its file stem, numbered when two shots share one."""
     stems = [re.sub(r"[^A-Za-z0-9_.-]", "_", os.path.splitext(os.path.basename(p))[0]) for p in paths]
     return [f"{i:02d}_{s}" if stems.count(s) > 1 else s for i, s in enumerate(stems)]
+
+
+#: The Track step's environment: once per worker session, before its first Track task,
+#: ``usdskin warm`` compiles the tracker's kernels into numba's cache on every core, so that no
+#: task compiles them one after another (a cache it already filled costs ~0.2 s: its stamp).
+#: The Assemble step compiles nothing and does without it.
+WARM_ENVIRONMENT = {
+    "name": "Kernels",
+    "description": "Once per worker session, before its first Track task: compile the tracker's kernels into "
+                   "numba's cache on every core (usdskin warm), or find them there already.",
+    "script": {"actions": {"onEnter": {"command": "{{Param.Usdskin}}", "args": ["warm"]}}},
+}
 
 
 def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_in: int,
@@ -174,18 +206,17 @@ def build_template(shots: list[FarmShot], chunk: int, settings: list[str], lead_
         ],
         "jobEnvironments": [{
             "name": "Usdskin",
-            "description": "Once per worker session, before its first task: compile the tracker's kernels "
-                           "into numba's cache on every core (usdskin warm), so that no task compiles them "
-                           "one after another. A studio may replace it with its own activation (a venv, "
-                           "rez or conda environment) that also runs usdskin warm.",
+            "description": "Every session: where the compiled kernels are kept. The install itself (a "
+                           "venv, rez or conda activation) is the studio's, entered before it (a queue "
+                           "environment).",
             "variables": {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"},
-            "script": {"actions": {"onEnter": {"command": "{{Param.Usdskin}}", "args": ["warm"]}}},
         }],
         "steps": [
             {
                 "name": "Track",
                 "description": "Track one chunk of frames of one shot into a value clip.",
                 "parameterSpace": chunk_space,
+                "stepEnvironments": [WARM_ENVIRONMENT],
                 "script": {"actions": {"onRun": {"command": "{{Param.Usdskin}}", "args": track_args}}},
             },
             {
@@ -239,11 +270,8 @@ def validate(template: dict, job_dir: str) -> int:
     return sum(len(StepParameterSpaceIterator(space=s.parameterSpace)) for s in job.steps)
 
 
-def write_bundle(job_dir: str, template: dict) -> int:
-    """Validate ``template`` and write the bundle into ``job_dir`` (created; an existing
-    bundle there is replaced, its clips kept for reuse); returns the number of tasks."""
-    import yaml
-
+def check_job_folder(job_dir: str) -> str:
+    """Refuse a job folder that cannot be written or recorded; returns its absolute path."""
     from .layer_writer import check_asset_path
 
     job_dir = os.path.abspath(job_dir)
@@ -254,6 +282,15 @@ def write_bundle(job_dir: str, template: dict) -> int:
         raise OutputError(f"job folder {job_dir} is a file")
     check_job_value(job_dir, "job folder")
     check_asset_path(job_dir, "job folder")  # the clips and outputs the Assemble step records
+    return job_dir
+
+
+def write_bundle(job_dir: str, template: dict) -> int:
+    """Validate ``template`` and write the bundle into ``job_dir`` (created; an existing
+    bundle there is replaced, its clips kept for reuse); returns the number of tasks."""
+    import yaml
+
+    job_dir = check_job_folder(job_dir)
     tasks = validate(template, job_dir)
     os.makedirs(job_dir, exist_ok=True)
     values = {"parameterValues": [{"name": "JobDir", "value": job_dir}]}

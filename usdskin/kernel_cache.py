@@ -11,6 +11,14 @@ CPU, most of it LLVM's start). A kernel already in the cache is only loaded. A f
 it once per worker session, in its environment's enter action (:mod:`usdskin.farm`). Kernels
 a run uses beyond the list (another predictor, a refinement pass) compile on their first call.
 
+Loading all of them still costs a process its imports of the tracker and numba (1.5-2 s CPU),
+which a farm session would pay before each task it runs alone. So a warm that filled the cache
+leaves a stamp in it (:data:`STAMP`): numba's version, this install's version, the CPU's name
+and features and each kernel module's source size and time stamp, the keys numba caches a
+kernel by. A later warm whose stamp matches does nothing (about 0.1 s: no numba, no tracker
+imported). A stamp that matches a cache someone emptied costs only speed: the kernels then
+compile on their first call, as without ``usdskin warm``.
+
 ``tests/test_farm.py`` checks the list: after ``usdskin warm`` into an empty cache, tracking
 the bundled example writes nothing more to it (regenerate the list with :func:`used_kernels`
 after a kernel's arguments change).
@@ -18,8 +26,12 @@ after a kernel's arguments change).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import importlib.util
+import json
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -89,14 +101,73 @@ def default_jobs() -> int:
 def warm(jobs: int | None = None) -> tuple[int, float]:
     """Compile every kernel of :data:`KERNELS` into numba's cache with ``jobs`` processes
     (default: one per core, at most one per kernel); returns the kernel count and the CPU
-    seconds spent. With one job the kernels compile in this process."""
+    seconds spent, or ``(0, 0.0)`` when the cache's stamp says it holds them all already
+    (:func:`cache_is_warm`). With one job the kernels compile in this process."""
+    if cache_is_warm():
+        return 0, 0.0
     jobs = max(1, min(jobs or default_jobs(), len(KERNELS)))
     if jobs == 1:
-        return len(KERNELS), sum(compile_kernel(*k) for k in KERNELS)
-    # spawn, not fork: a forked child would share this process's LLVM state.
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-        cpu = sum(pool.map(compile_kernel, *zip(*KERNELS, strict=True)))
+        cpu = sum(compile_kernel(*k) for k in KERNELS)
+    else:
+        # spawn, not fork: a forked child would share this process's LLVM state.
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+            cpu = sum(pool.map(compile_kernel, *zip(*KERNELS, strict=True)))
+    _write_stamp()
     return len(KERNELS), cpu
+
+
+#: The stamp's file name, in numba's cache folder (see :func:`stamp_path`).
+STAMP = "usdskin-warm.json"
+
+
+def stamp_path() -> str:
+    """Where the stamp goes: ``NUMBA_CACHE_DIR`` when set, else the ``__pycache__`` beside
+    the kernels' sources, where numba's own cache goes."""
+    folder = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(os.path.dirname(__file__), "__pycache__")
+    return os.path.join(folder, STAMP)
+
+
+def _stamp() -> dict[str, object]:
+    """What the cache's kernels were compiled for: numba caches a kernel by its source
+    file's path, size and time stamp and by the CPU; a new install changes the version."""
+    from importlib.metadata import version
+
+    import llvmlite.binding as llvm
+
+    from ._version import __version__
+
+    sources = {}
+    for module in sorted({m for m, _, _ in KERNELS}):
+        spec = importlib.util.find_spec(f"usdskin.{module}")
+        origin = spec.origin if spec is not None and spec.origin else ""
+        st = os.stat(origin)
+        sources[origin] = [st.st_size, st.st_mtime_ns]
+    return {"usdskin": __version__, "numba": version("numba"), "python": sys.version,
+            "cpu": llvm.get_host_cpu_name(), "features": llvm.get_host_cpu_features().flatten(),
+            "kernels": [list(k) for k in KERNELS], "sources": sources}
+
+
+def cache_is_warm() -> bool:
+    """Whether the stamp in numba's cache matches this install and CPU (:func:`_stamp`)."""
+    try:
+        with open(stamp_path(), encoding="utf-8") as fh:
+            return json.load(fh) == json.loads(json.dumps(_stamp()))
+    except (OSError, ValueError):
+        return False
+
+
+def _write_stamp() -> None:
+    """Leave the stamp after a warm; a cache folder that cannot be written gets none (the
+    next warm then loads the kernels again)."""
+    path = stamp_path()
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(_stamp(), fh)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
 
 
 def used_kernels() -> list[tuple[str, str, str]]:

@@ -153,7 +153,9 @@ class SkinLayerWriter:
         self.out_dir = os.path.dirname(self.out_path)
         self.sublayer = sublayer
         self.layer = Sdf.Layer.CreateAnonymous("skin.usda")
-        self.layer.subLayerPaths.append(self.shot_path)
+        # composed over the layer open in ``shot_stage`` (a farm job's crate copy of the shot
+        # composes as the shot does), recorded as ``shot_path`` at commit
+        self.layer.subLayerPaths.append(shot_stage.GetRootLayer().realPath or self.shot_path)
         with usd_diagnostics(shot_path, report=False):  # the shot's, reported when it was read
             self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))

@@ -149,7 +149,7 @@ def _track_locked(reader: ShotReader, shot: str, out: str, prims: list[str] | No
             log.info("no checkpoint in %s; starting from the first frame", ckpt.folder)
     elif ckpt.exists():
         log.info("an earlier run left a checkpoint in %s; starting over (--resume continues it)", ckpt.folder)
-    writer = SkinLayerWriter(reader.stage, shot, out, sublayer=sublayer)
+    writer = SkinLayerWriter(reader.stage, reader.source, out, sublayer=sublayer)
     try:
         summaries = [
             _track_request(reader, writer, req, i, progress, restored[i] if restored else [], ckpt, on_frame,

@@ -15,7 +15,7 @@ import json
 import os
 from dataclasses import dataclass, field
 
-from .checkpoint import file_stat, plain, sha256_file
+from .checkpoint import file_stat, plain
 from .config import TrackingConfig
 from .flow import FlowBackend, get_backend
 from .flow.reduced import ReducedResolution
@@ -129,8 +129,8 @@ def fingerprint(reader: ShotReader, requests: list[Request], out: str, sublayer:
         if spaces:  # a changed $OCIO changes the pixels the tracker reads
             reqs[r.prim_path]["colour spaces"] = spaces
     return {
-        "shot": os.path.abspath(reader.path),
-        "shot layers": {p: sha256_file(p) for p in reader.layer_files()},
+        "shot": reader.source,
+        "shot layers": reader.layer_hashes(),
         "output": os.path.abspath(out),
         "sublayer": bool(sublayer),
         "eq5 solver": eq5,

@@ -22,6 +22,7 @@ import numpy as np
 from pxr import Pcp, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from .camera import PinholeCamera
+from .checkpoint import sha256_file
 from .colour import ColourSpace, plate_space, texture_space
 from .config import AUTO_FLOW_SCALE, TrackingConfig
 from .errors import MediaError, ShotError
@@ -193,6 +194,13 @@ class ShotReader:
     def __init__(self, path: str) -> None:
         self.path = path
         self.stage = open_stage(path)
+        from .shot_copy import read_record  # imports the writer's helpers, which import this module
+
+        #: what a farm job's crate copy of a shot (:mod:`usdskin.shot_copy`) was made from;
+        #: None when ``path`` is a shot itself
+        self.copy_of = read_record(self.stage.GetRootLayer())
+        if self.copy_of is not None:
+            self.copy_of.check_fresh(path)
         #: body path -> its UsdSkel evaluation, or None for a point cache (read once)
         self._skinned: dict[str, SkinnedBody | None] = {}
 
@@ -682,6 +690,19 @@ class ShotReader:
     def world_to_skin(self, req: Request, frame: int) -> np.ndarray:
         """The inverse of :meth:`skin_to_world`: world to the reference mesh's own space."""
         return np.linalg.inv(self.skin_to_world(req, frame))
+
+    @property
+    def source(self) -> str:
+        """The shot's own layer: what the output sublayers and the fingerprints name (the
+        shot a copy was made from, when :attr:`path` is a farm job's copy)."""
+        return self.copy_of.source if self.copy_of is not None else os.path.abspath(self.path)
+
+    def layer_hashes(self) -> dict[str, str]:
+        """SHA-256 of each of the shot's layer files (a copy's: as recorded when it was made,
+        so that the copy's runs and the shot's have the same fingerprint)."""
+        if self.copy_of is not None:
+            return self.copy_of.hashes()
+        return {p: sha256_file(p) for p in self.layer_files()}
 
     def layer_files(self) -> list[str]:
         """Absolute paths of the layer files the stage is composed of (for fingerprints)."""
