@@ -330,15 +330,19 @@ def cmd_critical_path(args: argparse.Namespace) -> None:
 
 
 def _copy_shot_folder(src: str, dest: str) -> str:
-    """A second shot: ``src``'s shot layer copied into ``dest``, its plates and texture
-    folders linked (the layer's relative asset paths then resolve as in ``src``)."""
+    """Another shot: ``src``'s shot layer hard-linked into ``dest`` (another path, so USD and
+    ``usdskin farm`` open and parse it apart), its plates and texture folders linked (the
+    layer's relative asset paths then resolve as in ``src``)."""
     os.makedirs(os.path.join(dest, "shot"))
     for name in os.listdir(os.path.join(src, "shot")):
         a, b = os.path.join(src, "shot", name), os.path.join(dest, "shot", name)
         if os.path.isdir(a):
             os.symlink(a, b)
         else:
-            shutil.copy2(a, b)
+            try:
+                os.link(a, b)
+            except OSError:
+                shutil.copy2(a, b)
     return os.path.join(dest, "shot", "shot.usda")
 
 
@@ -500,17 +504,20 @@ def cmd_table(args: argparse.Namespace) -> None:
     rows: list[Row] = []
     for sub_dir in ("cold", "lead-in", "critical", "large"):
         os.makedirs(os.path.join(work, sub_dir))
-    for name, fn in (("cold", lambda: cold_rows(os.path.join(work, "cold"))),
-                     ("lead-in", lambda: lead_in_rows(args.critical_shot, args.chunks, args.lead_ins,
+    # each part's rows are printed when it ends, before the next part starts
+    for name, fn in (("lead-in", lambda: lead_in_rows(args.critical_shot, args.chunks, args.lead_ins,
                                                       os.path.join(work, "lead-in"))),
                      ("critical", lambda: critical_path(args.critical_shot, args.chunks, args.lead_in,
-                                                             args.core, os.path.join(work, "critical"))),
+                                                        args.core, os.path.join(work, "critical"))),
                      ("large", lambda: large(args.large_shot, args.large_chunks, args.shots, args.small,
-                                             args.lead_in, os.path.join(work, "large")))):
+                                             args.lead_in, os.path.join(work, "large"))),
+                     ("cold", lambda: cold_rows(os.path.join(work, "cold")))):
         if name in args.skip:
             continue
-        rows += fn()
-        print(f"-- {name} done", flush=True)
+        part = fn()
+        print(f"-- {name}:", flush=True)
+        _print_table(part)
+        rows += part
     _print_table(rows)
     print(f"outputs kept in {work}")
 
@@ -562,7 +569,7 @@ def main(argv: list[str] | None = None) -> None:
     lg.add_argument("--shot", required=True, help="folder with shot/shot.usda")
     lg.add_argument("--chunks", type=int, default=40)
     lg.add_argument("--shots", type=int, default=20)
-    lg.add_argument("--small", type=int, default=10, help="chunks of the assemble whose peak RSS is compared")
+    lg.add_argument("--small", type=int, default=4, help="chunks of the assemble whose peak RSS is compared")
     lg.add_argument("--lead-in", type=int, default=8)
     lg.add_argument("--work", default=None)
     tb = sub.add_parser("table", help="items 1-4 of issue 18 in one table")
@@ -575,7 +582,7 @@ def main(argv: list[str] | None = None) -> None:
     tb.add_argument("--core", type=int, default=0)
     tb.add_argument("--large-chunks", type=int, default=40)
     tb.add_argument("--shots", type=int, default=20)
-    tb.add_argument("--small", type=int, default=10)
+    tb.add_argument("--small", type=int, default=4)
     tb.add_argument("--skip", nargs="*", default=[], choices=["cold", "lead-in", "critical", "large"])
     tb.add_argument("--work", default=None)
     args = ap.parse_args(argv)

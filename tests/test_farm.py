@@ -120,9 +120,13 @@ def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
     frames = ref.GetTimeSamples()
     assert frames == got.GetTimeSamples() == [float(f) for f in range(1001, 1017)]
     assert _attr(out, "extent").GetTimeSamples() == frames
-    # the first chunk is the single-process run itself until the blend (1002-1006) begins
-    assert np.array_equal(np.asarray(ref.Get(1001)), np.asarray(got.Get(1001)))
-    assert not np.array_equal(np.asarray(ref.Get(1006)), np.asarray(got.Get(1006)))
+    # the first chunk is the single-process run itself through the held half of the blend
+    # (1002-1006, of which 1002-1003 keep the first chunk's points)
+    for f in (1001, 1002, 1003):
+        assert np.array_equal(np.asarray(ref.Get(f)), np.asarray(got.Get(f))), f
+    blends = sorted(p.name for p in (job / "shot" / "clips").glob("*.blend.*.usdc"))
+    assert blends == ["World_Finger_Skin_tracked.blend.1002-1006.usdc",
+                      "World_Finger_Skin_tracked.blend.1008-1012.usdc"]
     a, b = evaluate(single, TRUTH).rows, evaluate(out, TRUTH).rows
     worst = max(abs(x.px.rmse - y.px.rmse) for x, y in zip(a, b, strict=True))
     assert worst <= RMSE_TOLERANCE_PX, f"farm 2D RMSE differs by up to {worst:.3f} px"
@@ -392,3 +396,48 @@ def test_farm_tasks_with_the_paper_preset_track_as_track_does(shot, tmp_path: Pa
         pa = np.asarray(a.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
         pb = np.asarray(b.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
         assert np.array_equal(pa, pb), f
+
+
+def test_a_studio_environment_gives_the_sessions_their_usdskin(job: Path) -> None:
+    """docs/examples/usdskin-venv-environment.yaml (a queue environment activating a venv) runs
+    a Track task in a session whose PATH holds no usdskin: the activation puts the install's first."""
+    activate = Path(sys.prefix) / "bin" / "activate"
+    if not activate.exists():
+        pytest.skip("this interpreter is not a venv")
+    import yaml
+    from openjd.model import decode_environment_template
+
+    env_file = ROOT / "docs" / "examples" / "usdskin-venv-environment.yaml"
+    decode_environment_template(template=yaml.safe_load(env_file.read_text()))
+    task = {"Shot": str(job / "shot" / "shot.shot.usdc"), "Work": "shot", "Frames": "1001:1006"}
+    clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1001-1006.usdc"
+    before = clip.stat().st_mtime_ns
+    bare = {k: v for k, v in os.environ.items() if k not in ("PATH", "VIRTUAL_ENV")}
+    bare["PATH"] = "/usr/bin:/bin"
+    r = subprocess.run([_openjd(), "run", str(job / "template.yaml"), "--step", "Track", "--tasks",
+                        json.dumps([task]), "--environment", str(env_file),
+                        "-p", f"UsdskinVenv={sys.prefix}"],
+                       env=bare, capture_output=True, text=True, timeout=600, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Entering Environment: StudioUsdskin" in r.stdout
+    assert clip.stat().st_mtime_ns == before  # the task ran, and found its clip done
+
+
+def test_the_blend_holds_the_first_half_of_the_lead_in(tmp_path: Path) -> None:
+    """Chunk k's first lead-in frames, just restarted from the body, keep chunk k-1's points;
+    the later half ramps to chunk k's: ``w = max(0, j - K//2) / (K - K//2 + 1)``."""
+    from usdskin.clips import ClipInfo, ClipWriter, FrameSample, blend_chunks, read_samples
+
+    prim, lead = "/World/Skin_tracked", 8
+    paths = [str(tmp_path / "a.usdc"), str(tmp_path / "b.usdc")]
+    for path, (first, last), value, own in zip(paths, ((1, 20), (21, 30)), (0.0, 1.0), ((1, 20), (13, 30)),
+                                               strict=True):
+        w = ClipWriter(path, prim, first, last, lead_in=lead if first > 1 else 0)
+        for f in range(own[0], own[1] + 1):
+            w.add(FrameSample(f, np.full((3, 3), value, np.float32), np.ones(3, bool), value))
+        w.save()
+    chunks = [ClipInfo(paths[0], prim, 1, 20, 0, ""), ClipInfo(paths[1], prim, 21, 30, lead, "")]
+    clips = blend_chunks(chunks, str(tmp_path), prim, "")
+    assert [s for _, s in clips] == [1, 13, 21]
+    got = [float(s.points[0, 0]) for s in read_samples(clips[1][0], prim, list(range(13, 21)))]
+    assert got == pytest.approx([0, 0, 0, 0, 1 / 5, 2 / 5, 3 / 5, 4 / 5])

@@ -336,10 +336,29 @@ def interrupt(signum: int, frame) -> None:
     raise KeyboardInterrupt
 
 
+#: The thread pools of numpy's BLAS (OpenBLAS, MKL) and of OpenMP, sized by the variables that
+#: each reads once, when it is loaded.
+_POOL_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def size_thread_pools() -> None:
+    """Size the BLAS and OpenMP thread pools to the cores this process may run on, unless the
+    environment already does. Their default is every core of the machine, whatever ``taskset``
+    or a farm's CPU limit allows: a process pinned to one core then has idle pool threads
+    spinning against its own, about 1.2 s CPU in a 2-frame farm task of the oscillation shot
+    (5.4 s against 4.1 s; docs/farm.md). Called before numpy is imported."""
+    if not hasattr(os, "sched_getaffinity"):
+        return
+    cores = str(len(os.sched_getaffinity(0)))
+    for name in _POOL_VARIABLES:
+        os.environ.setdefault(name, cores)
+
+
 def main_entry() -> None:
     """Console-script entry: SIGINT and SIGTERM end the run like Ctrl-C, cleaning up temporary
     files (:func:`interrupt`); once the command has returned they are ignored, so that a signal
     in the last moments cannot turn a finished run into a traceback or a kill."""
+    size_thread_pools()
     try:
         code = main(handle_signals=True)
     except KeyboardInterrupt:  # between main's own handlers and here

@@ -361,10 +361,15 @@ def blend_chunks(chunks: list[ClipInfo], clip_dir: str, prim_path: str,
     clip, and before each later chunk a blend clip over its lead-in frames.
 
     Over the ``K`` lead-in frames ``s .. a-1`` before chunk ``k``'s first frame ``a``, the
-    points are ``(1 - w) x_{k-1} + w x_k`` with ``w = j / (K + 1)`` at the ``j``-th of them;
-    visibility is the chunk's with the larger weight, confidence blends like the points.
-    The blend clip also holds the pure samples at ``s - 1`` and ``a``, so sub-frame times
-    interpolate inside it. ``K`` is cut to leave the previous chunk one frame of its own.
+    points are ``(1 - w) x_{k-1} + w x_k`` with ``w = max(0, j - H) / (K - H + 1)`` at the
+    ``j``-th of them, ``H = K // 2``: chunk ``k`` restarted from the body at ``s`` and its
+    registration is still finding the slide again in its first lead-in frames (on the
+    240-frame oscillation shot, restarted at the peak slide, 3.3 px off at the first, 0.8 px
+    at the second: docs/farm.md), so those keep chunk ``k-1``'s points and only the later
+    half is blended. Visibility is the chunk's with the larger weight, confidence blends
+    like the points. The blend clip also holds the pure samples at ``s - 1`` and ``a``, so
+    sub-frame times interpolate inside it. ``K`` is cut to leave the previous chunk one
+    frame of its own.
     """
     clips = [(chunks[0].path, chunks[0].first)]
     for prev, cur in zip(chunks, chunks[1:], strict=False):
@@ -379,9 +384,10 @@ def blend_chunks(chunks: list[ClipInfo], clip_dir: str, prim_path: str,
         path = os.path.join(clip_dir, clip_name(prim_path, s, cur.first - 1, "blend"))
         writer = ClipWriter(path, prim_path, s, cur.first - 1, fingerprint=fingerprint)
         writer.add(before[0])
+        held = k // 2
         for j, f in enumerate(span, start=1):
             p, c = before[j], after[j - 1]
-            w = j / (k + 1)
+            w = max(0, j - held) / (k - held + 1)
             pts = ((1.0 - w) * p.points.astype(np.float64) + w * c.points).astype(np.float32)
             conf = None if p.confidence is None or c.confidence is None else (
                 (1.0 - w) * p.confidence + w * c.confidence)
