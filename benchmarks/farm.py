@@ -406,6 +406,16 @@ def large(shot_dir: str, chunks: int, shots: int, small: int, lead_in: int, work
         return float(r.stdout.strip())
 
     open_farm, open_single = open_time(out), open_time(single)
+    # the output over the job's crate copy instead of the text shot: what the assembled layer and
+    # its clips cost to open, apart from the shot's parse
+    from pxr import Sdf
+
+    probe = os.path.join(os.path.dirname(out), "over-copy.usda")
+    layer = Sdf.Layer.CreateNew(probe)
+    layer.TransferContent(Sdf.Layer.FindOrOpen(out))
+    layer.subLayerPaths[0] = os.path.relpath(copy, os.path.dirname(out))
+    layer.Save()
+    open_copy = open_time(probe)
     crit = max(w for w, _ in task_times) + wall_a
     crit_cpu = max(c for _, c in task_times) + cpu_a
     return [
@@ -419,6 +429,8 @@ def large(shot_dir: str, chunks: int, shots: int, small: int, lead_in: int, work
          f"{rss_a:.0f} / {rss_few:.0f}", "", "flat", f"ratio {rss_a / rss_few:.2f}"),
         ("4", "open the output layer and read points at the first and last frame, s",
          f"{open_farm:.2f}", f"{open_single:.2f}", "< 1 s", "met" if open_farm < 1 else "missed"),
+        ("4", "the same with the output's sublayer pointed at the job's crate copy, s", f"{open_copy:.2f}",
+         "", "< 1 s", "met" if open_copy < 1 else "missed"),
         ("4", "tasks one after another: slowest task + assemble, wall s (CPU s); single process",
          f"{crit:.1f} ({crit_cpu:.1f})", f"{wall_s:.1f} ({cpu_s:.1f})", "", f"{crit / wall_s:.2f}x wall"),
     ]
