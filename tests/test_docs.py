@@ -20,16 +20,6 @@ ROOT = Path(__file__).resolve().parents[1]
 #: What is checked: every file git tracks under these folders, and these top-level files.
 CHECKED = ("docs", "usdskin", "tests", "benchmarks", "schemas", "studio_examples", "README.md")
 
-#: Files being rewritten elsewhere; each is added to the check once its rewrite lands.
-NOT_YET = frozenset({
-    "docs/farm.md",
-    "usdskin/cli.py",
-    "usdskin/config.py",
-    "usdskin/shot_reader.py",
-    "usdskin/layer_writer.py",
-    "usdskin/farm.py",
-    "usdskin/assemble.py",
-})
 
 #: Words that date a line to a round of work.
 HISTORY = re.compile(
@@ -51,7 +41,7 @@ def _tracked_text_files() -> list[str]:
                          capture_output=True, check=True).stdout.decode()
     files = [f for f in out.split("\0") if f]
     return sorted(f for f in files
-                  if f not in NOT_YET and (Path(f).suffix in TEXT_SUFFIXES or "." not in Path(f).name))
+                  if Path(f).suffix in TEXT_SUFFIXES or "." not in Path(f).name)
 
 
 def _hits(pattern: re.Pattern[str], files: list[str]) -> list[str]:
