@@ -412,3 +412,19 @@ def test_the_output_shows_the_tracked_skin_not_the_reference(tracked: Tracked) -
     shown = [p.GetPath() for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)
              and UsdGeom.Imageable(p).ComputeVisibility(1001) != UsdGeom.Tokens.invisible]
     assert Sdf.Path(TRACKED) in shown and Sdf.Path(REFERENCE) not in shown
+
+
+@pytest.mark.parametrize("name", ["skinTracking:smothness", "skinTracking:slideMomentum"],
+                         ids=["misspelt", "not a setting of this build"])
+def test_a_request_property_the_schema_lacks_is_refused(cli: Cli, copy: ShotCopy, name: str) -> None:
+    """An authored ``skinTracking:*`` property the schema does not declare would otherwise be
+    ignored and the request tracked with the default instead: it is one line, exit 3, nothing
+    written."""
+    copy.edit(lambda stage: stage.GetPrimAtPath(REFERENCE).CreateAttribute(name, Sdf.ValueTypeNames.Float)
+              .Set(30.0))
+    before = copy.snapshot()
+    out = os.path.join(copy.root, "out.usda")
+    runs = cli.both("track", copy.shot, "-o", out)
+    assert all(r.code == EXIT_SHOT for r in runs), [r.err for r in runs]
+    assert_one_line_error(runs, REFERENCE, name, "--list-settings")
+    assert copy.snapshot() == before and not os.path.exists(out)

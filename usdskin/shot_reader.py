@@ -30,7 +30,7 @@ from .image_io import data_size, read_data
 from .lens import COEFFICIENTS, FISHEYE, PINHOLE, STMAP, Calibration, LensMap, PlateLens, lens_disagreement
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
 from .plates import PlateSequence, frame_path, frame_tokens, has_frame_token
-from .schema import ensure_schema_registered
+from .schema import SCHEMA_NAME, ensure_schema_registered, schema_properties
 from .skinned_body import SkinnedBody, check_deformers
 
 API = "SkinTrackingAPI"
@@ -240,6 +240,7 @@ class ShotReader:
         where = f"{self.path}: {prim.GetPath()}"
         if not prim.IsA(UsdGeom.Mesh):
             raise ShotError(f"{where} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
+        self._check_properties(prim, where)
         config = self._config(prim, overrides or {}, where)
         frames = self._frames(config, where)
         body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
@@ -295,6 +296,22 @@ class ShotReader:
         if len(np.unique(idx)) != idx.size:
             raise ShotError(f"{where}: skinTracking:landmarks:vertexIndices binds a vertex twice")
         return idx
+
+    @staticmethod
+    def _check_properties(prim: Usd.Prim, where: str) -> None:
+        """Refuse a ``skinTracking:*`` property the schema does not declare.
+
+        A misspelt setting (``skinTracking:smothness``) or one this build does not have would
+        otherwise be ignored without a word and the request tracked with the default instead.
+        """
+        known = schema_properties()
+        for prop in prim.GetAuthoredPropertiesInNamespace("skinTracking"):
+            name = prop.GetName()
+            if name not in known:
+                raise ShotError(
+                    f"{where}: {name} is not a property of {SCHEMA_NAME} (misspelt, or a setting "
+                    "this usdskin does not have: `usdskin track --list-settings` lists them)"
+                )
 
     def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
         """The request's settings: each ``skinTracking:*`` property of the table of settings
