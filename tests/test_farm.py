@@ -60,21 +60,24 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert r.code == 0, r.err
     template = str(jobdir / "template.yaml")
     env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
-    tasks = [{"Shot": SHOT, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    copy = str(jobdir / "shot" / "shot.shot.usdc")  # the tasks open the job's crate copy of the shot
+    tasks = [{"Shot": copy, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    # the second session with a kernel cache of its own, empty: its environment compiles into it
     sessions = [
-        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part)],
+        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part), *param],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for part in (tasks[:1] + tasks[2:], tasks[1:2])
+        for part, param in ((tasks[:1] + tasks[2:], []),
+                            (tasks[1:2], ["-p", f"KernelCache={jobdir.parent / 'kernels'}"]))
     ]
     for s in sessions:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
-        assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
-    # the Assemble session with a kernel cache of its own, empty: its environment compiles into it
-    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies",
-                        "-p", f"KernelCache={jobdir.parent / 'kernels'}"],
+        # the step environment, once a session: compiled, loaded, or found stamped in the cache
+        assert log.count("kernels compiled or loaded") + log.count("kernels already in the cache") == 1, log
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "usdskin warm" not in r.stdout and "kernels" not in r.stdout  # the Assemble step compiles nothing
     return jobdir
 
 
@@ -109,13 +112,19 @@ def test_clip_stream_reads_back_exactly_like_the_single_layer(single: str, tmp_p
 
 def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
     out = str(job / "shot" / "shot.skin.usda")
+    layer = Sdf.Layer.FindOrOpen(out)  # over the shot, not the job's copy of it
+    assert [layer.ComputeAbsolutePath(p) for p in layer.subLayerPaths] == [SHOT]
     ref, got = _attr(single, "points"), _attr(out, "points")
     frames = ref.GetTimeSamples()
     assert frames == got.GetTimeSamples() == [float(f) for f in range(1001, 1017)]
     assert _attr(out, "extent").GetTimeSamples() == frames
-    # the first chunk is the single-process run itself until the blend (1002-1006) begins
-    assert np.array_equal(np.asarray(ref.Get(1001)), np.asarray(got.Get(1001)))
-    assert not np.array_equal(np.asarray(ref.Get(1006)), np.asarray(got.Get(1006)))
+    # the first chunk is the single-process run itself through the held half of the blend
+    # (1002-1006, of which 1002-1003 keep the first chunk's points)
+    for f in (1001, 1002, 1003):
+        assert np.array_equal(np.asarray(ref.Get(f)), np.asarray(got.Get(f))), f
+    blends = sorted(p.name for p in (job / "shot" / "clips").glob("*.blend.*.usdc"))
+    assert blends == ["World_Finger_Skin_tracked.blend.1002-1006.usdc",
+                      "World_Finger_Skin_tracked.blend.1008-1012.usdc"]
     a, b = evaluate(single, TRUTH).rows, evaluate(out, TRUTH).rows
     worst = max(abs(x.px.rmse - y.px.rmse) for x, y in zip(a, b, strict=True))
     assert worst <= RMSE_TOLERANCE_PX, f"farm 2D RMSE differs by up to {worst:.3f} px"
@@ -138,6 +147,7 @@ def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
 def test_a_retried_task_reuses_its_clip(job: Path) -> None:
     clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1007-1012.usdc"
     before = clip.stat().st_mtime_ns
+    # tracked from the job's copy of the shot; retried from the shot itself: the same run
     r = run_script("track-chunk", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
     assert r.code == 0, r.err
     assert "reused" in r.out and clip.stat().st_mtime_ns == before
@@ -218,8 +228,10 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
         "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
     [environment] = t["jobEnvironments"]
-    assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
     assert environment["variables"] == {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"}
+    [warm] = track["stepEnvironments"]  # only the Track step compiles kernels
+    assert warm["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
+    assert "stepEnvironments" not in assemble
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
@@ -277,11 +289,7 @@ def test_motion_vectors_are_the_flow_and_are_read_back(tmp_path: Path) -> None:
     assert np.array_equal(ch["forward.u"], live[..., 0]) and np.array_equal(ch["forward.v"], -live[..., 1])
     assert json.loads(meta["usdskin:flow"])["name"] == "dis"
 
-    def stat(f: int) -> list[int]:
-        st = os.stat(plates.path(f))
-        return [st.st_size, st.st_mtime_ns]
-
-    cached = CachedFlow(dis, cache, list(range(1001, 1017)), stat)
+    cached = CachedFlow(dis, cache, list(range(1001, 1017)), plates.identity)  # what the entries are keyed on
     cached.bind(1004, a)
     cached.bind(1005, b)
     assert np.array_equal(cached.compute(a, b), live) and cached.hits == 1
@@ -342,7 +350,7 @@ def _cache_files(folder: Path) -> set[str]:
 
 
 def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> None:
-    """The job's Assemble session entered its environment with an empty ``KernelCache``:
+    """The job's second Track session entered its environment with an empty ``KernelCache``:
     ``usdskin warm`` filled it; the bundled example tracked with that cache compiles nothing
     (it would write the kernel to the cache), so a worker's first task starts at full speed."""
     cache = job.parent / "kernels"
@@ -352,7 +360,11 @@ def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> 
     r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
     assert r.code == 0, r.err
     assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
-    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
+    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action finds its stamp
+    assert again.code == 0 and "kernels already in the cache" in again.err and _cache_files(cache) == warmed
+    stamp = cache / "usdskin-warm.json"
+    stamp.write_text(stamp.read_text().replace('"cpu": "', '"cpu": "other-'))  # another CPU's stamp
+    again = run_script("warm", "--jobs", 1, env=env)  # loads every kernel again, compiles none
     assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed
 
 
@@ -394,3 +406,48 @@ def test_farm_with_the_paper_preset_tracks_as_track_does(tmp_path: Path) -> None
     for f in range(1001, 1017):
         assert np.array_equal(np.asarray(pa.GetAttribute("points").Get(f)),
                               np.asarray(pb.GetAttribute("points").Get(f))), f
+
+
+def test_a_studio_environment_gives_the_sessions_their_usdskin(job: Path) -> None:
+    """docs/examples/usdskin-venv-environment.yaml (a queue environment activating a venv) runs
+    a Track task in a session whose PATH holds no usdskin: the activation puts the install's first."""
+    activate = Path(sys.prefix) / "bin" / "activate"
+    if not activate.exists():
+        pytest.skip("this interpreter is not a venv")
+    import yaml
+    from openjd.model import decode_environment_template
+
+    env_file = ROOT / "docs" / "examples" / "usdskin-venv-environment.yaml"
+    decode_environment_template(template=yaml.safe_load(env_file.read_text()))
+    task = {"Shot": str(job / "shot" / "shot.shot.usdc"), "Work": "shot", "Frames": "1001:1006"}
+    clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1001-1006.usdc"
+    before = clip.stat().st_mtime_ns
+    bare = {k: v for k, v in os.environ.items() if k not in ("PATH", "VIRTUAL_ENV")}
+    bare["PATH"] = "/usr/bin:/bin"
+    r = subprocess.run([_openjd(), "run", str(job / "template.yaml"), "--step", "Track", "--tasks",
+                        json.dumps([task]), "--environment", str(env_file),
+                        "-p", f"UsdskinVenv={sys.prefix}"],
+                       env=bare, capture_output=True, text=True, timeout=600, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Entering Environment: StudioUsdskin" in r.stdout
+    assert clip.stat().st_mtime_ns == before  # the task ran, and found its clip done
+
+
+def test_the_blend_holds_the_first_half_of_the_lead_in(tmp_path: Path) -> None:
+    """Chunk k's first lead-in frames, just restarted from the body, keep chunk k-1's points;
+    the later half ramps to chunk k's: ``w = max(0, j - K//2) / (K - K//2 + 1)``."""
+    from usdskin.clips import ClipInfo, ClipWriter, FrameSample, blend_chunks, read_samples
+
+    prim, lead = "/World/Skin_tracked", 8
+    paths = [str(tmp_path / "a.usdc"), str(tmp_path / "b.usdc")]
+    for path, (first, last), value, own in zip(paths, ((1, 20), (21, 30)), (0.0, 1.0), ((1, 20), (13, 30)),
+                                               strict=True):
+        w = ClipWriter(path, prim, first, last, lead_in=lead if first > 1 else 0)
+        for f in range(own[0], own[1] + 1):
+            w.add(FrameSample(f, np.full((3, 3), value, np.float32), np.ones(3, bool), value))
+        w.save()
+    chunks = [ClipInfo(paths[0], prim, 1, 20, 0, ""), ClipInfo(paths[1], prim, 21, 30, lead, "")]
+    clips = blend_chunks(chunks, str(tmp_path), prim, "")
+    assert [s for _, s in clips] == [1, 13, 21]
+    got = [float(s.points[0, 0]) for s in read_samples(clips[1][0], prim, list(range(13, 21)))]
+    assert got == pytest.approx([0, 0, 0, 0, 1 / 5, 2 / 5, 3 / 5, 4 / 5])

@@ -8,6 +8,7 @@ unreadable; 5 the output cannot be written; 130 interrupted (SIGINT/SIGTERM).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import shlex
@@ -158,12 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_LANDMARK_PLATES = ("the shot layer (its plates as `usdskin track` reads them: colour space, lens) "
+                    "or a plate path with a frame token (####)")
+
+
 def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
     lm = sub.add_parser("landmarks", help="eyelid margins: train, predict, annotate from truth, score")
     ls = lm.add_subparsers(dest="landmarks_command", metavar="ACTION", parser_class=_Parser, required=True)
     tr = ls.add_parser("train", help="cross-validate and train the margin regressor (PCA + network)")
     tr.add_argument("annotations", help="annotation JSON (docs/landmarks.md)")
-    tr.add_argument("--plates", required=True, metavar="PATTERN", help="plate path with a frame token (####)")
+    tr.add_argument("--plates", required=True, metavar="PLATES", help=_LANDMARK_PLATES)
     tr.add_argument("-o", "--output", required=True, metavar="MODEL", help="model file to write (.npz)")
     tr.add_argument("--pca-dims", type=int, default=110, metavar="K", help="PCA dimensions (default 110)")
     tr.add_argument("--hidden", type=int, default=5, metavar="N", help="hidden neurons (default 5)")
@@ -179,7 +184,7 @@ def _landmarks_parser(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--unlabelled-every", type=int, default=1, metavar="N", help="every N-th of them")
     pr = ls.add_parser("predict", help="predict the margins of a frame range, as annotation JSON")
     pr.add_argument("model", help="a model file written by `usdskin landmarks train`")
-    pr.add_argument("--plates", required=True, metavar="PATTERN", help="plate path with a frame token (####)")
+    pr.add_argument("--plates", required=True, metavar="PLATES", help=_LANDMARK_PLATES)
     pr.add_argument("--frames", required=True, metavar="A-B", help="first and last frame, inclusive")
     pr.add_argument("-o", "--output", required=True, metavar="OUT.json")
     an = ls.add_parser("annotate", help="an annotation set from a synthetic eye scene's truth folder")
@@ -299,10 +304,29 @@ def interrupt(signum: int, frame) -> None:
     raise KeyboardInterrupt
 
 
+#: The thread pools of numpy's BLAS (OpenBLAS, MKL) and of OpenMP, sized by the variables that
+#: each reads once, when it is loaded.
+_POOL_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def size_thread_pools() -> None:
+    """Size the BLAS and OpenMP thread pools to the cores this process may run on, unless the
+    environment already does. Their default is every core of the machine, whatever ``taskset``
+    or a farm's CPU limit allows: a process pinned to one core then has idle pool threads
+    spinning against its own, about 1.2 s CPU in a 2-frame farm task of the oscillation shot
+    (5.4 s against 4.1 s; docs/farm.md). Called before numpy is imported."""
+    if not hasattr(os, "sched_getaffinity"):
+        return
+    cores = str(len(os.sched_getaffinity(0)))
+    for name in _POOL_VARIABLES:
+        os.environ.setdefault(name, cores)
+
+
 def main_entry() -> None:
     """Console-script entry: SIGINT and SIGTERM end the run like Ctrl-C, cleaning up temporary
     files (:func:`interrupt`); once the command has returned they are ignored, so that a signal
     in the last moments cannot turn a finished run into a traceback or a kill."""
+    size_thread_pools()
     try:
         code = main(handle_signals=True)
     except KeyboardInterrupt:  # between main's own handlers and here
@@ -431,7 +455,17 @@ def _settings_argv(overrides: dict[str, object], prims: list[str] | None) -> lis
 
 
 def _cmd_farm(args: argparse.Namespace) -> int:
-    from .farm import DEFAULT_CHUNK, FarmShot, build_template, check_shot, work_names, write_bundle
+    from .farm import (
+        DEFAULT_CHUNK,
+        FarmShot,
+        build_template,
+        check_job_folder,
+        check_shot,
+        copy_path,
+        work_names,
+        write_bundle,
+    )
+    from .run_files import remove_if_empty
     from .run_record import DEFAULT_LEAD_IN
 
     chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
@@ -441,14 +475,29 @@ def _cmd_farm(args: argparse.Namespace) -> int:
     overrides, _ = _settings(args)
     if overrides.get("landmarks_model"):
         overrides["landmarks_model"] = os.path.abspath(str(overrides["landmarks_model"]))
-    shots = []
-    for path, work in zip(args.shots, work_names(args.shots), strict=True):
-        first, last = check_shot(path, prims=args.prim, overrides=overrides)
-        shots.append(FarmShot(os.path.abspath(path), work, first, last))
-    template = build_template(shots, chunk, _settings_argv(overrides, args.prim), lead_in,
-                              ["--no-sublayer"] if args.no_sublayer else [],
-                              vectors=overrides.get("prediction") == "flow")
-    tasks = write_bundle(args.output, template)
+    job_dir = check_job_folder(args.output)
+    made = not os.path.isdir(job_dir)
+    shots: list[FarmShot] = []  # each task opens the shot's crate copy (usdskin.shot_copy)
+    new_copies: list[str] = []
+    try:
+        for path, work in zip(args.shots, work_names(args.shots), strict=True):
+            dest = copy_path(job_dir, work)
+            if not os.path.exists(dest):
+                new_copies.append(dest)
+            first, last = check_shot(path, prims=args.prim, overrides=overrides, copy_to=dest)
+            shots.append(FarmShot(dest, work, first, last))
+        template = build_template(shots, chunk, _settings_argv(overrides, args.prim), lead_in,
+                                  ["--no-sublayer"] if args.no_sublayer else [],
+                                  vectors=overrides.get("prediction") == "flow")
+        tasks = write_bundle(job_dir, template)
+    except BaseException:  # no copy left behind by a job that was not written
+        for dest in new_copies:
+            with contextlib.suppress(OSError):
+                os.remove(dest)
+            remove_if_empty(os.path.dirname(dest))
+        if made:
+            remove_if_empty(job_dir)
+        raise
     template_path = os.path.join(args.output, "template.yaml")
     print(f"wrote {template_path}: {len(shots)} shots, {tasks} tasks "
           f"(run it here with `openjd run {shlex.quote(template_path)} --step Assemble --run-dependencies`)")
@@ -501,13 +550,18 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 def _cmd_warm(args: argparse.Namespace) -> int:
     import time
 
-    from .kernel_cache import warm
+    from .kernel_cache import stamp_path, warm
 
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be 1 or more, got {args.jobs}")
     start = time.perf_counter()
     count, cpu = warm(args.jobs)
-    log.info("%d kernels compiled or loaded in %.1f s (%.1f s CPU)", count, time.perf_counter() - start, cpu)
+    if count:
+        log.info("%d kernels compiled or loaded in %.1f s (%.1f s CPU)", count, time.perf_counter() - start,
+                 cpu)
+    else:
+        log.info("kernels already in the cache for this install and CPU (%s); nothing compiled or loaded",
+                 stamp_path())
     return EXIT_OK
 
 
