@@ -29,6 +29,7 @@ from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
+from .plate_motion import AGREEMENT_MARGIN, PlateMotion, lost
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
 from .timing import StageTimes
@@ -40,6 +41,9 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
+#: A lifted point may differ in depth from its last body-surface point by this many times the
+#: slide its pixel motion stands for, beyond ``2 × OCCLUSION_TOLERANCE`` (``_consistent``).
+SLIDE_DEPTH_SLACK = 2.0
 
 
 class PointConstraint(Protocol):
@@ -134,6 +138,11 @@ class SkinTracker:
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
+        #: the start from the plate's own motion where the skin outruns the body (plate_motion.py)
+        self.plate_motion = PlateMotion()
+        #: the last registered frame's fit agreement: a drop below it says the body's start lost
+        #: the skin (``None``: unknown, as on the first frame or a resumed run's first)
+        self.last_agreement: float | None = None
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
         #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
         self.constraint: PointConstraint | None = None
@@ -152,6 +161,7 @@ class SkinTracker:
         visible = self._visibility(first.camera, first.body)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
+        self.last_agreement = None
         self._prev_plate = first.plate
         return FrameResult(first.frame, x0.copy(), uv, visible, np.zeros(len(x0)))
 
@@ -176,6 +186,9 @@ class SkinTracker:
             idx = np.flatnonzero(tracked)
             good = ok & np.all(np.isfinite(wp), axis=1)
             uv_star[idx[good]] = self._uv[idx[good]] + wp[good]
+        # a second start where the skin outran the body (a blink's lid over a still eye): below
+        second_start = tracked.any() and self.config.prediction == "body"
+        last_agreement, self.last_agreement = self.last_agreement, None
 
         # lines 5-8: warp the atlas to u*_t, corrective flow w_c, u_t = u*_t + w_c
         uv_t = uv_star
@@ -192,15 +205,35 @@ class SkinTracker:
                 with times("warp"):
                     return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
 
-            for _ in range(self.config.correction_iterations):
-                start, warped = time.perf_counter(), times.total("warp")
-                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible, settings, jac)
-                uv_new = uv_new / px_scale
-                # the registration's own time, without the warps it asked for
-                times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
-                correction += np.linalg.norm(uv_new - uv_t, axis=1)
-                uv_t = uv_new
-                self.last_fit = self._registrar.last_fit
+            def correct(u: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray, Fit | None]:
+                moved, fit = np.zeros(len(u)), None
+                for _ in range(iterations):
+                    start, warped = time.perf_counter(), times.total("warp")
+                    uv_new, _ = self._registrar.register(warp, rplate, u * px_scale, visible, settings, jac)
+                    uv_new = uv_new / px_scale
+                    # the registration's own time, without the warps it asked for
+                    times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
+                    moved += np.linalg.norm(uv_new - u, axis=1)
+                    u, fit = uv_new, self._registrar.last_fit
+                return u, moved, fit
+
+            iterations = self.config.correction_iterations
+            body_try = correct(uv_t, 1)
+            flow_start = None
+            if second_start and lost(last_agreement, body_try[2]):  # the plate's own motion
+                with times("predictive flow"):
+                    flow_start = self.plate_motion.start(self._prev_plate, plate, self._uv, uv_star, tracked)
+            uv_t, correction, self.last_fit = body_try
+            if flow_start is not None:  # the one that fits the plate clearly better goes on
+                flow_try = correct(flow_start, 1)
+                if flow_try[2] is not None and (body_try[2] is None or flow_try[2].agreement
+                                                > body_try[2].agreement + AGREEMENT_MARGIN):
+                    uv_t, correction, self.last_fit = flow_try
+            if iterations > 1:
+                uv_t, more, self.last_fit = correct(uv_t, iterations - 1)
+                correction = correction + more
+            if self.last_fit is not None:
+                self.last_agreement = self.last_fit.agreement
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
@@ -227,7 +260,8 @@ class SkinTracker:
                 view = body_view(body, cam)
                 ray = body.raycast_near(*cam.rays(uv_lift), self._anchor_tri[idx],
                                         cast=lambda rows: view.first_hits(uv_lift[rows]))
-                near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.hit
+                near = self._consistent(cam, ray.points, anchor_pts[idx],
+                                        np.linalg.norm(uv_lift - anchor_uv[idx], axis=1)) & ray.hit
                 if self.config.body_map == "raycast":
                     m, mvalid = ray.points, ray.hit
                 else:
@@ -320,11 +354,19 @@ class SkinTracker:
         return vis
 
     @staticmethod
-    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray) -> np.ndarray:
-        """A lifted point must be the vertex's own surface, not an occluder or a far side."""
+    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray,
+                    moved_px: np.ndarray) -> np.ndarray:
+        """A lifted point must be the vertex's own surface, not an occluder or a far side: its
+        distance from the camera within ``2 × OCCLUSION_TOLERANCE`` of its body-surface point's,
+        widened by :data:`SLIDE_DEPTH_SLACK` times the slide its ``moved_px (M,)`` pixels from
+        there stand for at that distance (a fast slide over a curved body, a lid's skin into
+        the socket, changes the depth by about as much as it moves)."""
         out = np.empty(len(hit_pts), bool)
+        su, sv = cam.pixel_scale()[:2]
+        per_px = SLIDE_DEPTH_SLACK / min(abs(su), abs(sv))  # scene units per pixel at unit distance
         _same_distance(cam.center, np.ascontiguousarray(hit_pts, np.float64),
-                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0, out)
+                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0,
+                       np.ascontiguousarray(moved_px, np.float64) * per_px, out)
         return out
 
     @staticmethod
@@ -341,7 +383,8 @@ class SkinTracker:
 
         ``uv (N, 2)`` pixels ``u_{t-1}``; ``visible (N,)`` bool; ``anchor_tri (N,)``
         body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
-        body-surface coordinates. The previous plate is not included: it is a plate on
+        body-surface coordinates; ``last_agreement`` (0-d, NaN while unknown) the last
+        registered frame's fit agreement. The previous plate is not included: it is a plate on
         disk (:meth:`previous_plate` gives it).
         """
         assert self._uv is not None, "call start() first"
@@ -350,6 +393,8 @@ class SkinTracker:
             "visible": np.array(self._visible),
             "anchor_tri": np.array(self._anchor_tri),
             "anchor_bary": np.array(self._anchor_bary),
+            # 0-d, NaN while unknown: the plate-motion start's gate (plate_motion.lost)
+            "last_agreement": np.array(np.nan if self.last_agreement is None else self.last_agreement),
         }
 
     def import_state(self, state: dict[str, np.ndarray], prev_plate: np.ndarray) -> None:
@@ -367,6 +412,8 @@ class SkinTracker:
         self._visible = np.array(state["visible"], bool)
         self._anchor_tri = np.array(state["anchor_tri"])
         self._anchor_bary = np.array(state["anchor_bary"])
+        agreement = float(state["last_agreement"]) if "last_agreement" in state else np.nan
+        self.last_agreement = agreement if np.isfinite(agreement) else None
         self._prev_plate = prev_plate
 
     def previous_plate(self) -> np.ndarray:
@@ -389,6 +436,7 @@ class SkinTracker:
         uv, _ = fin.camera.project(points)
         none = np.zeros(len(points), bool)
         self._uv, self._visible, self._prev_plate = uv, none, fin.plate
+        self.last_agreement = None
         return FrameResult(fin.frame, points, uv, none.copy(), np.zeros(len(points)))
 
 
@@ -504,11 +552,11 @@ def _facing(center, pts, face_normals, tri, min_cos, out):  # pragma: no cover -
 
 
 @numba.njit(cache=True, nogil=True)
-def _same_distance(center, hit_pts, anchor_pts, tolerance, out):  # pragma: no cover - compiled
-    """Per point: ``| |hit - c| - |anchor - c| | <= tolerance |anchor - c|`` (false for NaN)."""
+def _same_distance(center, hit_pts, anchor_pts, tolerance, slack, out):  # pragma: no cover - compiled
+    """Per point: ``| |hit - c| - |anchor - c| | <= (tolerance + slack) |anchor - c|`` (false for NaN)."""
     for i in range(hit_pts.shape[0]):
         hx, hy, hz = hit_pts[i, 0] - center[0], hit_pts[i, 1] - center[1], hit_pts[i, 2] - center[2]
         ax, ay, az = anchor_pts[i, 0] - center[0], anchor_pts[i, 1] - center[1], anchor_pts[i, 2] - center[2]
         d_hit = np.sqrt(hx * hx + hy * hy + hz * hz)
         d_anchor = np.sqrt(ax * ax + ay * ay + az * az)
-        out[i] = abs(d_hit - d_anchor) <= d_anchor * tolerance
+        out[i] = abs(d_hit - d_anchor) <= d_anchor * (tolerance + slack[i])
