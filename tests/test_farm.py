@@ -22,11 +22,9 @@ from pxr import Sdf, Usd
 
 from usdskin.assemble import assemble_shot
 from usdskin.clips import read_clip_info
-from usdskin.config import PRESETS, preset_eq5_solver
 from usdskin.evaluation import evaluate
 from usdskin.farm import build_template, chunks, validate, work_names
 from usdskin.pipeline import track_chunk, track_shot
-from usdskin.run_record import DEFAULT_LEAD_IN, read_requests, run_fingerprint
 from usdskin.timing import StageTimes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,21 +60,24 @@ def job(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert r.code == 0, r.err
     template = str(jobdir / "template.yaml")
     env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
-    tasks = [{"Shot": SHOT, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    copy = str(jobdir / "shot" / "shot.shot.usdc")  # the tasks open the job's crate copy of the shot
+    tasks = [{"Shot": copy, "Work": "shot", "Frames": f"{a}:{b}"} for a, b in chunks(1001, 1016, CHUNK)]
+    # the second session with a kernel cache of its own, empty: its environment compiles into it
     sessions = [
-        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part)],
+        subprocess.Popen([_openjd(), "run", template, "--step", "Track", "--tasks", json.dumps(part), *param],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for part in (tasks[:1] + tasks[2:], tasks[1:2])
+        for part, param in ((tasks[:1] + tasks[2:], []),
+                            (tasks[1:2], ["-p", f"KernelCache={jobdir.parent / 'kernels'}"]))
     ]
     for s in sessions:
         log, _ = s.communicate(timeout=600)
         assert s.returncode == 0, log
-        assert log.count("kernels compiled or loaded") == 1, log  # the job environment, once a session
-    # the Assemble session with a kernel cache of its own, empty: its environment compiles into it
-    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies",
-                        "-p", f"KernelCache={jobdir.parent / 'kernels'}"],
+        # the step environment, once a session: compiled, loaded, or found stamped in the cache
+        assert log.count("kernels compiled or loaded") + log.count("kernels already in the cache") == 1, log
+    r = subprocess.run([_openjd(), "run", template, "--step", "Assemble", "--no-run-dependencies"],
                        env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "usdskin warm" not in r.stdout and "kernels" not in r.stdout  # the Assemble step compiles nothing
     return jobdir
 
 
@@ -111,13 +112,19 @@ def test_clip_stream_reads_back_exactly_like_the_single_layer(single: str, tmp_p
 
 def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
     out = str(job / "shot" / "shot.skin.usda")
+    layer = Sdf.Layer.FindOrOpen(out)  # over the shot, not the job's copy of it
+    assert [layer.ComputeAbsolutePath(p) for p in layer.subLayerPaths] == [SHOT]
     ref, got = _attr(single, "points"), _attr(out, "points")
     frames = ref.GetTimeSamples()
     assert frames == got.GetTimeSamples() == [float(f) for f in range(1001, 1017)]
     assert _attr(out, "extent").GetTimeSamples() == frames
-    # the first chunk is the single-process run itself until the blend (1002-1006) begins
-    assert np.array_equal(np.asarray(ref.Get(1001)), np.asarray(got.Get(1001)))
-    assert not np.array_equal(np.asarray(ref.Get(1006)), np.asarray(got.Get(1006)))
+    # the first chunk is the single-process run itself through the held half of the blend
+    # (1002-1006, of which 1002-1003 keep the first chunk's points)
+    for f in (1001, 1002, 1003):
+        assert np.array_equal(np.asarray(ref.Get(f)), np.asarray(got.Get(f))), f
+    blends = sorted(p.name for p in (job / "shot" / "clips").glob("*.blend.*.usdc"))
+    assert blends == ["World_Finger_Skin_tracked.blend.1002-1006.usdc",
+                      "World_Finger_Skin_tracked.blend.1008-1012.usdc"]
     a, b = evaluate(single, TRUTH).rows, evaluate(out, TRUTH).rows
     worst = max(abs(x.px.rmse - y.px.rmse) for x, y in zip(a, b, strict=True))
     assert worst <= RMSE_TOLERANCE_PX, f"farm 2D RMSE differs by up to {worst:.3f} px"
@@ -140,7 +147,8 @@ def test_openjd_job_matches_single_process(single: str, job: Path) -> None:
 def test_a_retried_task_reuses_its_clip(job: Path) -> None:
     clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1007-1012.usdc"
     before = clip.stat().st_mtime_ns
-    r = run_script("track", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
+    # tracked from the job's copy of the shot; retried from the shot itself: the same run
+    r = run_script("track-chunk", SHOT, "--chunk", "1007:1012", "--clip-dir", clip.parent)
     assert r.code == 0, r.err
     assert "reused" in r.out and clip.stat().st_mtime_ns == before
 
@@ -213,44 +221,46 @@ def test_template_has_a_task_per_chunk_and_shot() -> None:
     names = work_names(["/a/shot.usda", "/b/shot.usda", "/c/other.usda"])
     assert names == ["00_shot", "01_shot", "other"]
     shots = [FarmShot("/a/shot.usda", names[0], 1001, 1016), FarmShot("/c/other.usda", names[2], 1, 30)]
-    t = build_template(shots, 10, ["--lambda", "0.2"], 8, [])
+    t = build_template(shots, 10, ["--set", "lambda=0.2"], 8, [])
     assert validate(t, "/tmp") == 2 + 3 + 2  # Track 2 + 3 chunks, Assemble one per shot
     track, assemble = t["steps"]
     assert track["parameterSpace"]["taskParameterDefinitions"][2]["range"] == [
         "1001:1010", "1011:1016", "1:10", "11:20", "21:30"]
     assert assemble["dependencies"] == [{"dependsOn": "Track"}]
     [environment] = t["jobEnvironments"]
-    assert environment["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
     assert environment["variables"] == {"NUMBA_CACHE_DIR": "{{Param.KernelCache}}"}
+    [warm] = track["stepEnvironments"]  # only the Track step compiles kernels
+    assert warm["script"]["actions"]["onEnter"] == {"command": "{{Param.Usdskin}}", "args": ["warm"]}
+    assert "stepEnvironments" not in assemble
     for step in t["steps"]:
         args = step["script"]["actions"]["onRun"]["args"]
         assert step["script"]["actions"]["onRun"]["command"] == "{{Param.Usdskin}}"
-        assert args[0] in ("track", "assemble") and args[-2:] == ["--lambda", "0.2"]
+        assert args[0] in ("track-chunk", "assemble") and args[-2:] == ["--set", "lambda=0.2"]
 
 
-def test_farm_commands_carry_every_tracking_flag(tmp_path: Path) -> None:
-    """Settings given to ``usdskin farm`` reach the job's track and assemble commands, so a
-    worker tracks with them (a preset, the refinement, the lattice, the flow scale, the
-    significance, the slide momentum), and the default preset adds nothing."""
+def test_farm_commands_carry_every_tracking_setting(tmp_path: Path) -> None:
+    """Settings given to ``usdskin farm`` (a preset, ``--set``, the direct flags) reach every
+    command of the job resolved, as ``--set NAME=VALUE`` in the table's order, so a worker
+    tracks with them; the default preset and unset settings add nothing."""
     import yaml
 
-    argv = ["--preset", "fast", "--refine-edge", "2", "--grid-spacing", "12", "--flow-scale", "0.5",
-            "--significance", "2", "--smoothness", "5", "--slide-momentum", "0.7"]
+    argv = ["--preset", "fast", "--set", "refine_edge=2", "--set", "grid_spacing=12", "--flow", "klt",
+            "--set", "significance=2", "--set", "smoothness=5", "--set", "lambda=0.25"]
     job = tmp_path / "job"
     r = run_script("farm", SHOT, "-o", job, "--chunk", 8, *argv)
     assert r.code == 0, r.err
     with open(job / "template.yaml", encoding="utf-8") as fh:
         steps = yaml.safe_load(fh)["steps"]
+    expected = ["flow=klt", "lambda=0.25", "correction_iterations=1", "smoothness=5.0", "significance=2.0",
+                "grid_spacing=12.0", "refine_edge=2.0", "flow_scale=0.5"]
     for step in steps:
         args = step["script"]["actions"]["onRun"]["args"]
-        for flag, value in zip(argv[::2], argv[1::2], strict=True):
-            assert flag in args, (step["name"], flag)
-            given = args[args.index(flag) + 1]
-            same = given == value if flag == "--preset" else float(given) == float(value)
-            assert same, (step["name"], flag, given)
+        given = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+        assert given == expected, step["name"]
     plain = tmp_path / "plain"
     assert run_script("farm", SHOT, "-o", plain, "--chunk", 8).code == 0
-    assert "--preset" not in (plain / "template.yaml").read_text(encoding="utf-8")
+    text = (plain / "template.yaml").read_text(encoding="utf-8")
+    assert "--preset" not in text and "--set" not in text
 
 
 def test_farm_command_errors_are_one_line(tmp_path: Path) -> None:
@@ -279,11 +289,7 @@ def test_motion_vectors_are_the_flow_and_are_read_back(tmp_path: Path) -> None:
     assert np.array_equal(ch["forward.u"], live[..., 0]) and np.array_equal(ch["forward.v"], -live[..., 1])
     assert json.loads(meta["usdskin:flow"])["name"] == "dis"
 
-    def stat(f: int) -> list[int]:
-        st = os.stat(plates.path(f))
-        return [st.st_size, st.st_mtime_ns]
-
-    cached = CachedFlow(dis, cache, list(range(1001, 1017)), stat)
+    cached = CachedFlow(dis, cache, list(range(1001, 1017)), plates.identity)  # what the entries are keyed on
     cached.bind(1004, a)
     cached.bind(1005, b)
     assert np.array_equal(cached.compute(a, b), live) and cached.hits == 1
@@ -344,7 +350,7 @@ def _cache_files(folder: Path) -> set[str]:
 
 
 def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> None:
-    """The job's Assemble session entered its environment with an empty ``KernelCache``:
+    """The job's second Track session entered its environment with an empty ``KernelCache``:
     ``usdskin warm`` filled it; the bundled example tracked with that cache compiles nothing
     (it would write the kernel to the cache), so a worker's first task starts at full speed."""
     cache = job.parent / "kernels"
@@ -354,29 +360,94 @@ def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> 
     r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
     assert r.code == 0, r.err
     assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
-    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action only loads
+    again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action finds its stamp
+    assert again.code == 0 and "kernels already in the cache" in again.err and _cache_files(cache) == warmed
+    stamp = cache / "usdskin-warm.json"
+    stamp.write_text(stamp.read_text().replace('"cpu": "', '"cpu": "other-'))  # another CPU's stamp
+    again = run_script("warm", "--jobs", 1, env=env)  # loads every kernel again, compiles none
     assert again.code == 0 and "kernels compiled or loaded" in again.err and _cache_files(cache) == warmed
 
 
-def test_farm_tasks_with_the_paper_preset_track_as_track_does(shot, tmp_path: Path) -> None:
-    """``--preset paper`` picks the paper's Eq. 5 solver for ``track``, for a farm task and for
-    ``assemble`` alike: the chunk's clip carries the fingerprint of a run with that solver, and
-    the stitched layer holds the single run's points."""
-    single, farmed, clips = tmp_path / "single.usda", tmp_path / "farmed.usda", tmp_path / "clips"
-    r = run_script("track", shot.shot, "-o", single, "--preset", "paper", "-q")
+def _run_step(template: dict, name: str, values: dict[str, str]) -> None:
+    """Run the one task of step ``name`` of a written job as a worker would, its arguments
+    with the job's and the task's parameters put in."""
+    [step] = [s for s in template["steps"] if s["name"] == name]
+    args = [str(a) for a in step["script"]["actions"]["onRun"]["args"]]
+    for key, value in values.items():
+        args = [a.replace("{{" + key + "}}", value) for a in args]
+    r = run_script(*args)
     assert r.code == 0, r.err
-    r = run_script("track", shot.shot, "--chunk", "1001:1005", "--clip-dir", clips, "--preset", "paper")
+
+
+def test_farm_with_the_paper_preset_tracks_as_track_does(tmp_path: Path) -> None:
+    """``usdskin farm --preset paper`` writes the paper's settings, its Eq. 5 solver included,
+    into every task: the job's Track and Assemble commands, run as written, give the points of
+    ``usdskin track --preset paper`` on the bundled example, and both record the solver."""
+    import yaml
+
+    single, job = tmp_path / "single.usda", tmp_path / "job"
+    r = run_script("track", SHOT, "-o", single, "--preset", "paper", "-q")
     assert r.code == 0, r.err
-    reader, (req,) = read_requests(shot.shot, None, dict(PRESETS["paper"]))
-    info = read_clip_info(str(next(clips.glob("*.usdc"))))
-    assert info is not None
-    assert info.fingerprint == run_fingerprint(reader, req, preset_eq5_solver("paper"), DEFAULT_LEAD_IN)
-    assert info.fingerprint != run_fingerprint(reader, req, preset_eq5_solver("default"), DEFAULT_LEAD_IN)
-    r = run_script("assemble", shot.shot, "--clip-dir", clips, "-o", farmed, "--preset", "paper")
+    r = run_script("farm", SHOT, "-o", job, "--preset", "paper", "--chunk", 100)  # one chunk: no blend
     assert r.code == 0, r.err
-    a, b = Usd.Stage.Open(str(single)), Usd.Stage.Open(str(farmed))
-    tracked = "/World/Finger/Skin_tracked"
-    for f in range(1001, 1006):
-        pa = np.asarray(a.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
-        pb = np.asarray(b.GetPrimAtPath(tracked).GetAttribute("points").Get(f))
-        assert np.array_equal(pa, pb), f
+    with open(job / "template.yaml", encoding="utf-8") as fh:
+        template = yaml.safe_load(fh)
+    values = {"Param.JobDir": str(job), "Task.Param.Shot": SHOT, "Task.Param.Work": "shot",
+              "Task.Param.Frames": "1001:1016"}
+    for step in template["steps"]:
+        args = step["script"]["actions"]["onRun"]["args"]
+        assert "--preset" not in args and "eq5_solver=bfgs" in args, step["name"]
+    _run_step(template, "Track", values)
+    _run_step(template, "Assemble", values)
+    a, b = Usd.Stage.Open(str(single)), Usd.Stage.Open(str(job / "shot" / "shot.skin.usda"))
+    pa, pb = a.GetPrimAtPath(PRIM), b.GetPrimAtPath(PRIM)
+    solvers = [p.GetAttribute("skinTracking:eq5Solver").Get() for p in (pa, pb)]
+    assert solvers == ["bfgs", "bfgs"]
+    for f in range(1001, 1017):
+        assert np.array_equal(np.asarray(pa.GetAttribute("points").Get(f)),
+                              np.asarray(pb.GetAttribute("points").Get(f))), f
+
+
+def test_a_studio_environment_gives_the_sessions_their_usdskin(job: Path) -> None:
+    """docs/examples/usdskin-venv-environment.yaml (a queue environment activating a venv) runs
+    a Track task in a session whose PATH holds no usdskin: the activation puts the install's first."""
+    activate = Path(sys.prefix) / "bin" / "activate"
+    if not activate.exists():
+        pytest.skip("this interpreter is not a venv")
+    import yaml
+    from openjd.model import decode_environment_template
+
+    env_file = ROOT / "docs" / "examples" / "usdskin-venv-environment.yaml"
+    decode_environment_template(template=yaml.safe_load(env_file.read_text()))
+    task = {"Shot": str(job / "shot" / "shot.shot.usdc"), "Work": "shot", "Frames": "1001:1006"}
+    clip = job / "shot" / "clips" / "World_Finger_Skin_tracked.frames.1001-1006.usdc"
+    before = clip.stat().st_mtime_ns
+    bare = {k: v for k, v in os.environ.items() if k not in ("PATH", "VIRTUAL_ENV")}
+    bare["PATH"] = "/usr/bin:/bin"
+    r = subprocess.run([_openjd(), "run", str(job / "template.yaml"), "--step", "Track", "--tasks",
+                        json.dumps([task]), "--environment", str(env_file),
+                        "-p", f"UsdskinVenv={sys.prefix}"],
+                       env=bare, capture_output=True, text=True, timeout=600, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Entering Environment: StudioUsdskin" in r.stdout
+    assert clip.stat().st_mtime_ns == before  # the task ran, and found its clip done
+
+
+def test_the_blend_holds_the_first_half_of_the_lead_in(tmp_path: Path) -> None:
+    """Chunk k's first lead-in frames, just restarted from the body, keep chunk k-1's points;
+    the later half ramps to chunk k's: ``w = max(0, j - K//2) / (K - K//2 + 1)``."""
+    from usdskin.clips import ClipInfo, ClipWriter, FrameSample, blend_chunks, read_samples
+
+    prim, lead = "/World/Skin_tracked", 8
+    paths = [str(tmp_path / "a.usdc"), str(tmp_path / "b.usdc")]
+    for path, (first, last), value, own in zip(paths, ((1, 20), (21, 30)), (0.0, 1.0), ((1, 20), (13, 30)),
+                                               strict=True):
+        w = ClipWriter(path, prim, first, last, lead_in=lead if first > 1 else 0)
+        for f in range(own[0], own[1] + 1):
+            w.add(FrameSample(f, np.full((3, 3), value, np.float32), np.ones(3, bool), value))
+        w.save()
+    chunks = [ClipInfo(paths[0], prim, 1, 20, 0, ""), ClipInfo(paths[1], prim, 21, 30, lead, "")]
+    clips = blend_chunks(chunks, str(tmp_path), prim, "")
+    assert [s for _, s in clips] == [1, 13, 21]
+    got = [float(s.points[0, 0]) for s in read_samples(clips[1][0], prim, list(range(13, 21)))]
+    assert got == pytest.approx([0, 0, 0, 0, 1 / 5, 2 / 5, 3 / 5, 4 / 5])

@@ -28,8 +28,7 @@ from pxr import Gf, Sdf, Usd
 from test_cli import ShotCopy, assert_one_line_error
 
 from usdskin.camera import PinholeCamera
-from usdskin.checkpoint import file_stat
-from usdskin.errors import EXIT_MEDIA, EXIT_SHOT
+from usdskin.errors import EXIT_MEDIA, EXIT_SHOT, ShotError
 from usdskin.evaluation import evaluate
 from usdskin.flow.cache import CachedFlow, vectors_path
 from usdskin.image_io import read_channels, read_grey
@@ -234,6 +233,56 @@ def test_calibration_tracks_like_the_plain_shot_and_ignoring_it_does_not(barrel,
     assert ignored > px + 0.1, (ignored, px)
 
 
+def test_an_stmap_sequence_gives_each_frame_its_map(barrel, tmp_path, cli: Cli) -> None:
+    """``skinTracking:undistortMap`` with a frame token: one map per frame (a zoom). Frame
+    1003's map is the identity, so that plate reads as the file is; the others read as
+    the single map does. A frame of the sequence that is missing is exit 4 naming it."""
+    shot = _copy(barrel, tmp_path)
+    lens = os.path.join(os.path.dirname(shot), "lens")
+    single = os.path.join(lens, "finger-flexing_stmap.exr")
+    w, h = PARAMS["width"], PARAMS["height"]
+    x, y = np.meshgrid((np.arange(w) + 0.5) / w, 1.0 - (np.arange(h) + 0.5) / h)
+    for f in range(1001, 1006):
+        path = os.path.join(lens, f"zoom.{f:04d}.exr")
+        if f != 1003:
+            shutil.copy(single, path)
+            continue
+        out = oiio.ImageOutput.create(path)
+        out.open(path, oiio.ImageSpec(w, h, 2, "float"))
+        out.write_image(np.stack([x, y], -1).astype(np.float32))
+        out.close()
+    c = ShotCopy(os.path.dirname(os.path.dirname(shot)))
+    c.edit(lambda stage: stage.GetPrimAtPath(SKIN).GetAttribute("skinTracking:undistortMap").Set(
+        Sdf.AssetPath("./lens/zoom.####.exr")))
+    reader = ResultReader(shot)
+    seq = reader.read_request(reader.stage.GetPrimAtPath(SKIN)).plates
+    assert np.abs(seq.read(1003) - seq.read_original(1003)).max() < 1e-5
+    assert np.abs(seq.read(1002) - seq.read_original(1002)).max() > 0.05
+    os.remove(os.path.join(lens, "zoom.1004.exr"))
+    before = c.snapshot()
+    run = cli.inproc("track", shot)
+    assert run.code == EXIT_MEDIA, run.err
+    assert_one_line_error([run], SKIN, "undistortMap of frame 1004", "zoom.1004.exr")
+    assert c.snapshot() == before
+
+
+@pytest.mark.parametrize("factor, refused", [(1.004, False), (0.996, False), (1.006, True), (0.994, True)])
+def test_the_calibration_may_be_half_a_percent_off_the_lens(barrel, tmp_path, factor, refused) -> None:
+    """fx 0.4 % off the focal length the camera's lens attributes give is read; 0.6 % off
+    is exit 3 naming both figures."""
+    shot = _copy(barrel, tmp_path)
+    _strip_lens(shot)
+    c = ShotCopy(os.path.dirname(os.path.dirname(shot)))
+    c.edit(lambda s: _set("fx", s.GetPrimAtPath(CAMERA).GetAttribute(f"{NS}:fx").Get() * factor)(s))
+    reader = ResultReader(shot)
+    if not refused:
+        assert reader.read_request(reader.stage.GetPrimAtPath(SKIN)).plates.lens is not None
+        return
+    with pytest.raises(ShotError, match=r"fx .* px but the camera's focal length and apertures give .* "
+                                        r"\(0\.60% apart, at most 0\.5%\)"):
+        reader.read_request(reader.stage.GetPrimAtPath(SKIN))
+
+
 def test_a_scaled_plate_uses_the_scaled_calibration(barrel, tmp_path) -> None:
     """imageSize twice the plates' (same aspect): the calibration is scaled to them."""
     shot = _copy(barrel, tmp_path)
@@ -358,7 +407,7 @@ def test_vectors_are_in_plate_pixels_and_read_back_undistorted(barrel, tmp_path)
     inner = (slice(8, -8), slice(8, -8))
     assert np.abs(written - flow)[inner].max() > 0.3  # plate pixels, not the undistorted image's
 
-    cached = CachedFlow(backend, folder, req.frames, lambda f: file_stat(req.plates.path(f)), req.plates.lens)
+    cached = CachedFlow(backend, folder, req.frames, req.plates.identity, req.plates.lens)
     cached.bind(1002, a)
     cached.bind(1003, b)
     back = cached.compute(a, b)
@@ -366,6 +415,43 @@ def test_vectors_are_in_plate_pixels_and_read_back_undistorted(barrel, tmp_path)
     err = np.abs(back - flow)[inner]
     # resampled twice (bilinear): exact where the flow is smooth, a little off at its edges
     assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05, (np.median(err), np.percentile(err, 95))
+
+
+def test_a_changed_lens_or_plate_space_invalidates_the_cached_vectors(barrel, tmp_path) -> None:
+    """The cached vectors are the flow between the plates as the tracker reads them: a new
+    STMap file, another calibration or another plate colour space computes them again."""
+    shot = _copy(barrel, tmp_path)
+    folder = str(tmp_path / "vectors")
+    n = PARAMS["frames"]
+    assert shot_vectors(shot, folder) == (n, 0)
+    assert shot_vectors(shot, folder) == (0, n)  # nothing changed: every entry reused
+    stmap = os.path.join(os.path.dirname(shot), "lens", "finger-flexing_stmap.exr")
+    buf = oiio.ImageBuf(stmap)
+    st = buf.get_pixels(oiio.FLOAT)
+    out = oiio.ImageOutput.create(stmap)  # the same path, a lens a little stronger towards the edge
+    out.open(stmap, buf.spec())
+    out.write_image(np.ascontiguousarray((st - 0.5) * 1.002 + 0.5, np.float32))
+    out.close()
+    assert shot_vectors(shot, folder) == (n, 0)
+    _strip_lens(shot)  # the calibration on the camera now gives the lens
+    assert shot_vectors(shot, folder) == (n, 0)
+    assert shot_vectors(shot, folder) == (0, n)
+    c = ShotCopy(os.path.dirname(os.path.dirname(shot)))
+    c.edit(_set("k1", K1 * 0.98))
+    assert shot_vectors(shot, folder) == (n, 0)
+    c.edit(lambda stage: stage.GetPrimAtPath(SKIN).CreateAttribute(
+        "skinTracking:platesColorSpace", Sdf.ValueTypeNames.String, False, Sdf.VariabilityUniform
+    ).Set("ACEScct"))
+    assert shot_vectors(shot, folder) == (n, 0)
+    reader = ResultReader(shot)
+    req = reader.read_request(reader.stage.GetPrimAtPath(SKIN))
+    backend = flow_backend(req.config)
+    cached = CachedFlow(backend, folder, req.frames, req.plates.identity, req.plates.lens)
+    a, b = req.plates.read(1002), req.plates.read(1003)
+    cached.bind(1002, a)
+    cached.bind(1003, b)
+    cached.compute(a, b)
+    assert cached.hits == 1  # the tracker reads what the last run wrote
 
 
 # ------------------------------------------------------------------ part three: bad input

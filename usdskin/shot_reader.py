@@ -22,13 +22,15 @@ import numpy as np
 from pxr import Pcp, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from .camera import PinholeCamera
+from .checkpoint import sha256_file
 from .colour import ColourSpace, plate_space, texture_space
-from .config import AUTO_FLOW_SCALE, TrackingConfig
-from .errors import MediaError, ShotError
+from .config import AUTO_FLOW_SCALE, TrackingConfig, settings
+from .errors import MediaError, ShotError, UsageError
 from .image_io import data_size, read_data
 from .lens import COEFFICIENTS, FISHEYE, PINHOLE, STMAP, Calibration, LensMap, PlateLens, lens_disagreement
 from .mesh import Triangulation, check_points, degenerate_triangles, st_per_corner, triangulate
 from .plates import PlateSequence, frame_path, frame_tokens, has_frame_token
+from .schema import SCHEMA_NAME, ensure_schema_registered, schema_properties
 from .skinned_body import SkinnedBody, check_deformers
 
 API = "SkinTrackingAPI"
@@ -144,6 +146,32 @@ def find_requests(stage: Usd.Stage, shot: str, prim_paths: list[str] | None = No
     return prims
 
 
+def plates_as_tracked(source: str, frames: list[int]) -> PlateSequence:
+    """The plates of ``frames`` as ``usdskin track`` sees them, for the commands that read
+    plates beside it (``usdskin landmarks``).
+
+    ``source`` is a shot layer: its requests' plates, read with their colour space and lens
+    (:meth:`ShotReader.tracked_plates`; every request must read the same plates), or a plate
+    path with a frame token: those files, their colour space from the first plate's
+    ``oiio:ColorSpace`` else the format rule (as for a request that names none), no lens.
+    """
+    if Sdf.FileFormat.FindByExtension(source) is None:
+        seq = PlateSequence(os.path.abspath(source), frames)
+        seq.space = plate_space(None, seq.path(frames[0]), source)
+        return seq
+    ensure_schema_registered()
+    reader = ShotReader(source)
+    seqs = [(str(p.GetPath()), reader.request_plates(p, frames)) for p in find_requests(reader.stage, source)]
+    (first, seq), rest = seqs[0], seqs[1:]
+    for other, s in rest:
+        if (s.path(frames[0]), s.space, s.lens and s.lens.record) != (
+                seq.path(frames[0]), seq.space, seq.lens and seq.lens.record):
+            raise UsageError(f"{source}: requests {first} and {other} read different plates "
+                             f"({seq.path(frames[0])}, {s.path(frames[0])}): name a shot whose requests "
+                             "share their plates, or the plates themselves")
+    return seq
+
+
 @dataclass(frozen=True)
 class Asset:
     """An asset path as authored, and where it points on disk (anchored to its layer)."""
@@ -157,6 +185,10 @@ class SkinTopology:
     points_local: np.ndarray  # (N, 3) default-time points, the prim's own space
     triangulation: Triangulation
     corner_st: np.ndarray  # (F, 3, 2)
+
+
+#: How a ``skinTracking:*`` setting's USD value becomes the ``TrackingConfig`` field's.
+_CASTS = {"token": str, "float": float, "int": int, "bool": bool}
 
 
 @dataclass(frozen=True)
@@ -198,6 +230,13 @@ class ShotReader:
     def __init__(self, path: str) -> None:
         self.path = path
         self.stage = open_stage(path)
+        from .shot_copy import read_record  # imports the writer's helpers, which import this module
+
+        #: what a farm job's crate copy of a shot (:mod:`usdskin.shot_copy`) was made from;
+        #: None when ``path`` is a shot itself
+        self.copy_of = read_record(self.stage.GetRootLayer())
+        if self.copy_of is not None:
+            self.copy_of.check_fresh(path)
         #: body path -> its UsdSkel evaluation, or None for a point cache (read once)
         self._skinned: dict[str, SkinnedBody | None] = {}
 
@@ -206,6 +245,7 @@ class ShotReader:
         where = f"{self.path}: {prim.GetPath()}"
         if not prim.IsA(UsdGeom.Mesh):
             raise ShotError(f"{where} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
+        self._check_properties(prim, where)
         config = self._config(prim, overrides or {}, where)
         frames = self._frames(config, where)
         body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
@@ -218,9 +258,7 @@ class ShotReader:
         skin = self._skin(prim, frames[0], where)
         body_tris, body_n = self._body_topology(body, frames)
         occluders = self._occluders(prim, frames, where)
-        plates, plates_asset = self._plates(prim, camera, frames, where)
-        lens, stmap = self._lens(prim, str(camera.GetPath()), frames, plates, where)
-        plates = plates.with_lens(lens)
+        plates, plates_asset, stmap = self.tracked_plates(prim, camera, frames, where)
         # an automatic flow scale is chosen, and recorded, from the first plate's header
         chosen = config.flow_scale == AUTO_FLOW_SCALE
         if chosen:
@@ -266,40 +304,41 @@ class ShotReader:
             raise ShotError(f"{where}: skinTracking:landmarks:vertexIndices binds a vertex twice")
         return idx
 
-    def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
-        def get(name: str) -> object:
-            a = prim.GetAttribute(f"skinTracking:{name}")
-            return a.Get() if a else None
+    @staticmethod
+    def _check_properties(prim: Usd.Prim, where: str) -> None:
+        """Refuse a ``skinTracking:*`` property the schema does not declare.
 
+        A misspelt setting (``skinTracking:smothness``) or one this build does not have would
+        otherwise be ignored without a word and the request tracked with the default instead.
+        """
+        known = schema_properties()
+        for prop in prim.GetAuthoredPropertiesInNamespace("skinTracking"):
+            name = prop.GetName()
+            if name not in known:
+                raise ShotError(
+                    f"{where}: {name} is not a property of {SCHEMA_NAME} (misspelt, or a setting "
+                    "this usdskin does not have: `usdskin track --list-settings` lists them)"
+                )
+
+    def _config(self, prim: Usd.Prim, overrides: dict[str, object], where: str) -> TrackingConfig:
+        """The request's settings: each ``skinTracking:*`` property of the table of settings
+        (:func:`usdskin.config.settings`) authored on ``prim`` (or the schema's fallback), with
+        ``overrides`` winning; validated once, by :class:`TrackingConfig`."""
         values: dict[str, object] = {}
-        for key, name, cast in (
-            ("flow", "flow", str),
-            ("lambda_", "lambda", float),
-            ("drift_correction", "driftCorrection", bool),
-            ("body_map", "bodyMap", str),
-            ("init_image", "initImage", str),
-            ("correction_iterations", "correctionIterations", int),
-            ("prediction", "prediction", str),
-            ("correction", "correction", str),
-            ("smoothness", "smoothness", float),
-            ("significance", "significance", float),
-            ("grid_spacing", "gridSpacing", float),
-            ("refine_edge", "refineEdge", float),
-            ("flow_scale", "flowScale", float),
-            ("slide_momentum", "slideMomentum", float),
-            ("landmarks_radius", "landmarks:radius", float),
-        ):
-            v = get(name)
-            if v is not None:
-                values[key] = cast(v)
-        fr = get("frameRange")
-        if fr is not None:
-            values["frame_range"] = (int(fr[0]), int(fr[1]))
-        model = prim.GetAttribute("skinTracking:landmarks:model")
-        if model and model.HasAuthoredValue():
-            asset = anchored_asset(model, Usd.TimeCode.Default())
-            if asset is not None:
-                values["landmarks_model"] = asset.absolute
+        for f, s in settings():
+            a = prim.GetAttribute(f"skinTracking:{s.prop}")
+            if not a:
+                continue
+            if s.usd_type == "asset":
+                if a.HasAuthoredValue():
+                    asset = anchored_asset(a, Usd.TimeCode.Default())
+                    if asset is not None:
+                        values[f.name] = asset.absolute
+                continue
+            v = a.Get()
+            if v is None:
+                continue
+            values[f.name] = (int(v[0]), int(v[1])) if s.usd_type == "int2" else _CASTS[s.usd_type](v)
         values.update({k: v for k, v in overrides.items() if v is not None})
         if values.get("landmarks_model"):
             values["landmarks_model"] = os.path.abspath(str(values["landmarks_model"]))
@@ -443,6 +482,22 @@ class ShotReader:
         return tri.triangles, len(first)
 
     # ---------------------------------------------------------------- assets
+    def tracked_plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str
+                       ) -> tuple[PlateSequence, Asset | None, Asset | None]:
+        """The plates of ``frames`` as the tracker sees them: their files, colour space and
+        lens (what ``track``, ``preview``, ``vectors`` and ``landmarks`` read), with the plates'
+        asset and the STMap's (``skinTracking:undistortMap``) when they are authored."""
+        plates, asset = self._plates(prim, camera, frames, where)
+        lens, stmap = self._lens(prim, str(camera.GetPath()), frames, plates, where)
+        return plates.with_lens(lens), asset, stmap
+
+    def request_plates(self, prim: Usd.Prim, frames: list[int]) -> PlateSequence:
+        """The plates of request ``prim`` at ``frames`` (any frames, not only its range), as
+        :meth:`tracked_plates` reads them."""
+        where = f"{self.path}: {prim.GetPath()}"
+        camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
+        return self.tracked_plates(prim, camera, frames, where)[0]
+
     def _plates(self, prim: Usd.Prim, camera: Usd.Prim, frames: list[int], where: str):
         seq, asset = self._plate_files(prim, camera, frames, where)
         space = prim.GetAttribute("skinTracking:platesColorSpace")
@@ -725,6 +780,19 @@ class ShotReader:
         """The inverse of :meth:`skin_to_world`: world to the reference mesh's own space."""
         return np.linalg.inv(self.skin_to_world(req, frame))
 
+    @property
+    def source(self) -> str:
+        """The shot's own layer: what the output sublayers and the fingerprints name (the
+        shot a copy was made from, when :attr:`path` is a farm job's copy)."""
+        return self.copy_of.source if self.copy_of is not None else os.path.abspath(self.path)
+
+    def layer_hashes(self) -> dict[str, str]:
+        """SHA-256 of each of the shot's layer files (a copy's: as recorded when it was made,
+        so that the copy's runs and the shot's have the same fingerprint)."""
+        if self.copy_of is not None:
+            return self.copy_of.hashes()
+        return {p: sha256_file(p) for p in self.layer_files()}
+
     def layer_files(self) -> list[str]:
         """Absolute paths of the layer files the stage is composed of (for fingerprints)."""
         paths = {os.path.abspath(layer.realPath) for layer in self.stage.GetUsedLayers()
@@ -822,9 +890,7 @@ class ResultReader(ShotReader):
             edges = np.sort(np.stack([indices, indices[nxt]], axis=1), axis=1)
             camera = self._target(prim, "skinTracking:camera", UsdGeom.Camera, "Camera", where)
             body = self._target(prim, "skinTracking:body", UsdGeom.Mesh, "Mesh", where)
-            plates, _ = self._plates(prim, camera, frames, where)
-            lens, _ = self._lens(prim, str(camera.GetPath()), frames, plates, where)
-            plates = plates.with_lens(lens)
+            plates, _, _ = self.tracked_plates(prim, camera, frames, where)
             body_tris, _ = self._body_topology(body, frames)
             out.append(
                 TrackedResult(
