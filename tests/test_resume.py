@@ -267,6 +267,7 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     rebuilt = {"config", "skin", "texture", "flow", "times", "eq5_solver", "_laplacian", "_registrar",
                "_reduced_texture", "constraint", "_prev_plate"}
     rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
+    rebuilt |= {"_slide_fill"}  # the skin's Laplacian and a factor cached per visibility pattern
     rebuilt |= {"plate_motion"}  # its OpenCV solvers, made again; nothing carried between frames
     saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS} | {"last_agreement"}  # export_state's 0-d array
     unknown = set(vars(tracker)) - rebuilt - saved

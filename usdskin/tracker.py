@@ -3,9 +3,10 @@
 Skin is kept in reduced coordinates: each vertex is a 2D point ``u_t`` on the plate,
 lifted to 3D through the body. Every vertex also keeps its *body-surface coordinates*
 (a body triangle and barycentrics), refreshed whenever it is tracked; a vertex that is
-off the plate, back-facing or occluded is not advected by flow (there is nothing to see)
-but follows the body from its last body-surface coordinates, so it stays on the body
-and picks up tracking where it left off when it comes back into view.
+off the plate, back-facing or occluded (by the body, or by the shot's occluder meshes) is
+not registered (there is nothing to see) but moves over the body with the slide of the
+visible skin around it (:mod:`usdskin.hidden_skin`), so it stays on the body and is
+picked up where the skin around it has carried it when it comes back into view.
 
 Nothing here imports ``pxr``: the pipeline hands in cameras, body surfaces and plates.
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import cv2
@@ -28,6 +30,7 @@ from .camera import PinholeCamera, world_jacobian
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
+from .hidden_skin import SlideFill
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
 from .plate_motion import AGREEMENT_MARGIN, PlateMotion, lost
 from .raster import facing_triangles
@@ -41,6 +44,9 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
+#: Hidden skin takes its slide from visible skin seen at least this face-on (cosine of the
+#: angle between the body normal and the view ray): :meth:`SkinTracker._fill_hidden`.
+FILL_MIN_COSINE = 0.3
 #: A lifted point may differ in depth from its last body-surface point by this many times the
 #: slide its pixel motion stands for, beyond ``2 × OCCLUSION_TOLERANCE`` (``_consistent``).
 SLIDE_DEPTH_SLACK = 2.0
@@ -77,12 +83,15 @@ class SkinMesh:
 
 @dataclass(frozen=True)
 class FrameInput:
-    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``)."""
+    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``),
+    and the shot's other meshes that may hide the skin (``skinTracking:occluders``, all in
+    one surface), or ``None``."""
 
     frame: int
     camera: PinholeCamera
     body: BodySurface
     plate: np.ndarray
+    occluders: BodySurface | None = None
 
 
 @dataclass(frozen=True)
@@ -158,7 +167,7 @@ class SkinTracker:
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
-        visible = self._visibility(first.camera, first.body)
+        visible = self._visibility(first.camera, first.body, occluders=first.occluders)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
         self.last_agreement = None
@@ -175,7 +184,7 @@ class SkinTracker:
         with times("body map"):
             anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
             anchor_uv, anchor_depth = cam.project(anchor_pts)
-            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth))
+            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth), fin.occluders)
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
@@ -203,7 +212,8 @@ class SkinTracker:
 
             def warp(u: np.ndarray):
                 with times("warp"):
-                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
+                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth,
+                                            fin.occluders)
 
             def correct(u: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray, Fit | None]:
                 moved, fit = np.zeros(len(u)), None
@@ -237,7 +247,7 @@ class SkinTracker:
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
-                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts)
+                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts, occluders=fin.occluders)
                 with times("corrective flow"):
                     wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
                 applied &= visible
@@ -249,6 +259,7 @@ class SkinTracker:
             self.last_fit = None  # the registration's fit no longer describes these points
 
         # line 9: lift through the body map and solve Eq. 5
+        shown = visible.copy()  # what the plate shows; some of it may leave the plate or not lift below
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
         points = anchor_pts.copy()
         uv_out = anchor_uv.copy()
@@ -274,12 +285,65 @@ class SkinTracker:
             visible = np.zeros_like(visible)
             _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
+            if not shown.all():
+                with times("body map"):  # the fill works on the body surface too
+                    self._fill_hidden(cam, body, anchor_pts, visible, ~shown, points, uv_out)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
         correction = np.where(visible, correction, 0.0)
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
     # ------------------------------------------------------------------ helpers
+    @cached_property
+    def _slide_fill(self) -> SlideFill:
+        """The skin's membrane fill, built on first use: skin that is always seen never needs it."""
+        return SlideFill(self.skin.triangles, len(self.skin.rest_points))
+
+    def _fill_hidden(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray, visible: np.ndarray,
+                     hidden: np.ndarray, points: np.ndarray, uv_out: np.ndarray) -> None:
+        """Move the ``hidden`` vertices (those the plate did not show) by the slide the
+        ``visible`` (tracked and lifted) skin made around them this frame, where that skin
+        faces the camera at a cosine of :data:`FILL_MIN_COSINE` or more
+        (:mod:`usdskin.hidden_skin`), in place: ``points``, ``uv_out`` and their body-surface
+        coordinates. A vertex the plate showed whose registration left the plate or whose lift
+        failed is neither: it keeps its body-surface point (its registration said nothing the
+        body agrees with).
+
+        Each hidden vertex's filled slide is taken into its body tangent plane, added to its
+        body-surface point and put back on the body by a ray along the body normal (walked
+        from its triangle, cast where the walk does not land); a vertex whose ray meets no
+        surface within twice its step keeps its point."""
+        # the slide is known where the plate measured it well: the skin seen at a grazing angle
+        # near a silhouette registers worst, and spread into the skin beyond it, it misleads
+        normals = body.face_normals[self._anchor_tri]
+        view = cam.center - anchor_pts
+        cosine = np.einsum("nd,nd->n", normals, view) / np.linalg.norm(view, axis=1)
+        known = visible & (cosine >= FILL_MIN_COSINE)
+        if not known.any():
+            return
+        slide = np.where(known[:, None], points - anchor_pts, 0.0)
+        filled = self._slide_fill.fill(known, slide)
+        hidden = np.flatnonzero(hidden)
+        s = filled[hidden]
+        normal = body.face_normals[self._anchor_tri[hidden]]
+        s -= np.einsum("nd,nd->n", s, normal)[:, None] * normal
+        length = np.linalg.norm(s, axis=1)
+        move = length > 0
+        if not move.any():
+            return
+        hidden, s, normal, length = hidden[move], s[move], normal[move], length[move]
+        lift = 2.0 * length  # start the ray above the surface by twice the step: a bend's sag fits
+        origins = anchor_pts[hidden] + s + lift[:, None] * normal
+        ray = body.raycast_near(origins, -normal, self._anchor_tri[hidden])  # a walk, else a cast
+        ok = ray.hit & (ray.distance < 2.0 * lift) & np.all(np.isfinite(ray.points), axis=1)
+        if not ok.any():
+            return
+        rows = hidden[ok]
+        points[rows] = ray.points[ok]
+        self._anchor_tri[rows] = ray.triangle[ok]
+        self._anchor_bary[rows] = ray.barycentric[ok]
+        uv_out[rows] = cam.project(points[rows])[0]
+
     def _for_plates(self, cam: PinholeCamera) -> None:
         """What the plate size decides, once: an automatic flow scale, and the registration's
         lattice. Its spacing is in pixels of the image registered (the plate at the flow scale):
@@ -313,14 +377,17 @@ class SkinTracker:
 
     def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray,
                     anchor_pts: np.ndarray | None = None, texture: np.ndarray | None = None,
-                    depth: np.ndarray | None = None):
+                    depth: np.ndarray | None = None, occluders: BodySurface | None = None):
         if depth is None:  # the z-buffer's depth: the vertices' body-surface points
             _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
         enabled = facing_triangles(uv, tris, visible)  # seen from behind or folded over: no paint
         atlas = self.texture if texture is None else texture
+        occluder = None
+        if occluders is not None:  # in the same z-buffer: I* is not painted where they are in front
+            occluder = (*cam.project(occluders.vertices), occluders.triangles)
         synth = synthesize(uv, depth, tris, self.skin.corner_texel, atlas, (cam.width, cam.height),
-                           enabled=enabled)
+                           enabled=enabled, occluder=occluder)
         return synth
 
     def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
@@ -338,8 +405,10 @@ class SkinTracker:
         return out
 
     def _visibility(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
-                    projected: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded.
+                    projected: tuple[np.ndarray, np.ndarray] | None = None,
+                    occluders: BodySurface | None = None) -> np.ndarray:
+        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded
+        (by the body, or by the ``occluders``' meshes when the shot names some).
 
         ``projected``: ``cam.project`` of the body-surface points, when the caller has it."""
         pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
@@ -351,6 +420,9 @@ class SkinTracker:
         if vis.any():
             idx = np.flatnonzero(vis)
             vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE, uv[idx])
+        if occluders is not None and vis.any():
+            idx = np.flatnonzero(vis)
+            vis[idx] = ~occluders.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
         return vis
 
     @staticmethod
@@ -423,7 +495,7 @@ class SkinTracker:
 
     def synthesized(self, fin: FrameInput, uv: np.ndarray, visible: np.ndarray):
         """``I*`` at ``uv (N, 2)`` for the vertices ``visible (N,)`` on ``fin``'s plate."""
-        return self._synthesize(fin.camera, fin.body, uv, visible)
+        return self._synthesize(fin.camera, fin.body, uv, visible, occluders=fin.occluders)
 
     def follow_body(self, fin: FrameInput) -> FrameResult:
         """Take nothing from this frame's plate: every vertex follows its body-surface point.
