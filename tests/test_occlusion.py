@@ -235,3 +235,37 @@ def test_hidden_skin_moves_with_the_skin_around_it(occluded, tracked, how):
 PX_LIMIT = 0.35
 MM_LIMIT_DURING = 0.30
 MM_LIMIT_AFTER = 0.10
+
+
+# ------------------------------------------------------------------ skin out of view, no occluder
+@pytest.fixture(scope="module")
+def turning(tmp_path_factory):
+    """A small clear shot (no occluder): the finger's far side faces away from the camera."""
+    return make_shot(tmp_path_factory.mktemp("turning"), scene="finger", width=96, height=96, frames=4,
+                     supersample=1)
+
+
+def test_skin_out_of_view_without_an_occluder_keeps_its_body_surface_point(turning):
+    """Only skin an occluder or the body hides is filled: skin facing away or off the plate
+    keeps its body-surface coordinates while the skin in view slides (docs/occlusion.md,
+    "Which hidden skin is filled": the fill measured worse there)."""
+    from usdskin.pipeline import _setup, _track_frames
+    from usdskin.shot_reader import ShotReader, find_requests
+    from usdskin.timing import StageTimes
+
+    reader = ShotReader(turning.shot)
+    req = reader.read_request(find_requests(reader.stage, reader.path)[0])
+    times = StageTimes()
+    run = _setup(reader, req, req.frames, times)
+    tracker, hidden_rows, slid = run.tracker, 0, 0.0
+    before = None
+    for _ in _track_frames(reader, run, req.frames, times, start=True):
+        after = tracker._anchor_tri.copy(), tracker._anchor_bary.copy()
+        if before is not None:
+            hidden = ~tracker._visible
+            hidden_rows += int(hidden.sum())
+            np.testing.assert_array_equal(after[0][hidden], before[0][hidden])
+            np.testing.assert_array_equal(after[1][hidden], before[1][hidden])
+            slid = max(slid, float(np.abs(after[1][~hidden] - before[1][~hidden]).max()))
+        before = after
+    assert hidden_rows > 0 and slid > 0  # the shot has skin out of view, and the skin in view slides

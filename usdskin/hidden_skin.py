@@ -1,9 +1,9 @@
-"""Skin the plate does not show moves with the skin around it (the paper's elastic fill).
+"""Skin behind an occluder moves with the skin around it (the paper's elastic fill).
 
-A vertex that is occluded, facing away or off the plate has nothing to register against.
-Kept on its last body-surface coordinates, its slide would freeze while the visible skin
-around it slides on, and it would come back into view where the skin no longer is. The
-paper's closing section proposes instead to reconstruct hidden skin "by modeling
+A vertex that an occluder's mesh (or the body itself) hides has nothing to register
+against. Kept on its last body-surface coordinates, its slide would freeze while the
+visible skin around it slides on, and it would come back into view where the skin no
+longer is. The paper's closing section proposes instead to reconstruct hidden skin "by modeling
 elasticity of skin and solving a deformation energy minimization problem with the
 estimated tracked points of skin as constraints". Here that energy is a membrane on the
 slide field: each frame, the slide the visible vertices made this frame (their tracked
@@ -18,8 +18,13 @@ the slide so far) keeps a vertex continuous where it disappears: its position ch
 what its neighbours move by, never jumps to a blend of theirs. Where a hidden vertex comes
 back into view, the registration starts from where the fill carried it.
 
+The tracker fills only skin hidden by an occluder or the body: there the seen skin
+surrounds the hole. Skin leaving the view at a silhouette or the plate's edge is seen on
+one side only, and the membrane carries that side's slide undiminished into skin that
+slides less (docs/occlusion.md measures it); that skin keeps its body-surface coordinates.
+
 A hidden region that touches no visible vertex gets no slide (the small diagonal shift
-``EPSILON`` makes its block definite and its solution 0): it follows the body, as before.
+``EPSILON`` makes its block definite and its solution 0): it follows the body.
 
 Cost: one sparse LU of ``L_HH`` per visibility pattern, reused while the pattern holds
 (a moving occluder changes it every frame; a few thousand hidden vertices factorise in

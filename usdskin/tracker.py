@@ -44,8 +44,9 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
-#: Hidden skin takes its slide from visible skin seen at least this face-on (cosine of the
-#: angle between the body normal and the view ray): :meth:`SkinTracker._fill_hidden`.
+#: Skin behind the body or an occluder takes its slide from visible skin seen at least this
+#: face-on (cosine of the angle between the body normal and the view ray):
+#: :meth:`SkinTracker._fill_hidden`.
 FILL_MIN_COSINE = 0.3
 #: A lifted point may differ in depth from its last body-surface point by this many times the
 #: slide its pixel motion stands for, beyond ``2 × OCCLUSION_TOLERANCE`` (``_consistent``).
@@ -184,7 +185,9 @@ class SkinTracker:
         with times("body map"):
             anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
             anchor_uv, anchor_depth = cam.project(anchor_pts)
-            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth), fin.occluders)
+            behind = np.zeros(len(anchor_pts), bool)  # hidden by the body or an occluder: filled below
+            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth), fin.occluders,
+                                       behind)
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
@@ -259,7 +262,6 @@ class SkinTracker:
             self.last_fit = None  # the registration's fit no longer describes these points
 
         # line 9: lift through the body map and solve Eq. 5
-        shown = visible.copy()  # what the plate shows; some of it may leave the plate or not lift below
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
         points = anchor_pts.copy()
         uv_out = anchor_uv.copy()
@@ -285,9 +287,9 @@ class SkinTracker:
             visible = np.zeros_like(visible)
             _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
-            if not shown.all():
+            if behind.any():
                 with times("body map"):  # the fill works on the body surface too
-                    self._fill_hidden(cam, body, anchor_pts, visible, ~shown, points, uv_out)
+                    self._fill_hidden(cam, body, anchor_pts, visible, behind, points, uv_out)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
         correction = np.where(visible, correction, 0.0)
@@ -301,13 +303,16 @@ class SkinTracker:
 
     def _fill_hidden(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray, visible: np.ndarray,
                      hidden: np.ndarray, points: np.ndarray, uv_out: np.ndarray) -> None:
-        """Move the ``hidden`` vertices (those the plate did not show) by the slide the
-        ``visible`` (tracked and lifted) skin made around them this frame, where that skin
-        faces the camera at a cosine of :data:`FILL_MIN_COSINE` or more
+        """Move the ``hidden`` vertices (those the body's own surface or an occluder's mesh
+        hides) by the slide the ``visible`` (tracked and lifted) skin made around them this
+        frame, where that skin faces the camera at a cosine of :data:`FILL_MIN_COSINE` or more
         (:mod:`usdskin.hidden_skin`), in place: ``points``, ``uv_out`` and their body-surface
-        coordinates. A vertex the plate showed whose registration left the plate or whose lift
-        failed is neither: it keeps its body-surface point (its registration said nothing the
-        body agrees with).
+        coordinates. Skin facing away or off the plate is not filled: it leaves the view at a
+        silhouette or the plate's edge, where the skin beside it is seen on one side only and
+        slides more than it does (the fill measured worse than keeping the body-surface point
+        there: docs/occlusion.md). Neither is a vertex the plate showed whose registration left
+        the plate or whose lift failed: it keeps its body-surface point (its registration said
+        nothing the body agrees with).
 
         Each hidden vertex's filled slide is taken into its body tangent plane, added to its
         body-surface point and put back on the body by a ray along the body normal (walked
@@ -406,23 +411,33 @@ class SkinTracker:
 
     def _visibility(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
                     projected: tuple[np.ndarray, np.ndarray] | None = None,
-                    occluders: BodySurface | None = None) -> np.ndarray:
+                    occluders: BodySurface | None = None, behind: np.ndarray | None = None) -> np.ndarray:
         """Vertices whose body-surface point is on the plate, facing the camera and unoccluded
         (by the body, or by the ``occluders``' meshes when the shot names some).
 
-        ``projected``: ``cam.project`` of the body-surface points, when the caller has it."""
+        ``projected``: ``cam.project`` of the body-surface points, when the caller has it.
+        ``behind (N,)``: set in place to the vertices on the plate and facing the camera that
+        the body's own surface or an occluder's mesh hides (the skin the fill moves)."""
         pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
         uv, depth = projected if projected is not None else cam.project(pts)
         facing = np.empty(len(pts), bool)
         _facing(cam.center, pts, body.face_normals, np.ascontiguousarray(self._anchor_tri, np.int64),
                 MIN_VIEW_COSINE, facing)
         vis = (depth > 0) & cam.in_frame(uv, PLATE_MARGIN_PX) & facing
+        if behind is not None:
+            behind[:] = False
         if vis.any():
             idx = np.flatnonzero(vis)
-            vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE, uv[idx])
+            hidden = body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE, uv[idx])
+            vis[idx] = ~hidden
+            if behind is not None:
+                behind[idx] = hidden
         if occluders is not None and vis.any():
             idx = np.flatnonzero(vis)
-            vis[idx] = ~occluders.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
+            hidden = occluders.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
+            vis[idx] = ~hidden
+            if behind is not None:
+                behind[idx] = hidden
         return vis
 
     @staticmethod
