@@ -482,6 +482,13 @@ def test_links_planted_for_a_run_are_not_written_through(copy: str, tmp_path, re
     assert {n: Path(victim, n).read_bytes() for n in sorted(os.listdir(victim))} == before
 
 
+def _holder_written(path: str) -> bool:
+    try:
+        return len(Path(path).read_text().split()) >= 2
+    except OSError:
+        return False
+
+
 def test_a_second_run_on_the_same_output_is_refused_at_once(copy: str, reference, cli: Cli) -> None:
     """The first run holds a lock on its output (stopped with SIGSTOP while it does); a second
     run is refused in one line naming it, and the first then finishes as if alone."""
@@ -492,7 +499,8 @@ def test_a_second_run_on_the_same_output_is_refused_at_once(copy: str, reference
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
-        while not os.path.exists(lock_path(out)) and proc.poll() is None and time.monotonic() < deadline:
+        # the lock is taken, then the holder's PID written: stop the run once both are there
+        while not _holder_written(lock_path(out)) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.002)
         proc.send_signal(signal.SIGSTOP)
         assert proc.poll() is None and os.path.exists(lock_path(out)), "the first run ended before the test"
