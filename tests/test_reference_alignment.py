@@ -18,7 +18,8 @@ import shutil
 
 import numpy as np
 import pytest
-from pxr import Usd, UsdGeom, Vt
+from pxr import Sdf, Usd, UsdGeom, Vt
+from test_cli import ShotCopy
 
 from usdskin.body_surface import BodySurface
 from usdskin.errors import ShotError, UsageError
@@ -153,17 +154,32 @@ def test_an_off_body_shot_tracks_like_the_on_body_shot(shots, tmp_path, caplog):
     assert record["residual"] <= record["tolerance"] and record["stages"] == "body, plate"
     assert record["plateAgreement"] > 0.5 and isinstance(record["plateKept"], bool)
     assert record["offBody"] * MM > 1.5
+    # the recorded transform (world space, p' = p M) takes the reference to where it lies on the body
+    ref_off, ref_on = _world_reference(off.shot), _world_reference(on.shot)
+    moved = np.c_[ref_off, np.ones(len(ref_off))] @ np.array(record["transform"])
+    d = np.linalg.norm(moved[:, :3] - ref_on, axis=1) * MM
+    assert np.sqrt(np.mean(d**2)) < 0.03 and d.max() < 0.15, (np.sqrt(np.mean(d**2)), d.max())
+    assert np.linalg.norm(ref_off - ref_on, axis=1).max() * MM > 1.5
     assert _prim(a.output, TRACKED).GetCustomDataByKey(ALIGNMENT_KEY) is None
+
+
+def _world_reference(shot: str) -> np.ndarray:
+    """The reference skin's points in world space, as authored in ``shot``."""
+    prim = _prim(shot, SKIN)
+    p = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64)
+    m = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
+    return p @ m[:3, :3] + m[3, :3]
 
 
 def test_a_hopeless_reference_is_refused_with_its_distance(tmp_path, cli):
     far = make_shot(tmp_path / "far", **dict(SHOT, frames=2), reference_offset=(20.0, 30.0))
     out = tmp_path / "far.usda"
+    before = ShotCopy(str(tmp_path)).snapshot()
     for run in cli.both("track", far.shot, "-o", out):
         assert run.code == ShotError.exit_code, run.err
         assert "scene units off the body" in run.message and "too far to align" in run.message
-        assert "Traceback" not in run.err
-        assert not out.exists()
+        assert len(run.err_lines) == 1 and "Traceback" not in run.err
+        assert ShotCopy(str(tmp_path)).snapshot() == before, "a refused shot left or changed files"
 
 
 def _reshaped(shot: str, folder) -> str:
@@ -204,3 +220,42 @@ def test_a_baked_texture_keeps_the_3d_fit(shots, tmp_path, caplog):
     record = _prim(summary.output, TRACKED).GetCustomDataByKey(ALIGNMENT_KEY)
     assert record["stages"] == "body" and "plateSlidePixels" not in record
 
+
+
+def test_strict_refuses_a_reference_off_the_body_with_its_distance(shots, tmp_path, cli):
+    """``reference_alignment`` ``strict`` (``--set`` or the request's
+    ``skinTracking:referenceAlignment``) keeps the contract's refusal: a reference 1.5 mm off
+    the body is exit 3 naming the distance, nothing written; the default aligns it."""
+    _, off = shots
+    out = tmp_path / "strict.usda"
+    for run in cli.both("track", off.shot, "-o", out, "--set", "reference_alignment=strict"):
+        assert run.code == ShotError.exit_code, run.err
+        assert "scene units off the body" in run.message and "referenceAlignment is strict" in run.message
+        assert len(run.err.strip().splitlines()) == 1 and not out.exists()
+    folder = tmp_path / "authored"
+    shutil.copytree(os.path.dirname(off.shot), folder)
+    path = str(folder / os.path.basename(off.shot))
+    stage = Usd.Stage.Open(path)
+    stage.GetPrimAtPath(SKIN).CreateAttribute("skinTracking:referenceAlignment",
+                                              Sdf.ValueTypeNames.Token).Set("strict")
+    stage.GetRootLayer().Save()
+    run = cli.inproc("track", path, "-o", out, "--frames", "1001:1002")
+    assert run.code == ShotError.exit_code and "referenceAlignment is strict" in run.message
+    assert not out.exists()
+    # the command line wins over the request: register aligns it and records what it did
+    run = cli.inproc("track", path, "-o", out, "--frames", "1001:1002",
+                     "--set", "reference_alignment=register")
+    assert run.code == 0, run.err
+    assert _prim(str(out), TRACKED).GetAttribute("skinTracking:referenceAlignment").Get() == "register"
+    assert _prim(str(out), TRACKED).GetCustomDataByKey(ALIGNMENT_KEY) is not None
+
+
+def test_strict_tracks_a_reference_on_the_body_as_register_does(shots, tmp_path):
+    on, _ = shots
+    a = track_shot(on.shot, str(tmp_path / "register.usda"), checkpoint_every=0,
+                   overrides={"frame_range": (1001, 1002)})
+    b = track_shot(on.shot, str(tmp_path / "strict.usda"), checkpoint_every=0,
+                   overrides={"frame_range": (1001, 1002), "reference_alignment": "strict"})
+    pa, pb = _points(a.output), _points(b.output)
+    assert all(np.array_equal(pa[f], pb[f]) for f in pa) and sorted(pa) == [1001, 1002]
+    assert _prim(b.output, TRACKED).GetAttribute("skinTracking:referenceAlignment").Get() == "strict"

@@ -80,7 +80,7 @@ def _stop_at(frame_count: int):
 
 def test_killed_run_resumes_to_the_same_bytes(copy: str, reference, cli: Cli) -> None:
     out = os.path.join(os.path.dirname(copy), "killed.usda")
-    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "--checkpoint-every", "3", "-q"],
+    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "--set", "checkpoint_every=3", "-q"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
@@ -127,7 +127,7 @@ def test_a_corrupt_plate_stops_the_run_keeps_the_checkpoint_and_resume_continues
     good = Path(plate).read_bytes()
     Path(plate).write_bytes(good[: len(good) // 2])
     out = os.path.join(os.path.dirname(copy), "corrupt.usda")
-    argv = ["track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3"]
+    argv = ["track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--set", "checkpoint_every=3"]
     r = cli.inproc(*argv)
     assert r.code == EXIT_MEDIA
     assert r.message.startswith("usdskin: error: plate of frame 1010 truncated or corrupt: "), r.err
@@ -151,7 +151,7 @@ def _checkpointed(copy: str, name: str) -> str:
 def test_a_checkpoint_of_another_run_is_refused(copy: str, cli: Cli) -> None:
     out = _checkpointed(copy, "other.usda")
     frames = ["--frames", f"{SHORT[0]}:{SHORT[1]}"]
-    r = cli.inproc("track", copy, "-o", out, *frames, "--lambda", "0.5", "--resume")
+    r = cli.inproc("track", copy, "-o", out, *frames, "--set", "lambda=0.5", "--resume")
     assert r.code == EXIT_USAGE
     assert r.message == (f"usdskin: error: checkpoint {checkpoint_folder(out)} was written for another run "
                          f"(settings lambda_ of {REFERENCE} differs); run without --resume to start over")
@@ -213,7 +213,8 @@ def test_resume_without_a_checkpoint_starts_from_the_first_frame(copy: str, refe
 def test_a_run_without_resume_starts_over_and_removes_the_old_checkpoint(copy: str, reference,
                                                                          cli: Cli) -> None:
     out = _checkpointed(copy, "again.usda")
-    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3")
+    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}",
+                   "--set", "checkpoint_every=3")
     assert r.code == EXIT_OK and "starting over (--resume continues it)" in r.err, r.err
     assert Path(out).read_bytes() == reference["short"]
     assert not os.path.exists(checkpoint_folder(out))
@@ -242,14 +243,14 @@ def test_the_format_is_plain_data(copy: str) -> None:
         assert z["frames"].tolist() == [1004, 1005, 1006] and z["stats"].shape == (3, 3)
         assert np.all((z["confidence"] >= 0) & (z["confidence"] <= 1))
     with np.load(os.path.join(folder, "r0-state-1006.npz"), allow_pickle=False) as z:
-        assert sorted(z.files) == ["anchor_bary", "anchor_tri", "uv", "visible"]
+        assert sorted(z.files) == ["anchor_bary", "anchor_tri", "last_agreement", "uv", "visible"]
         tracked = len(z["uv"])  # the reference's vertices first, then the refined skin's
         assert tracked > n and z["uv"].shape == (tracked, 2) and z["anchor_bary"].shape == (tracked, 3)
 
 
 def test_checkpoint_every_default_is_documented(cli: Cli) -> None:
-    r = cli.inproc("track", "--help")
-    assert f"default {DEFAULT_EVERY})" in " ".join(r.out.split())
+    r = cli.inproc("track", "--list-settings")
+    assert f"  checkpoint_every = {DEFAULT_EVERY}  [" in r.out
 
 
 def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
@@ -266,8 +267,9 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     rebuilt = {"config", "skin", "texture", "flow", "times", "eq5_solver", "_laplacian", "_registrar",
                "_reduced_texture", "constraint", "_prev_plate"}
     rebuilt |= {"last_fit"}  # each step's own measurement, set afresh by every step
-    saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS}
-    saved |= {"momentum"}  # the slide prior's memory: its momentum_* arrays (tests/test_slide_momentum.py)
+    rebuilt |= {"_slide_fill"}  # the skin's Laplacian and a factor cached per visibility pattern
+    rebuilt |= {"plate_motion"}  # its OpenCV solvers, made again; nothing carried between frames
+    saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS} | {"last_agreement"}  # export_state's 0-d array
     unknown = set(vars(tracker)) - rebuilt - saved
     assert not unknown, (f"SkinTracker has new state {sorted(unknown)}: save it in export_state/import_state "
                          "(and usdskin.checkpoint) or list it here as rebuilt on resume")
@@ -439,8 +441,9 @@ def test_a_linked_checkpoint_or_clip_folder_is_refused(copy: str, tmp_path, cli:
     victim, before = _victim(tmp_path)
     link = checkpoint_folder(out) if which == "checkpoint folder" else clip_folder(out)
     os.symlink(victim, link)
-    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}", "--checkpoint-every", "3",
-                   "--clip-frames", "4")
+    r = cli.inproc("track", copy, "-o", out, "--frames", f"{SHORT[0]}:{SHORT[1]}",
+                   "--set", "checkpoint_every=3",
+                   "--set", "clip_frames=4")
     assert r.code == EXIT_OUTPUT, r.err
     assert r.message == (f"usdskin: error: {which} {link} is a symbolic link (to {victim}); usdskin writes "
                          "only into a folder of its own: remove the link"), r.err
@@ -479,6 +482,13 @@ def test_links_planted_for_a_run_are_not_written_through(copy: str, tmp_path, re
     assert {n: Path(victim, n).read_bytes() for n in sorted(os.listdir(victim))} == before
 
 
+def _holder_written(path: str) -> bool:
+    try:
+        return len(Path(path).read_text().split()) >= 2
+    except OSError:
+        return False
+
+
 def test_a_second_run_on_the_same_output_is_refused_at_once(copy: str, reference, cli: Cli) -> None:
     """The first run holds a lock on its output (stopped with SIGSTOP while it does); a second
     run is refused in one line naming it, and the first then finishes as if alone."""
@@ -489,7 +499,8 @@ def test_a_second_run_on_the_same_output_is_refused_at_once(copy: str, reference
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
-        while not os.path.exists(lock_path(out)) and proc.poll() is None and time.monotonic() < deadline:
+        # the lock is taken, then the holder's PID written: stop the run once both are there
+        while not _holder_written(lock_path(out)) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.002)
         proc.send_signal(signal.SIGSTOP)
         assert proc.poll() is None and os.path.exists(lock_path(out)), "the first run ended before the test"
@@ -521,8 +532,9 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
 
     out = os.path.join(os.path.dirname(copy), "leftover.usda")
     clips = clip_folder(out)
-    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q", "--clip-frames", "4",
-                             "--checkpoint-every", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q", "--set", "clip_frames=4",
+                             "--set", "checkpoint_every=0"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while proc.poll() is None and time.monotonic() < deadline and not (
             os.path.isdir(clips) and [n for n in os.listdir(clips) if n.startswith(".staging-")]):
@@ -539,7 +551,7 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
     live = os.path.join(folder, f".leftover.tmp-{os.getpid()}-{host_tag()}.usda")  # this test's own process
     for path in (*left, live):
         Path(path).write_text("#usda 1.0\n")
-    r = cli.run_script("track", copy, "-o", out, "-q", "--clip-frames", "4")
+    r = cli.run_script("track", copy, "-o", out, "-q", "--set", "clip_frames=4")
     assert r.code == EXIT_OK, r.err
     assert not [n for n in os.listdir(clips) if n.startswith(".staging-") or ".tmp-" in n], os.listdir(clips)
     assert sorted(n for n in os.listdir(folder) if ".tmp-" in n) == [os.path.basename(live)]
@@ -547,6 +559,6 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
     os.mkdir(farm)
     stale = os.path.join(farm, f".World_Finger_Skin_tracked.frames.1001-1003.tmp-{dead}-{host_tag()}.usdc")
     Path(stale).write_text("#usda 1.0\n")
-    r = cli.inproc("track", copy, "--chunk", "1001:1003", "--clip-dir", farm)
+    r = cli.inproc("track-chunk", copy, "--chunk", "1001:1003", "--clip-dir", farm)
     assert r.code == EXIT_OK, r.err
     assert not [n for n in os.listdir(farm) if ".tmp-" in n], os.listdir(farm)

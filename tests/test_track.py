@@ -84,12 +84,12 @@ def test_skin_slides_where_the_normals_turn_sideways(tmp_path):
 @pytest.mark.parametrize(
     ("overrides", "bound"),
     [({"body_map": "natural"}, 0.5), ({"body_map": "linear"}, 0.5),
-     ({"init_image": "synthesized", "prediction": "flow"}, 1.0),
+     ({"prediction": "flow"}, 1.0),
      ({"prediction": "flow", "correction": "flow", "flow": "klt"}, 1.0),
      # the paper's pipeline with Farneback flow ends worse than the baseline here (5.6 px
      # against 4.4): measured, not hidden; it must still run and stay finite
      ({"prediction": "flow", "correction": "flow", "flow": "farneback"}, None)],
-    ids=["natural", "linear", "synthesized-I0", "klt", "farneback"],
+    ids=["natural", "linear", "flow-prediction", "klt", "farneback"],
 )
 def test_every_selectable_method_tracks(finger, tmp_path, overrides, bound):
     """The paper's alternatives run end to end and stay finite."""
@@ -117,11 +117,17 @@ def test_compiled_visibility_and_lift_checks_match_their_definitions():
     hit = pts + rng.normal(scale=0.05, size=pts.shape)
     hit[:5] = np.nan
     got = np.empty(500, bool)
-    _same_distance(center, hit, pts, 0.02, got)
+    _same_distance(center, hit, pts, 0.02, np.zeros(500), got)
     d_hit, d_anchor = np.linalg.norm(hit - center, axis=1), np.linalg.norm(pts - center, axis=1)
     with np.errstate(invalid="ignore"):
         np.testing.assert_array_equal(got, np.abs(d_hit - d_anchor) <= d_anchor * 0.02)
     assert not got[:5].any() and got.any() and not got.all()
+    slack = rng.uniform(0.0, 0.02, 500)  # a fast slide's own depth change widens each point's test
+    wide = np.empty(500, bool)
+    _same_distance(center, hit, pts, 0.02, slack, wide)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(wide, np.abs(d_hit - d_anchor) <= d_anchor * (0.02 + slack))
+    assert np.all(wide >= got) and wide.sum() > got.sum()
 
 
 def test_each_frame_s_body_is_freed_when_the_frame_ends(finger, tmp_path):

@@ -3,9 +3,10 @@
 Skin is kept in reduced coordinates: each vertex is a 2D point ``u_t`` on the plate,
 lifted to 3D through the body. Every vertex also keeps its *body-surface coordinates*
 (a body triangle and barycentrics), refreshed whenever it is tracked; a vertex that is
-off the plate, back-facing or occluded is not advected by flow (there is nothing to see)
-but follows the body from its last body-surface coordinates, so it stays on the body
-and picks up tracking where it left off when it comes back into view.
+off the plate, back-facing or occluded (by the body, or by the shot's occluder meshes) is
+not registered (there is nothing to see) but moves over the body with the slide of the
+visible skin around it (:mod:`usdskin.hidden_skin`), so it stays on the body and is
+picked up where the skin around it has carried it when it comes back into view.
 
 Nothing here imports ``pxr``: the pipeline hands in cameras, body surfaces and plates.
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import cv2
@@ -28,11 +30,11 @@ from .camera import PinholeCamera, world_jacobian
 from .config import TrackingConfig
 from .drift_correction import corrective_flow, synthesize
 from .flow import FlowBackend
+from .hidden_skin import SlideFill
 from .mesh_registration import Fit, MeshRegistrar, MeshRegistration
+from .plate_motion import AGREEMENT_MARGIN, PlateMotion, lost
 from .raster import facing_triangles
 from .reconstruct import solve_eq5
-from .slide_momentum import STATE_KEYS as MOMENTUM_KEYS
-from .slide_momentum import SlideMomentum
 from .timing import StageTimes
 
 #: A vertex whose surface is seen more obliquely than this (cosine of the angle between
@@ -42,6 +44,12 @@ MIN_VIEW_COSINE = 0.05
 PLATE_MARGIN_PX = 1.0
 #: A surface nearer the camera than the vertex by more than this fraction of its distance occludes it.
 OCCLUSION_TOLERANCE = 0.01
+#: Hidden skin takes its slide from visible skin seen at least this face-on (cosine of the
+#: angle between the body normal and the view ray): :meth:`SkinTracker._fill_hidden`.
+FILL_MIN_COSINE = 0.3
+#: A lifted point may differ in depth from its last body-surface point by this many times the
+#: slide its pixel motion stands for, beyond ``2 × OCCLUSION_TOLERANCE`` (``_consistent``).
+SLIDE_DEPTH_SLACK = 2.0
 
 
 class PointConstraint(Protocol):
@@ -75,12 +83,15 @@ class SkinMesh:
 
 @dataclass(frozen=True)
 class FrameInput:
-    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``)."""
+    """What one frame brings: its number, camera, body and plate (grey float32 ``(H, W)``),
+    and the shot's other meshes that may hide the skin (``skinTracking:occluders``, all in
+    one surface), or ``None``."""
 
     frame: int
     camera: PinholeCamera
     body: BodySurface
     plate: np.ndarray
+    occluders: BodySurface | None = None
 
 
 @dataclass(frozen=True)
@@ -136,8 +147,11 @@ class SkinTracker:
         self._prev_plate: np.ndarray | None = None
         self._reduced_texture: np.ndarray | None = None
         self._registrar = MeshRegistrar(skin.triangles, len(skin.rest_points), skin.corner_texel)
-        gain = config.slide_momentum if config.prediction == "body" else 0.0
-        self.momentum = SlideMomentum(skin.triangles, skin.rest_points, gain)
+        #: the start from the plate's own motion where the skin outruns the body (plate_motion.py)
+        self.plate_motion = PlateMotion()
+        #: the last registered frame's fit agreement: a drop below it says the body's start lost
+        #: the skin (``None``: unknown, as on the first frame or a resumed run's first)
+        self.last_agreement: float | None = None
         #: Optional per-frame hook on the tracked points before they are lifted (the eyelid
         #: margins, :class:`usdskin.landmarks.constraint.MarginConstraint`); ``None``: off.
         self.constraint: PointConstraint | None = None
@@ -153,15 +167,11 @@ class SkinTracker:
         x0 = self.skin.rest_points
         tri, bary = self._anchor_rest(first.body, x0)
         self._anchor_tri, self._anchor_bary = tri, bary
-        visible = self._visibility(first.camera, first.body)
+        visible = self._visibility(first.camera, first.body, occluders=first.occluders)
         uv, _ = first.camera.project(x0)
         self._uv, self._visible = uv, visible
-        self.momentum.reset(x0)
-        if self.config.init_image == "synthesized":
-            synth = self._synthesize(first.camera, first.body, uv, visible)
-            self._prev_plate = np.where(synth.raster.covered, synth.image, first.plate).astype(np.float32)
-        else:
-            self._prev_plate = first.plate
+        self.last_agreement = None
+        self._prev_plate = first.plate
         return FrameResult(first.frame, x0.copy(), uv, visible, np.zeros(len(x0)))
 
     def step(self, fin: FrameInput) -> FrameResult:
@@ -174,24 +184,20 @@ class SkinTracker:
         with times("body map"):
             anchor_pts = body.points_at(self._anchor_tri, self._anchor_bary)
             anchor_uv, anchor_depth = cam.project(anchor_pts)
-            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth))
+            visible = self._visibility(cam, body, anchor_pts, (anchor_uv, anchor_depth), fin.occluders)
 
         # line 4: predictive flow w_p from I_{t-1} to I_t, at u_{t-1}
         tracked = visible & self._visible
         uv_star = anchor_uv.copy()
-        if self.momentum.enabled:  # the slide continues as the body moves on (slide_momentum.py)
-            with times("body map"):
-                pred = self.momentum.predict(cam, body, anchor_pts, self._anchor_tri, self._visible)
-                if pred is not None:
-                    pred_uv, _ = cam.project(pred)
-                    sel = tracked & np.all(np.isfinite(pred_uv), axis=1)
-                    uv_star[sel] = pred_uv[sel]
         if tracked.any() and self.config.prediction == "flow":
             with times("predictive flow"):
                 wp, ok = self.flow.flow_at(self._prev_plate, plate, self._uv[tracked])
             idx = np.flatnonzero(tracked)
             good = ok & np.all(np.isfinite(wp), axis=1)
             uv_star[idx[good]] = self._uv[idx[good]] + wp[good]
+        # a second start where the skin outran the body (a blink's lid over a still eye): below
+        second_start = tracked.any() and self.config.prediction == "body"
+        last_agreement, self.last_agreement = self.last_agreement, None
 
         # lines 5-8: warp the atlas to u*_t, corrective flow w_c, u_t = u*_t + w_c
         uv_t = uv_star
@@ -206,21 +212,42 @@ class SkinTracker:
 
             def warp(u: np.ndarray):
                 with times("warp"):
-                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth)
+                    return self._synthesize(rcam, body, u, visible, anchor_pts, texture, anchor_depth,
+                                            fin.occluders)
 
-            for _ in range(self.config.correction_iterations):
-                start, warped = time.perf_counter(), times.total("warp")
-                uv_new, _ = self._registrar.register(warp, rplate, uv_t * px_scale, visible, settings, jac)
-                uv_new = uv_new / px_scale
-                # the registration's own time, without the warps it asked for
-                times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
-                correction += np.linalg.norm(uv_new - uv_t, axis=1)
-                uv_t = uv_new
-                self.last_fit = self._registrar.last_fit
+            def correct(u: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray, Fit | None]:
+                moved, fit = np.zeros(len(u)), None
+                for _ in range(iterations):
+                    start, warped = time.perf_counter(), times.total("warp")
+                    uv_new, _ = self._registrar.register(warp, rplate, u * px_scale, visible, settings, jac)
+                    uv_new = uv_new / px_scale
+                    # the registration's own time, without the warps it asked for
+                    times.add("corrective flow", time.perf_counter() - start - (times.total("warp") - warped))
+                    moved += np.linalg.norm(uv_new - u, axis=1)
+                    u, fit = uv_new, self._registrar.last_fit
+                return u, moved, fit
+
+            iterations = self.config.correction_iterations
+            body_try = correct(uv_t, 1)
+            flow_start = None
+            if second_start and lost(last_agreement, body_try[2]):  # the plate's own motion
+                with times("predictive flow"):
+                    flow_start = self.plate_motion.start(self._prev_plate, plate, self._uv, uv_star, tracked)
+            uv_t, correction, self.last_fit = body_try
+            if flow_start is not None:  # the one that fits the plate clearly better goes on
+                flow_try = correct(flow_start, 1)
+                if flow_try[2] is not None and (body_try[2] is None or flow_try[2].agreement
+                                                > body_try[2].agreement + AGREEMENT_MARGIN):
+                    uv_t, correction, self.last_fit = flow_try
+            if iterations > 1:
+                uv_t, more, self.last_fit = correct(uv_t, iterations - 1)
+                correction = correction + more
+            if self.last_fit is not None:
+                self.last_agreement = self.last_fit.agreement
         elif self.config.drift_correction and visible.any():
             for _ in range(self.config.correction_iterations):
                 with times("warp"):
-                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts)
+                    synth = self._synthesize(cam, body, uv_t, visible, anchor_pts, occluders=fin.occluders)
                 with times("corrective flow"):
                     wc, applied = corrective_flow(self.flow, synth, plate, uv_t)
                 applied &= visible
@@ -232,6 +259,7 @@ class SkinTracker:
             self.last_fit = None  # the registration's fit no longer describes these points
 
         # line 9: lift through the body map and solve Eq. 5
+        shown = visible.copy()  # what the plate shows; some of it may leave the plate or not lift below
         visible &= cam.in_frame(uv_t, PLATE_MARGIN_PX)
         points = anchor_pts.copy()
         uv_out = anchor_uv.copy()
@@ -243,7 +271,8 @@ class SkinTracker:
                 view = body_view(body, cam)
                 ray = body.raycast_near(*cam.rays(uv_lift), self._anchor_tri[idx],
                                         cast=lambda rows: view.first_hits(uv_lift[rows]))
-                near = self._consistent(cam, ray.points, anchor_pts[idx]) & ray.hit
+                near = self._consistent(cam, ray.points, anchor_pts[idx],
+                                        np.linalg.norm(uv_lift - anchor_uv[idx], axis=1)) & ray.hit
                 if self.config.body_map == "raycast":
                     m, mvalid = ray.points, ray.hit
                 else:
@@ -256,13 +285,65 @@ class SkinTracker:
             visible = np.zeros_like(visible)
             _keep_lifted(lifted, np.flatnonzero(ok), x, uv_t, ray.triangle, ray.barycentric,
                          points, uv_out, self._anchor_tri, self._anchor_bary, visible)
+            if not shown.all():
+                with times("body map"):  # the fill works on the body surface too
+                    self._fill_hidden(cam, body, anchor_pts, visible, ~shown, points, uv_out)
 
         self._uv, self._visible, self._prev_plate = uv_out, visible, plate
-        self.momentum.observe(points, anchor_pts, visible)
         correction = np.where(visible, correction, 0.0)
         return FrameResult(fin.frame, points, uv_out, visible, correction)
 
     # ------------------------------------------------------------------ helpers
+    @cached_property
+    def _slide_fill(self) -> SlideFill:
+        """The skin's membrane fill, built on first use: skin that is always seen never needs it."""
+        return SlideFill(self.skin.triangles, len(self.skin.rest_points))
+
+    def _fill_hidden(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray, visible: np.ndarray,
+                     hidden: np.ndarray, points: np.ndarray, uv_out: np.ndarray) -> None:
+        """Move the ``hidden`` vertices (those the plate did not show) by the slide the
+        ``visible`` (tracked and lifted) skin made around them this frame, where that skin
+        faces the camera at a cosine of :data:`FILL_MIN_COSINE` or more
+        (:mod:`usdskin.hidden_skin`), in place: ``points``, ``uv_out`` and their body-surface
+        coordinates. A vertex the plate showed whose registration left the plate or whose lift
+        failed is neither: it keeps its body-surface point (its registration said nothing the
+        body agrees with).
+
+        Each hidden vertex's filled slide is taken into its body tangent plane, added to its
+        body-surface point and put back on the body by a ray along the body normal (walked
+        from its triangle, cast where the walk does not land); a vertex whose ray meets no
+        surface within twice its step keeps its point."""
+        # the slide is known where the plate measured it well: the skin seen at a grazing angle
+        # near a silhouette registers worst, and spread into the skin beyond it, it misleads
+        normals = body.face_normals[self._anchor_tri]
+        view = cam.center - anchor_pts
+        cosine = np.einsum("nd,nd->n", normals, view) / np.linalg.norm(view, axis=1)
+        known = visible & (cosine >= FILL_MIN_COSINE)
+        if not known.any():
+            return
+        slide = np.where(known[:, None], points - anchor_pts, 0.0)
+        filled = self._slide_fill.fill(known, slide)
+        hidden = np.flatnonzero(hidden)
+        s = filled[hidden]
+        normal = body.face_normals[self._anchor_tri[hidden]]
+        s -= np.einsum("nd,nd->n", s, normal)[:, None] * normal
+        length = np.linalg.norm(s, axis=1)
+        move = length > 0
+        if not move.any():
+            return
+        hidden, s, normal, length = hidden[move], s[move], normal[move], length[move]
+        lift = 2.0 * length  # start the ray above the surface by twice the step: a bend's sag fits
+        origins = anchor_pts[hidden] + s + lift[:, None] * normal
+        ray = body.raycast_near(origins, -normal, self._anchor_tri[hidden])  # a walk, else a cast
+        ok = ray.hit & (ray.distance < 2.0 * lift) & np.all(np.isfinite(ray.points), axis=1)
+        if not ok.any():
+            return
+        rows = hidden[ok]
+        points[rows] = ray.points[ok]
+        self._anchor_tri[rows] = ray.triangle[ok]
+        self._anchor_bary[rows] = ray.barycentric[ok]
+        uv_out[rows] = cam.project(points[rows])[0]
+
     def _for_plates(self, cam: PinholeCamera) -> None:
         """What the plate size decides, once: an automatic flow scale, and the registration's
         lattice. Its spacing is in pixels of the image registered (the plate at the flow scale):
@@ -296,14 +377,17 @@ class SkinTracker:
 
     def _synthesize(self, cam: PinholeCamera, body: BodySurface, uv: np.ndarray, visible: np.ndarray,
                     anchor_pts: np.ndarray | None = None, texture: np.ndarray | None = None,
-                    depth: np.ndarray | None = None):
+                    depth: np.ndarray | None = None, occluders: BodySurface | None = None):
         if depth is None:  # the z-buffer's depth: the vertices' body-surface points
             _, depth = cam.project(self._anchor_points(body, anchor_pts))
         tris = self.skin.triangles
         enabled = facing_triangles(uv, tris, visible)  # seen from behind or folded over: no paint
         atlas = self.texture if texture is None else texture
+        occluder = None
+        if occluders is not None:  # in the same z-buffer: I* is not painted where they are in front
+            occluder = (*cam.project(occluders.vertices), occluders.triangles)
         synth = synthesize(uv, depth, tris, self.skin.corner_texel, atlas, (cam.width, cam.height),
-                           enabled=enabled)
+                           enabled=enabled, occluder=occluder)
         return synth
 
     def _tangent_jacobian(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
@@ -321,8 +405,10 @@ class SkinTracker:
         return out
 
     def _visibility(self, cam: PinholeCamera, body: BodySurface, anchor_pts: np.ndarray | None = None,
-                    projected: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded.
+                    projected: tuple[np.ndarray, np.ndarray] | None = None,
+                    occluders: BodySurface | None = None) -> np.ndarray:
+        """Vertices whose body-surface point is on the plate, facing the camera and unoccluded
+        (by the body, or by the ``occluders``' meshes when the shot names some).
 
         ``projected``: ``cam.project`` of the body-surface points, when the caller has it."""
         pts = np.ascontiguousarray(self._anchor_points(body, anchor_pts), np.float64)
@@ -334,14 +420,25 @@ class SkinTracker:
         if vis.any():
             idx = np.flatnonzero(vis)
             vis[idx] = ~body_view(body, cam).occluded(pts[idx], OCCLUSION_TOLERANCE, uv[idx])
+        if occluders is not None and vis.any():
+            idx = np.flatnonzero(vis)
+            vis[idx] = ~occluders.occluded(cam.center, pts[idx], OCCLUSION_TOLERANCE)
         return vis
 
     @staticmethod
-    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray) -> np.ndarray:
-        """A lifted point must be the vertex's own surface, not an occluder or a far side."""
+    def _consistent(cam: PinholeCamera, hit_pts: np.ndarray, anchor_pts: np.ndarray,
+                    moved_px: np.ndarray) -> np.ndarray:
+        """A lifted point must be the vertex's own surface, not an occluder or a far side: its
+        distance from the camera within ``2 × OCCLUSION_TOLERANCE`` of its body-surface point's,
+        widened by :data:`SLIDE_DEPTH_SLACK` times the slide its ``moved_px (M,)`` pixels from
+        there stand for at that distance (a fast slide over a curved body, a lid's skin into
+        the socket, changes the depth by about as much as it moves)."""
         out = np.empty(len(hit_pts), bool)
+        su, sv = cam.pixel_scale()[:2]
+        per_px = SLIDE_DEPTH_SLACK / min(abs(su), abs(sv))  # scene units per pixel at unit distance
         _same_distance(cam.center, np.ascontiguousarray(hit_pts, np.float64),
-                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0, out)
+                       np.ascontiguousarray(anchor_pts, np.float64), OCCLUSION_TOLERANCE * 2.0,
+                       np.ascontiguousarray(moved_px, np.float64) * per_px, out)
         return out
 
     @staticmethod
@@ -350,8 +447,7 @@ class SkinTracker:
         return tri, bary
 
     # ------------------------------------------ state, confidence and fallback
-    #: Everything ``step`` carries from one frame to the next, besides the previous plate
-    #: (and, with ``slide_momentum``, :class:`SlideMomentum`'s ``momentum_*`` arrays).
+    #: Everything ``step`` carries from one frame to the next, besides the previous plate.
     STATE_ARRAYS = ("uv", "visible", "anchor_tri", "anchor_bary")
 
     def export_state(self) -> dict[str, np.ndarray]:
@@ -359,9 +455,8 @@ class SkinTracker:
 
         ``uv (N, 2)`` pixels ``u_{t-1}``; ``visible (N,)`` bool; ``anchor_tri (N,)``
         body triangles and ``anchor_bary (N, 3)`` barycentrics of each vertex's
-        body-surface coordinates; with ``slide_momentum`` on, also the prior's memory
-        (``momentum_points``, ``momentum_slide``, ``momentum_motion`` ``(N, 3)``,
-        ``momentum_known`` 0-d bool). The previous plate is not included: it is a plate on
+        body-surface coordinates; ``last_agreement`` (0-d, NaN while unknown) the last
+        registered frame's fit agreement. The previous plate is not included: it is a plate on
         disk (:meth:`previous_plate` gives it).
         """
         assert self._uv is not None, "call start() first"
@@ -370,7 +465,8 @@ class SkinTracker:
             "visible": np.array(self._visible),
             "anchor_tri": np.array(self._anchor_tri),
             "anchor_bary": np.array(self._anchor_bary),
-            **self.momentum.state(),
+            # 0-d, NaN while unknown: the plate-motion start's gate (plate_motion.lost)
+            "last_agreement": np.array(np.nan if self.last_agreement is None else self.last_agreement),
         }
 
     def import_state(self, state: dict[str, np.ndarray], prev_plate: np.ndarray) -> None:
@@ -380,8 +476,6 @@ class SkinTracker:
         """
         n = len(self.skin.rest_points)
         shapes = {"uv": (n, 2), "visible": (n,), "anchor_tri": (n,), "anchor_bary": (n, 3)}
-        if MOMENTUM_KEYS[0] in state:
-            shapes.update(zip(MOMENTUM_KEYS, ((n, 3), (n, 3), (n, 3), ()), strict=True))
         for key, shape in shapes.items():
             if key not in state or np.shape(state[key]) != shape:
                 raise ValueError(f"tracker state {key!r} must have shape {shape}")
@@ -390,7 +484,8 @@ class SkinTracker:
         self._visible = np.array(state["visible"], bool)
         self._anchor_tri = np.array(state["anchor_tri"])
         self._anchor_bary = np.array(state["anchor_bary"])
-        self.momentum.load(state)
+        agreement = float(state["last_agreement"]) if "last_agreement" in state else np.nan
+        self.last_agreement = agreement if np.isfinite(agreement) else None
         self._prev_plate = prev_plate
 
     def previous_plate(self) -> np.ndarray:
@@ -400,7 +495,7 @@ class SkinTracker:
 
     def synthesized(self, fin: FrameInput, uv: np.ndarray, visible: np.ndarray):
         """``I*`` at ``uv (N, 2)`` for the vertices ``visible (N,)`` on ``fin``'s plate."""
-        return self._synthesize(fin.camera, fin.body, uv, visible)
+        return self._synthesize(fin.camera, fin.body, uv, visible, occluders=fin.occluders)
 
     def follow_body(self, fin: FrameInput) -> FrameResult:
         """Take nothing from this frame's plate: every vertex follows its body-surface point.
@@ -413,7 +508,7 @@ class SkinTracker:
         uv, _ = fin.camera.project(points)
         none = np.zeros(len(points), bool)
         self._uv, self._visible, self._prev_plate = uv, none, fin.plate
-        self.momentum.reset(points)
+        self.last_agreement = None
         return FrameResult(fin.frame, points, uv, none.copy(), np.zeros(len(points)))
 
 
@@ -529,11 +624,11 @@ def _facing(center, pts, face_normals, tri, min_cos, out):  # pragma: no cover -
 
 
 @numba.njit(cache=True, nogil=True)
-def _same_distance(center, hit_pts, anchor_pts, tolerance, out):  # pragma: no cover - compiled
-    """Per point: ``| |hit - c| - |anchor - c| | <= tolerance |anchor - c|`` (false for NaN)."""
+def _same_distance(center, hit_pts, anchor_pts, tolerance, slack, out):  # pragma: no cover - compiled
+    """Per point: ``| |hit - c| - |anchor - c| | <= (tolerance + slack) |anchor - c|`` (false for NaN)."""
     for i in range(hit_pts.shape[0]):
         hx, hy, hz = hit_pts[i, 0] - center[0], hit_pts[i, 1] - center[1], hit_pts[i, 2] - center[2]
         ax, ay, az = anchor_pts[i, 0] - center[0], anchor_pts[i, 1] - center[1], anchor_pts[i, 2] - center[2]
         d_hit = np.sqrt(hx * hx + hy * hy + hz * hz)
         d_anchor = np.sqrt(ax * ax + ay * ay + az * az)
-        out[i] = abs(d_hit - d_anchor) <= d_anchor * tolerance
+        out[i] = abs(d_hit - d_anchor) <= d_anchor * (tolerance + slack[i])
