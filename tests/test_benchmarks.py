@@ -48,6 +48,8 @@ def test_a_run_reports_medians_and_the_share_outside_the_flow_calls(bench, shot,
     r = speed.run_one(str(Path(root) / "shot" / "shot.usda"), "fast", None)
     assert r["frames"] == 5
     assert r["end_to_end"] > 0 and r["peak_rss_mb"] > 0
-    assert 0.0 < r["stages"]["corrective flow"] == r["flow_calls"] < r["end_to_end"]
+    # the flow calls are the corrective flow's and, on frames where the skin outran the body, the
+    # plate-motion start's (timed as predictive flow): frame by frame at least the corrective's
+    assert 0.0 < r["stages"]["corrective flow"] <= r["flow_calls"] < r["end_to_end"]
     assert 0.0 < r["outside_flow"] < 1.0
     assert {"plate decode", "body map", "warp", "eq5", "usd write"} <= set(r["stages"])

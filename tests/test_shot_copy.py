@@ -59,7 +59,7 @@ def test_a_chunk_from_the_copy_is_the_chunk_from_the_shot(copy: str, tmp_path: P
     a, b = read_clip_info(str(tmp_path / "shot" / CLIP)), read_clip_info(str(tmp_path / "copy" / CLIP))
     assert a is not None and b is not None and a.fingerprint == b.fingerprint
     _, ra = read_requests(SHOT)
-    assert run_fingerprint(ShotReader(SHOT), ra[0], "gauss-newton", 2) == a.fingerprint
+    assert run_fingerprint(ShotReader(SHOT), ra[0], 2) == a.fingerprint
     la, lb = (Sdf.Layer.FindOrOpen(str(tmp_path / d / CLIP)) for d in ("shot", "copy"))
     for f in range(1005, 1011):
         pa, pb = (np.asarray(x.QueryTimeSample(f"{PRIM}.points", f)) for x in (la, lb))
