@@ -7,7 +7,7 @@ prints, per configuration: the mean over all frames (the first included, where b
 are exact) of the 2D RMSE (px) and 3D RMSE (mm)
 over truth-visible vertices, the worst frame's, the last frame's, the ratio of the mean
 3D RMSE to the body-attached baseline's, and seconds per frame. The truth folder uses
-the benchmark layout read by :class:`usdskin.evaluation.Truth`.
+the benchmark layout read by :class:`usdskin.evaluation.scoring.Truth`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import tempfile
 import numpy as np
 
 from usdskin.config import PRESETS
-from usdskin.evaluation import evaluate_layer
+from usdskin.evaluation.scoring import evaluate_layer
 from usdskin.pipeline import track_shot
 
 #: A frame counts as worse than the baseline only beyond float32 round-off of the points.

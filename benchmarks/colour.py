@@ -10,7 +10,7 @@ project's generator: plain (scene-linear half EXR), in ARRI LogC3 (EI800) and in
 (``PlateSequence.iter_read_ahead``), ``--repeat`` times, and prints the median seconds of
 ``plate decode`` per plate, the OCIO processor's build (once per run: the first plate of the
 first pass of a converting shot pays it), and how far each shot's grey differs from the
-plain shot's. ``--plain``: the plain shot alone (runs on a build without ``usdskin.colour``
+plain shot's. ``--plain``: the plain shot alone (runs on a build without ``usdskin.media.colour``
 too, to compare the plain decode with it). ``--track``: also track each shot with the defaults
 and print the median seconds per frame end to end and the seconds the tracker waited for plates.
 ``--ab DIR``: the plain decode of another checkout (``DIR/usdskin``, copied into ``--work`` as a
@@ -58,14 +58,14 @@ def main() -> None:
         ab(args.ab, make(args.work, args.frames, args.size, None), args.work, args.repeat)
         return
 
-    from usdskin.run_record import read_requests
-    from usdskin.timing import StageTimes
+    from usdskin.runs.run_record import read_requests
+    from usdskin.runs.timing import StageTimes
 
     rows = []
     plain_grey: list[np.ndarray] = []
     processors: dict = {}
     if not args.plain:
-        from usdskin import colour
+        from usdskin.media import colour
 
         processors = colour._PROCESSORS
     for space in SPACES[:1] if args.plain else SPACES:
@@ -108,8 +108,8 @@ def ab(other: str, shot: str, work: str, repeat: int) -> None:
         fh.write('"""Another checkout\'s usdskin, for an A/B timing."""\n')
     sys.path.insert(0, os.path.dirname(pkg))
     theirs = importlib.import_module("usdskin_ab.plates")
-    from usdskin import plates as ours
-    from usdskin.run_record import read_requests
+    from usdskin.media import plates as ours
+    from usdskin.runs.run_record import read_requests
 
     _, (req,) = read_requests(shot)
     seqs = {"other": theirs.PlateSequence(req.plates.pattern, req.frames),
@@ -135,7 +135,7 @@ def track(shot: str) -> tuple[float, float]:
     from frame_clock import FrameClock
 
     from usdskin.pipeline import track_shot
-    from usdskin.timing import StageTimes
+    from usdskin.runs.timing import StageTimes
 
     times = StageTimes()
     clock = FrameClock(times)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 
-from usdskin.timing import StageTimes
+from usdskin.runs.timing import StageTimes
 
 
 class FrameClock:
     """An ``on_frame`` callback keeping the wall time between consecutive frames.
 
     The first frame (the rest pose, no tracking) only starts the clock, so ``seconds`` holds
-    one interval per tracked frame. Given the run's :class:`~usdskin.timing.StageTimes`, it
+    one interval per tracked frame. Given the run's :class:`~usdskin.runs.timing.StageTimes`, it
     also keeps each stage's seconds within each of those intervals (``stages``), so that a
     stage's median per frame can be read however many times a frame uses it (the default
     warps twice a frame). The read-ahead thread's plate decode is counted in the interval it

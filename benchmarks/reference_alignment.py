@@ -2,7 +2,7 @@
 
     python benchmarks/reference_alignment.py SHOT.usda TRUTH_DIR [--slide MM ...]
 
-Runs the two stages of :mod:`usdskin.reference_alignment` on the first frame of the shot's
+Runs the two stages of :mod:`usdskin.registration.reference_alignment` on the first frame of the shot's
 first request, as ``usdskin track`` does, and prints the reference's error against the truth
 (3D RMSE and worst over all vertices, mm; 2D RMSE by the shot camera, px) as authored, after
 the rigid 3D stage and after the plate stage. Each ``--slide MM`` adds a row pair: the 3D fit
@@ -17,13 +17,13 @@ import time
 
 import numpy as np
 
-from usdskin.body_surface import BodySurface
-from usdskin.evaluation import Truth
-from usdskin.reference_alignment import align_in_plate, align_to_body, slide_reach_px
-from usdskin.refine import refine_skin
-from usdskin.run_record import flow_backend, read_requests
-from usdskin.texture import load_texture
-from usdskin.tracker import FrameInput, SkinMesh, body_coordinates
+from usdskin.evaluation.scoring import Truth
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.refine import refine_skin
+from usdskin.media.texture import load_texture
+from usdskin.registration.reference_alignment import align_in_plate, align_to_body, slide_reach_px
+from usdskin.runs.run_record import flow_backend, read_requests
+from usdskin.tracking.tracker import FrameInput, SkinMesh, body_coordinates
 
 
 def main(argv: list[str] | None = None) -> int:

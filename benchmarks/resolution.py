@@ -45,7 +45,7 @@ def run_one(root: str, scale: float) -> dict:
     """Track ``root``'s shot at ``scale`` (0: automatic) in this process: timings and errors."""
     from pxr import Usd
 
-    from usdskin.evaluation import evaluate_layer, summary
+    from usdskin.evaluation.scoring import evaluate_layer, summary
     from usdskin.pipeline import track_shot
 
     out = os.path.join(root, f"scale_{scale:g}.skin.usdc")

@@ -42,11 +42,11 @@ def make_benchmark_shot(work: str, frames: int) -> str:
     """The cached 1024² shot with a dense skin; returns its layer path."""
     from pxr import Usd, UsdGeom, Vt
 
-    from usdskin.body_surface import BodySurface
-    from usdskin.mesh import triangulate
-    from usdskin.refine import subdivide
+    from usdskin.geometry.body_surface import BodySurface
+    from usdskin.geometry.mesh import triangulate
+    from usdskin.geometry.refine import subdivide
     from usdskin.synthetic import make_shot
-    from usdskin.tracker import body_coordinates
+    from usdskin.tracking.tracker import body_coordinates
 
     root = os.path.join(work, f"finger1k_{frames}")
     dense = os.path.join(root, "shot", "shot_dense.usda")
@@ -92,7 +92,7 @@ def make_benchmark_shot(work: str, frames: int) -> str:
 def run_one(shot: str, name: str, frames: int | None) -> dict:
     """Track ``shot`` with configuration ``name`` in this process; per-stage seconds."""
     from usdskin.pipeline import track_shot
-    from usdskin.timing import StageTimes
+    from usdskin.runs.timing import StageTimes
 
     times = StageTimes()
     overrides = dict(CONFIGS[name])
@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _print(results: list[dict], markdown: bool) -> None:
-    from usdskin.timing import STAGES
+    from usdskin.runs.timing import STAGES
 
     stages = list(STAGES) + ["plate wait"]
     head = ["stage (s/frame, median over the frames)"] + [r["name"] for r in results]

@@ -10,7 +10,7 @@ the difference between the two rows is what the tracker accumulates because it s
 each frame from the last one's result.
 
 The truth is known at the reference's vertices (``uv_px.npy``); the tracker works on a
-refined copy of the skin (:mod:`usdskin.refine`), whose added vertices get the truth's
+refined copy of the skin (:mod:`usdskin.geometry.refine`), whose added vertices get the truth's
 slide in pixels, relative to each vertex's body-attached point, interpolated linearly
 over the atlas from the reference's vertices (exact where the slide is affine over a
 reference triangle). The start is swapped by wrapping two tracker methods for this
@@ -29,8 +29,9 @@ from collections.abc import Iterator
 import numpy as np
 from scipy.interpolate import LinearNDInterpolator
 
-from usdskin import mesh_registration, tracker
 from usdskin.pipeline import track_shot
+from usdskin.registration import mesh_registration
+from usdskin.tracking import tracker
 
 
 def run(shot: str, truth_uv: np.ndarray, out: str) -> np.ndarray:

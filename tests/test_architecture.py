@@ -1,6 +1,7 @@
 """The shape of the code that STYLE.md asks for, checked rather than hoped for."""
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -8,23 +9,33 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-NUMERICAL_CORE = [
-    "usdskin.camera", "usdskin.mesh", "usdskin.raster", "usdskin.reconstruct", "usdskin.body_surface",
-    "usdskin.body_view", "usdskin.banded", "usdskin.control_grid",
-    "usdskin.body_map", "usdskin.drift_correction", "usdskin.mesh_registration", "usdskin.tracker",
-    "usdskin.flow", "usdskin.plates", "usdskin.texture", "usdskin.image_io", "usdskin.config",
-    "usdskin.frame_quality", "usdskin.checkpoint", "usdskin.timing", "usdskin.colour",
-    "usdskin.reference_alignment", "usdskin.lens",
-]
+PACKAGE = os.path.join(ROOT, "usdskin")
+#: The packages that speak USD: the only ones whose modules may import ``pxr``.
+USD_PACKAGES = ("usd", "synthetic")
+#: The numerical core: plain numpy arrays in and out, never ``pxr``, even indirectly.
+NUMERICAL_PACKAGES = ("geometry", "media", "registration", "tracking", "flow")
+
+
+def _modules(package: str) -> list[str]:
+    """Every module of ``usdskin.<package>``, dotted, from the folder itself."""
+    names = []
+    for folder, _, files in os.walk(os.path.join(PACKAGE, package)):
+        for f in sorted(files):
+            if f.endswith(".py"):
+                rel = os.path.relpath(os.path.join(folder, f), ROOT)[:-3].split(os.sep)
+                names.append(".".join(rel[:-1] if rel[-1] == "__init__" else rel))
+    return names
 
 
 def test_numerical_core_never_imports_pxr():
+    modules = [m for p in NUMERICAL_PACKAGES for m in _modules(p)]
+    assert len(modules) > 20, modules
     code = (
         "import sys\n"
-        + "".join(f"import {m}\n" for m in NUMERICAL_CORE)
+        + "".join(f"import {m}\n" for m in modules)
         + "assert 'pxr' not in sys.modules, sorted(m for m in sys.modules if m.startswith('pxr'))\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONPATH": ROOT})
 
 
 def test_import_usdskin_is_cheap_and_its_api_lazy():
@@ -34,14 +45,16 @@ def test_import_usdskin_is_cheap_and_its_api_lazy():
 import sys
 import usdskin
 loaded = sorted(m for m in sys.modules if m.startswith(("usdskin", "pxr", "numpy", "cv2")))
-assert loaded == ["usdskin", "usdskin._version", "usdskin.errors", "usdskin.schema"], loaded
-from usdskin import config, errors, schema
+expected = ["usdskin", "usdskin._version", "usdskin.errors", "usdskin.usd", "usdskin.usd.schema"]
+assert loaded == expected, loaded
+from usdskin import config, errors
+from usdskin.usd import schema
 assert usdskin.TrackingConfig is config.TrackingConfig and usdskin.PRESETS is config.PRESETS
 assert usdskin.ShotError is errors.ShotError and usdskin.schema_properties is schema.schema_properties
 assert "pxr" not in sys.modules and "usdskin.pipeline" not in sys.modules
-import usdskin.pipeline, usdskin.run_record
+import usdskin.pipeline, usdskin.runs.run_record
 assert usdskin.track_shot is usdskin.pipeline.track_shot
-assert usdskin.TrackSummary is usdskin.run_record.TrackSummary
+assert usdskin.TrackSummary is usdskin.runs.run_record.TrackSummary
 assert set(usdskin.__all__) <= set(dir(usdskin))
 for name in usdskin.__all__:
     getattr(usdskin, name)
@@ -56,24 +69,29 @@ else:
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
 
 
-def test_only_the_reader_and_writer_author_or_read_usd():
-    """One module reads USD, one writes it; the pipeline connects them (and the generator
-    of synthetic shots writes its own shots). The writer's time samples may go to value
-    clips, written by clips.py: the write path's second half, allowed deliberately; and a
-    body bound to a skeleton is skinned by skinned_body.py with UsdSkel's own queries: the
-    read path's second half, allowed deliberately too; a farm job's crate copy of a shot is
-    one flattened layer that shot_copy.py writes and the reader reads, both sides allowed."""
-    allowed = {"shot_reader.py", "layer_writer.py", "clips.py", "schema.py", "shot_writer.py",
-               "skinned_body.py", "shot_copy.py"}
+def test_only_the_usd_packages_import_pxr():
+    """``usdskin.usd`` reads shots and writes layers (the schema, the reader, the writer and
+    its value clips, UsdSkel skinning, a farm job's crate copy); ``usdskin.synthetic`` writes
+    its own shots. Nothing else in the package imports ``pxr``: the pipeline connects the
+    stages through plain objects."""
     offenders = []
-    for folder, _, files in os.walk(os.path.join(ROOT, "usdskin")):
+    for folder, _, files in os.walk(PACKAGE):
+        top = os.path.relpath(folder, PACKAGE).split(os.sep)[0]
+        if top in USD_PACKAGES:
+            continue
         for f in files:
-            if f.endswith(".py") and f not in allowed:
+            if f.endswith(".py"):
                 with open(os.path.join(folder, f), encoding="utf-8") as fh:
                     text = fh.read()
-                if "from pxr import" in text or "import pxr" in text:
-                    offenders.append(f)
+                if re.search(r"^\s*(from pxr\b|import pxr\b)", text, re.MULTILINE):
+                    offenders.append(os.path.relpath(os.path.join(folder, f), ROOT))
     assert not offenders
+
+
+def test_the_package_is_folders_not_a_flat_list():
+    """Only the entry points and what every layer shares sit at the top of the package."""
+    top = sorted(f for f in os.listdir(PACKAGE) if f.endswith(".py"))
+    assert top == ["__init__.py", "_version.py", "cli.py", "config.py", "errors.py", "pipeline.py"], top
 
 
 @pytest.mark.skipif(shutil.which("ruff") is None and not os.path.exists(

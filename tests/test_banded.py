@@ -4,8 +4,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from usdskin.banded import MAX_BAND_VALUES, BandedFactor, BandedPlan, band_pays
-from usdskin.control_grid import ControlGrid
+from usdskin.registration.banded import MAX_BAND_VALUES, BandedFactor, BandedPlan, band_pays
+from usdskin.registration.control_grid import ControlGrid
 
 
 def _lattice(nx: int, ny: int) -> ControlGrid:

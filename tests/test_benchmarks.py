@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from usdskin.timing import StageTimes
+from usdskin.runs.timing import StageTimes
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 

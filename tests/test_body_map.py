@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from scipy.spatial import Voronoi
 
-from usdskin.body_map import ImageSamples, image_samples, lift, visible_vertices
-from usdskin.body_surface import BodySurface
-from usdskin.camera import PinholeCamera
 from usdskin.errors import ShotError, UsageError
+from usdskin.geometry.body_map import ImageSamples, image_samples, lift, visible_vertices
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.camera import PinholeCamera
 
 W, H = 640, 360
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from test_body_map import icosphere, look_at, make_camera, plane_patch, random_pixels
 
-from usdskin.body_surface import BodySurface
-from usdskin.body_view import body_view
-from usdskin.camera import PinholeCamera
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.body_view import body_view
+from usdskin.geometry.camera import PinholeCamera
 
 TOL = 0.01
 

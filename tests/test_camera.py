@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom
 
-from usdskin.camera import PinholeCamera
 from usdskin.errors import MediaError
-from usdskin.shot_reader import ShotReader
+from usdskin.geometry.camera import PinholeCamera
+from usdskin.usd.shot_reader import ShotReader
 
 
 def contract_formula(cam_to_world, f, ah, av, oh, ov, w, h, xw):
@@ -113,8 +113,8 @@ def test_compiled_jacobians_match_the_camera():
     """The compiled per-point Jacobian (Eq. 5's Gauss-Newton, the tangent Jacobians of the
     registration) is ``PinholeCamera.jacobian``, and the tangent Jacobian is it times the
     tangent frame ``e1`` = the axis projected on the tangent plane, ``e2 = n × e1``."""
-    from usdskin.camera import world_jacobian
-    from usdskin.tracker import _tangent_jacobian
+    from usdskin.geometry.camera import world_jacobian
+    from usdskin.tracking.tracker import _tangent_jacobian
 
     rng = np.random.default_rng(1)
     c2w = look_at((0.3, 0.4, 3.0), (0.0, 0.0, 0.0))
@@ -147,7 +147,7 @@ def test_tangent_frames_turn_smoothly_over_the_skin():
     between them): along a path of normals that crosses |n_x| = 0.9, where the frame used
     before switched from n × x̂ to n × ŷ (a 90° turn between neighbours), and over a cap of
     normals around the view, the frame turns by about as much as the normal does."""
-    from usdskin.tracker import _tangent_jacobian, tangent_axis
+    from usdskin.tracking.tracker import _tangent_jacobian, tangent_axis
 
     cam = PinholeCamera(look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0)), 50.0, 36.0, 36.0, 0.0, 0.0, 512, 512)
     w2c = np.ascontiguousarray(cam.world_to_camera)

@@ -135,7 +135,7 @@ def test_no_command_prints_help_and_is_a_usage_error(cli: Cli) -> None:
 
 @pytest.mark.parametrize("shell", ["sh", "plain"])
 def test_plugin_path(cli: Cli, shell: str) -> None:
-    from usdskin.schema import plugin_dir
+    from usdskin.usd.schema import plugin_dir
 
     runs = cli.both("plugin-path", "--shell", shell)
     assert_same(runs, EXIT_OK)

@@ -1,4 +1,4 @@
-"""Plate and texture colour spaces through OpenColorIO (usdskin.colour).
+"""Plate and texture colour spaces through OpenColorIO (usdskin.media.colour).
 
 Log and ACES shots are the session shot's scene written by the generator in that space
 (``plates_color_space``), so that, converted back to linear Rec.709, they must track as
@@ -21,13 +21,13 @@ from conftest import REFERENCE, SHOT_PARAMS, TRACKED
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 from test_cli import ShotCopy
 
-from usdskin import colour
 from usdskin.errors import ShotError, UsageError
-from usdskin.image_io import read_grey
+from usdskin.media import colour
+from usdskin.media.image_io import read_grey
 from usdskin.pipeline import track_shot
-from usdskin.run_record import read_requests
-from usdskin.shot_reader import ResultReader
+from usdskin.runs.run_record import read_requests
 from usdskin.synthetic import make_shot
+from usdskin.usd.shot_reader import ResultReader
 
 SAME_AS_PLAIN_CM = 5e-3
 SAME_AS_PLAIN_RMS_CM = 1e-3
@@ -130,7 +130,7 @@ def test_converted_plates_read_as_the_plain_plates(log_shots, shot):
 def test_half_plates_convert_as_float_plates_do(log_shots):
     """A half EXR runs OCIO's half-input processor (each channel's curve looked up by the
     half's bits); its grey is the float processor's within 1e-4 (measured 4e-5)."""
-    from usdskin.image_io import half_rgb, read_image, to_display_grey
+    from usdskin.media.image_io import half_rgb, read_image, to_display_grey
 
     plate = log_shots[LOGC3].plates[2]
     sp = colour.resolve(LOGC3, "test", "test")
@@ -179,7 +179,7 @@ def test_the_textures_source_color_space_converts_it(shot, tmp_path):
     assert req.texture_source == "material"
     assert req.texture_space is not None
     assert (req.texture_space.name, req.texture_space.origin) == (ACESCCT, "inputs:sourceColorSpace")
-    from usdskin.texture import load_texture
+    from usdskin.media.texture import load_texture
 
     got = load_texture(exr, req.texture_space).image
     want = load_texture(png).image

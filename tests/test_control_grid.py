@@ -5,10 +5,10 @@ import pytest
 import scipy.sparse as sp
 from test_drift_correction import grid_mesh, shifted, textured
 
-from usdskin.control_grid import BlockPattern, ControlGrid, bilinear
-from usdskin.drift_correction import synthesize
 from usdskin.flow.sampling import sample_bilinear
-from usdskin.mesh_registration import MeshRegistrar, MeshRegistration
+from usdskin.registration.control_grid import BlockPattern, ControlGrid, bilinear
+from usdskin.registration.mesh_registration import MeshRegistrar, MeshRegistration
+from usdskin.tracking.drift_correction import synthesize
 
 SIZE = 160
 DENSE = 61  # vertices per side over 128 px: ~2.1 px apart, denser than an 8 px lattice
@@ -159,7 +159,7 @@ def test_samples_and_chord_residual_match_their_definitions():
 def test_the_registration_reports_how_well_it_fits():
     """``last_fit`` is the agreement the frame guard would measure with a warp of its own
     at the registered positions, and it tells a matching plate from an unrelated one."""
-    from usdskin.frame_quality import agreement
+    from usdskin.tracking.frame_quality import agreement
 
     pts, tris, plate, warp = _dense((1.1, -0.6), noise=0.05)
     reg = MeshRegistrar(tris, len(pts), pts[tris])

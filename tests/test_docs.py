@@ -68,7 +68,7 @@ def files() -> list[str]:
         found = _tracked_text_files()
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout: the tracked files cannot be listed")
-    assert "README.md" in found and "docs/speed.md" in found and "usdskin/tracker.py" in found
+    assert "README.md" in found and "docs/speed.md" in found and "usdskin/tracking/tracker.py" in found
     return found
 
 

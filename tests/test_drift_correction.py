@@ -4,14 +4,14 @@ import cv2
 import numpy as np
 import pytest
 
-from usdskin.drift_correction import (
+from usdskin.flow import get_backend
+from usdskin.tracking.drift_correction import (
     corrective_flow,
     local_normalize,
     mask_weight,
     masked_normalize,
     synthesize,
 )
-from usdskin.flow import get_backend
 
 
 def textured(size=160, seed=0):

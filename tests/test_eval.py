@@ -17,9 +17,9 @@ import pytest
 from conftest import TRACKED
 from pxr import Usd, UsdGeom, Vt
 
-from usdskin.camera import PinholeCamera
 from usdskin.errors import EXIT_OK, EXIT_OUTPUT, EXIT_SHOT, EXIT_USAGE
-from usdskin.evaluation import (
+from usdskin.evaluation.report import format_report
+from usdskin.evaluation.scoring import (
     TABLE_FRAMES,
     Truth,
     evaluate,
@@ -29,7 +29,7 @@ from usdskin.evaluation import (
     summary,
     table_rows,
 )
-from usdskin.evaluation_report import format_report
+from usdskin.geometry.camera import PinholeCamera
 
 OFFSET_CM = 0.05  # 0.5 mm
 DIRECTION = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])

@@ -20,12 +20,12 @@ import pytest
 from conftest import run_script
 from pxr import Sdf, Usd
 
-from usdskin.assemble import assemble_shot
-from usdskin.clips import read_clip_info
-from usdskin.evaluation import evaluate
-from usdskin.farm import build_template, chunks, validate, work_names
+from usdskin.evaluation.scoring import evaluate
+from usdskin.farm.assemble import assemble_shot
+from usdskin.farm.job import build_template, chunks, validate, work_names
 from usdskin.pipeline import track_chunk, track_shot
-from usdskin.timing import StageTimes
+from usdskin.runs.timing import StageTimes
+from usdskin.usd.clips import read_clip_info
 
 ROOT = Path(__file__).resolve().parents[1]
 FINGER = ROOT / "studio_examples" / "finger"
@@ -216,7 +216,7 @@ def test_assemble_refuses_a_missing_chunk_and_writes_nothing(tmp_path: Path) -> 
 
 
 def test_template_has_a_task_per_chunk_and_shot() -> None:
-    from usdskin.farm import FarmShot
+    from usdskin.farm.job import FarmShot
 
     names = work_names(["/a/shot.usda", "/b/shot.usda", "/c/other.usda"])
     assert names == ["00_shot", "01_shot", "other"]
@@ -274,9 +274,9 @@ def test_farm_command_errors_are_one_line(tmp_path: Path) -> None:
 def test_motion_vectors_are_the_flow_and_are_read_back(tmp_path: Path) -> None:
     from usdskin.flow import get_backend
     from usdskin.flow.cache import CachedFlow, vectors_path
-    from usdskin.image_io import read_channels, write_channels
+    from usdskin.media.image_io import read_channels, write_channels
+    from usdskin.media.plates import PlateSequence
     from usdskin.pipeline import shot_vectors
-    from usdskin.plates import PlateSequence
 
     cache = str(tmp_path / "vectors")
     assert shot_vectors(SHOT, cache, (1003, 1005)) == (3, 0)
@@ -321,7 +321,7 @@ def test_motion_vectors_at_a_reduced_flow_scale_are_what_the_tracker_computes(tm
 
 def test_track_reads_the_motion_vectors_for_the_flow_predictor(tmp_path: Path) -> None:
     from usdskin.flow.cache import vectors_path
-    from usdskin.image_io import read_channels, write_channels
+    from usdskin.media.image_io import read_channels, write_channels
     from usdskin.pipeline import shot_vectors
 
     cache = str(tmp_path / "vectors")
@@ -359,7 +359,7 @@ def test_warm_compiles_every_kernel_a_track_calls(job: Path, tmp_path: Path) -> 
     assert any(name.endswith(".nbc") for name in warmed)
     r = run_script("track", SHOT, "-o", tmp_path / "out.usda", "-q", env=env)
     assert r.code == 0, r.err
-    assert _cache_files(cache) == warmed, "compiled by the track, missing from usdskin.kernel_cache.KERNELS"
+    assert _cache_files(cache) == warmed, "compiled by the track, missing from kernel_cache.KERNELS"
     again = run_script("warm", "--jobs", 1, env=env)  # a warm worker's enter action finds its stamp
     assert again.code == 0 and "kernels already in the cache" in again.err and _cache_files(cache) == warmed
     stamp = cache / "usdskin-warm.json"
@@ -436,7 +436,7 @@ def test_a_studio_environment_gives_the_sessions_their_usdskin(job: Path) -> Non
 def test_the_blend_holds_the_first_half_of_the_lead_in(tmp_path: Path) -> None:
     """Chunk k's first lead-in frames, just restarted from the body, keep chunk k-1's points;
     the later half ramps to chunk k's: ``w = max(0, j - K//2) / (K - K//2 + 1)``."""
-    from usdskin.clips import ClipInfo, ClipWriter, FrameSample, blend_chunks, read_samples
+    from usdskin.usd.clips import ClipInfo, ClipWriter, FrameSample, blend_chunks, read_samples
 
     prim, lead = "/World/Skin_tracked", 8
     paths = [str(tmp_path / "a.usdc"), str(tmp_path / "b.usdc")]

@@ -14,7 +14,7 @@ from conftest import Cli, Tracked, run_script
 from test_cli import assert_one_line_error
 
 from usdskin.errors import EXIT_OK, EXIT_OUTPUT, EXIT_USAGE, UsageError
-from usdskin.farm import MAX_TASKS_PER_STEP, FarmShot, build_template, chunks, smallest_chunk
+from usdskin.farm.job import MAX_TASKS_PER_STEP, FarmShot, build_template, chunks, smallest_chunk
 
 
 def _shot_in(tracked: Tracked, folder) -> str:

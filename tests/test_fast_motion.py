@@ -142,10 +142,10 @@ def test_a_fast_blink_is_followed_and_the_lid_opens_where_it_was(tmp_path):
     """The tracker on a small fast blink: 384 × 288, the blink in 12 frames, so the lid skin
     slides up to 13.5 px a frame over the still eye (17.6 on the full preset, 1024 px and 24
     frames). A start from the body alone loses it (measured: worst frame 21.7 px against the
-    baseline's 24.2); the plate's own motion as a second start (usdskin/plate_motion.py) and a
+    baseline's 24.2); the plate's own motion as a second start (usdskin/tracking/plate_motion.py) and a
     lift that lets the skin slide into the socket follow it down and back up (measured: worst
     frame 0.42 px, last 0.40)."""
-    from usdskin.evaluation import evaluate_layer
+    from usdskin.evaluation.scoring import evaluate_layer
     from usdskin.pipeline import track_shot
 
     out = tmp_path / "blink"

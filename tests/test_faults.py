@@ -39,14 +39,19 @@ from conftest import BODY, CAMERA, REFERENCE, TRACKED, Cli, Tracked, run_script,
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from test_cli import ShotCopy, assert_one_line_error, assert_same
 
-from usdskin.checkpoint import checkpoint_folder
-from usdskin.clips import clip_folder
 from usdskin.errors import EXIT_MEDIA, EXIT_OUTPUT, EXIT_SHOT, EXIT_USAGE
-from usdskin.evaluation import evaluate_layer
+from usdskin.evaluation.scoring import evaluate_layer
 from usdskin.flow import get_backend
-from usdskin.frame_quality import FALLBACK_CONFIDENCE, WARN_CONFIDENCE, ForwardBackwardFlow, agreement
 from usdskin.pipeline import track_shot
+from usdskin.runs.checkpoint import checkpoint_folder
 from usdskin.synthetic import make_shot
+from usdskin.tracking.frame_quality import (
+    FALLBACK_CONFIDENCE,
+    WARN_CONFIDENCE,
+    ForwardBackwardFlow,
+    agreement,
+)
+from usdskin.usd.clips import clip_folder
 
 
 # ------------------------------------------------------------------ part one: clear errors

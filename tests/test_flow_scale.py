@@ -13,10 +13,10 @@ from pxr import Usd
 
 from usdskin.config import AUTO_FLOW_PIXELS, TrackingConfig, auto_flow_scale
 from usdskin.errors import EXIT_OK, EXIT_USAGE, UsageError
-from usdskin.image_io import image_size, write_image
+from usdskin.media.image_io import image_size, write_image
 from usdskin.pipeline import _setup
-from usdskin.shot_reader import ShotReader
-from usdskin.timing import StageTimes
+from usdskin.runs.timing import StageTimes
+from usdskin.usd.shot_reader import ShotReader
 
 
 @pytest.mark.parametrize(("size", "scale"), [

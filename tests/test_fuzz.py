@@ -34,10 +34,10 @@ from hypothesis import strategies as st
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 from usdskin.errors import EXIT_INTERNAL, UsdSkinError
-from usdskin.image_io import image_size, read_grey
-from usdskin.mesh import check_points, degenerate_triangles, st_per_corner, triangulate
-from usdskin.plates import PlateSequence, frame_path, has_frame_token
-from usdskin.shot_reader import MAX_FRAME_DIGITS, ShotReader, find_requests
+from usdskin.geometry.mesh import check_points, degenerate_triangles, st_per_corner, triangulate
+from usdskin.media.image_io import image_size, read_grey
+from usdskin.media.plates import PlateSequence, frame_path, has_frame_token
+from usdskin.usd.shot_reader import MAX_FRAME_DIGITS, ShotReader, find_requests
 
 FUZZ = settings(max_examples=100, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])

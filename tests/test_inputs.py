@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
-from usdskin.evaluation import evaluate_layer
+from usdskin.evaluation.scoring import evaluate_layer
 from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
 

@@ -17,22 +17,22 @@ import OpenImageIO as oiio
 import pytest
 from pxr import Gf, Sdf, Usd, Vt
 
-from usdskin.body_surface import BodySurface
-from usdskin.colour import interop_id
 from usdskin.errors import MediaError, ShotError, UsageError
-from usdskin.image_io import read_grey
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.lens import PINHOLE, pinhole_matrix
 from usdskin.landmarks import annotations as ann_mod
 from usdskin.landmarks.commands import parse_range, train
 from usdskin.landmarks.constraint import MarginConstraint, graph_falloff
 from usdskin.landmarks.features import crop_features
 from usdskin.landmarks.model import LandmarkModel, TrainSettings
-from usdskin.lens import PINHOLE, pinhole_matrix
+from usdskin.media.colour import interop_id
+from usdskin.media.image_io import read_grey
+from usdskin.media.plates import frame_path
 from usdskin.pipeline import track_shot
-from usdskin.plates import frame_path
-from usdskin.shot_reader import ShotReader, find_requests
 from usdskin.synthetic import make_shot
 from usdskin.synthetic.eyelid_margins import LASH_HALF_BAND, margin_y
-from usdskin.tracker import FrameInput, body_coordinates
+from usdskin.tracking.tracker import FrameInput, body_coordinates
+from usdskin.usd.shot_reader import ShotReader, find_requests
 
 EYE = dict(preset="eye-long", width=224, height=140, frames=36, motion_cycles=2, supersample=1,
            skin_vertices=1500, texture_source="procedural", seed=3)
@@ -363,7 +363,7 @@ def test_track_with_the_model_moves_bound_vertices_to_the_margin_and_records_it(
     meta, uv = truth_margins(eye)
     bound = np.asarray(meta["vertex_indices"])
     m = LandmarkModel.load(model[0])
-    from usdskin.evaluation import Truth, evaluate
+    from usdskin.evaluation.scoring import Truth, evaluate
 
     truth = Truth.load(eye.truth)
     with_lm, plain = evaluate(out_lm, eye.truth, truth=truth), evaluate(out_plain, eye.truth, truth=truth)

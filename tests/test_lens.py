@@ -1,4 +1,4 @@
-"""Plates shot through a distorting lens (usdskin.lens, the shot reader's lens, the generator's
+"""Plates shot through a distorting lens (usdskin.geometry.lens, the shot reader's lens, the generator's
 distorted plates).
 
 Part one checks the lens maps against OpenCV itself: a point projected by the shot
@@ -27,16 +27,16 @@ from conftest import Cli
 from pxr import Gf, Sdf, Usd
 from test_cli import ShotCopy, assert_one_line_error
 
-from usdskin.camera import PinholeCamera
 from usdskin.errors import EXIT_MEDIA, EXIT_SHOT, ShotError
-from usdskin.evaluation import evaluate
+from usdskin.evaluation.scoring import evaluate
 from usdskin.flow.cache import CachedFlow, vectors_path
-from usdskin.image_io import read_channels, read_grey
-from usdskin.lens import COEFFICIENTS, FISHEYE, PINHOLE, Calibration, LensMap, pinhole_matrix
+from usdskin.geometry.camera import PinholeCamera
+from usdskin.geometry.lens import COEFFICIENTS, FISHEYE, PINHOLE, Calibration, LensMap, pinhole_matrix
+from usdskin.media.image_io import read_channels, read_grey
 from usdskin.pipeline import shot_vectors, track_shot
-from usdskin.run_record import flow_backend
-from usdskin.shot_reader import ResultReader
+from usdskin.runs.run_record import flow_backend
 from usdskin.synthetic import make_shot
+from usdskin.usd.shot_reader import ResultReader
 
 PARAMS = dict(scene="finger-flexing", width=128, height=128, frames=5, seed=1, supersample=1)
 K1 = -0.6
@@ -359,7 +359,7 @@ def test_a_fisheye_calibration_on_the_camera(barrel, tmp_path) -> None:
 def test_the_preview_draws_on_the_plate_as_shot(barrel, tmp_path) -> None:
     """The preview reads the original plate and re-distorts what it draws: its tracked
     (green) lines lie where the lens puts the tracked points on the plate."""
-    from usdskin.preview import write_preview
+    from usdskin.evaluation.preview import write_preview
 
     shot = _copy(barrel, tmp_path)
     out = track_shot(shot, clip_frames=0).output

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from usdskin.errors import MediaError
-from usdskin.image_io import read_grey, read_image, srgb_encode, write_image
-from usdskin.plates import PlateSequence, frame_path, has_frame_token
-from usdskin.texture import bake_texture, load_texture
+from usdskin.media.image_io import read_grey, read_image, srgb_encode, write_image
+from usdskin.media.plates import PlateSequence, frame_path, has_frame_token
+from usdskin.media.texture import bake_texture, load_texture
 
 
 @pytest.mark.parametrize(
@@ -99,7 +99,7 @@ def test_baked_texture_reproduces_the_plate_under_the_skin():
 def test_display_grey_is_the_srgb_curve_then_luma_per_pixel():
     """The compiled conversion is sRGB per channel (clipped to [0, 1]) then Rec. 709 luma,
     clipped, for 1, 3 and 4 channels; display-encoded input skips the curve."""
-    from usdskin.image_io import to_display_grey
+    from usdskin.media.image_io import to_display_grey
 
     rng = np.random.default_rng(8)
     luma = np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -133,7 +133,7 @@ def test_half_plates_read_to_the_same_grey_bit_for_bit(tmp_path):
     channels; a file with a float channel takes the float path."""
     import OpenImageIO as oiio
 
-    from usdskin.image_io import to_display_grey
+    from usdskin.media.image_io import to_display_grey
 
     every = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).reshape(256, 256)
     rng = np.random.default_rng(4)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from usdskin.errors import ShotError
-from usdskin.mesh import st_per_corner, triangulate
+from usdskin.geometry.mesh import st_per_corner, triangulate
 
 
 def test_fan_triangulation_of_mixed_faces():

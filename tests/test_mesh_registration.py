@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from test_drift_correction import grid_mesh, shifted, textured
 
-from usdskin.drift_correction import synthesize
-from usdskin.mesh_registration import MeshRegistrar, MeshRegistration, add_slide
+from usdskin.registration.mesh_registration import MeshRegistrar, MeshRegistration, add_slide
+from usdskin.tracking.drift_correction import synthesize
 
 SIZE = 160
 

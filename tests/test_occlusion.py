@@ -14,11 +14,11 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from usdskin.errors import EXIT_SHOT
-from usdskin.evaluation import evaluate_layer
-from usdskin.hidden_skin import SlideFill
-from usdskin.mesh_registration import OUTLIER_SHARE, outlier_weight
+from usdskin.evaluation.scoring import evaluate_layer
 from usdskin.pipeline import track_shot
+from usdskin.registration.mesh_registration import OUTLIER_SHARE, outlier_weight
 from usdskin.synthetic import make_shot
+from usdskin.tracking.hidden_skin import SlideFill
 
 #: The test shot: finger-occluded at its full size with 11 frames and one ray per pixel (the
 #: crossing keeps its share of the shot). At 384 px the skin's texture is too fine for the
@@ -124,7 +124,7 @@ def test_an_occluder_mesh_is_read_at_every_frame(plain, tmp_path):
             mesh.CreatePointsAttr().Set([(0, 0, f - 1001), (1, 0, 0), (1, 1, 0), (0, 1, 0)], f)
         _skin(stage).CreateRelationship("skinTracking:occluders").SetTargets(["/World/Card"])
 
-    from usdskin.shot_reader import ShotReader, find_requests
+    from usdskin.usd.shot_reader import ShotReader, find_requests
 
     reader = ShotReader(_copy(plain, tmp_path, edit))
     req = reader.read_request(find_requests(reader.stage, reader.path)[0])
@@ -250,8 +250,8 @@ def test_skin_out_of_view_without_an_occluder_keeps_its_body_surface_point(turni
     keeps its body-surface coordinates while the skin in view slides (docs/occlusion.md,
     "Which hidden skin is filled": the fill measured worse there)."""
     from usdskin.pipeline import _setup, _track_frames
-    from usdskin.shot_reader import ShotReader, find_requests
-    from usdskin.timing import StageTimes
+    from usdskin.runs.timing import StageTimes
+    from usdskin.usd.shot_reader import ShotReader, find_requests
 
     reader = ShotReader(turning.shot)
     req = reader.read_request(find_requests(reader.stage, reader.path)[0])

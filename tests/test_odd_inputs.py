@@ -28,7 +28,7 @@ from pxr import Sdf, Usd, UsdGeom
 from test_cli import ShotCopy, assert_one_line_error
 
 from usdskin.errors import EXIT_MEDIA, EXIT_OK, EXIT_OUTPUT, EXIT_SHOT
-from usdskin.image_io import image_size, read_grey
+from usdskin.media.image_io import image_size, read_grey
 from usdskin.pipeline import track_shot
 
 FRAMES = range(1001, 1006)

@@ -241,7 +241,7 @@ def test_the_shot_is_sublayered_by_a_relative_path(tracked: Tracked, out: Usd.St
 
 
 def test_output_in_another_folder_still_finds_the_shots_files(tracked: Tracked, elsewhere) -> None:
-    from usdskin.shot_reader import ResultReader
+    from usdskin.usd.shot_reader import ResultReader
 
     shot = tracked.shot
     for key in ("usda", "bare"):

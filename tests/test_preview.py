@@ -12,10 +12,10 @@ from conftest import CAMERA, FIRST_FRAME, LAST_FRAME, SHOT_PARAMS, TRACKED, Cli,
 from pxr import Gf, Usd, UsdGeom
 
 from usdskin.errors import EXIT_OK, EXIT_SHOT
-from usdskin.preview import write_preview
+from usdskin.evaluation.preview import write_preview
 
 FRAMES = list(range(FIRST_FRAME, LAST_FRAME + 1))
-#: Plates up to 512 px are drawn at twice their size (documented in usdskin.preview).
+#: Plates up to 512 px are drawn at twice their size (documented in usdskin.evaluation.preview).
 SCALE = 2
 NAME = TRACKED.strip("/").replace("/", "_")
 

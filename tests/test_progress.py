@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 import time
 
-from usdskin.progress import Progress
+from usdskin.runs.progress import Progress
 
 
 def test_the_rate_starts_with_the_first_reported_frame() -> None:

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from usdskin.raster import (
+from usdskin.geometry.raster import (
     facing_triangles,
     interpolate,
     mix_corners,

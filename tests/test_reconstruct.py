@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from usdskin.camera import PinholeCamera
-from usdskin.reconstruct import eq5_energy, solve_eq5
+from usdskin.geometry.camera import PinholeCamera
+from usdskin.tracking.reconstruct import eq5_energy, solve_eq5
 
 
 def camera():

@@ -1,5 +1,5 @@
 """The registration step (the paper's Sec. II-B): a reference skin off the body at the first
-tracked frame is aligned to it before tracking (usdskin.reference_alignment), on real
+tracked frame is aligned to it before tracking (usdskin.registration.reference_alignment), on real
 generated shots: ray-cast EXR plates, USD layers, the real tracker.
 
 Tolerances: the rigid 3D stage undoes the generator's offset to 1e-4 mm (the generator's skin
@@ -21,18 +21,18 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, Vt
 from test_cli import ShotCopy
 
-from usdskin.body_surface import BodySurface
 from usdskin.errors import ShotError, UsageError
-from usdskin.layer_writer import ALIGNMENT_KEY
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.refine import refine_skin
+from usdskin.media.texture import load_texture
 from usdskin.pipeline import track_shot
-from usdskin.reference_alignment import align_in_plate, align_to_body, fit_rigid
-from usdskin.refine import refine_skin
-from usdskin.run_record import flow_backend, read_requests
+from usdskin.registration.reference_alignment import align_in_plate, align_to_body, fit_rigid
+from usdskin.runs.run_record import flow_backend, read_requests
 from usdskin.synthetic import make_scene, make_shot
 from usdskin.synthetic.params import SceneParams
 from usdskin.synthetic.shot_writer import offset_reference
-from usdskin.texture import load_texture
-from usdskin.tracker import FrameInput, SkinMesh, body_coordinates
+from usdskin.tracking.tracker import FrameInput, SkinMesh, body_coordinates
+from usdskin.usd.layer_writer import ALIGNMENT_KEY
 
 SHOT = dict(scene="finger", width=160, height=160, frames=4, seed=2, supersample=1)
 OFFSET = (1.5, 3.0)  # mm, degrees: a scan registered by hand

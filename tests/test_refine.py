@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from usdskin.body_surface import BodySurface
 from usdskin.config import TrackingConfig
 from usdskin.errors import UsageError
-from usdskin.refine import refine_skin, subdivide
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.refine import refine_skin, subdivide
 
 
 def _sphere_patch():
@@ -78,7 +78,7 @@ def test_refine_edge_must_be_zero_or_at_least_a_pixel(edge):
 def test_triangles_come_in_plate_order_and_the_reference_vertices_stay_first():
     """The triangles run in bands of plate rows and the added vertices in the order those
     triangles first use them; it is the same skin (triangles, atlas corners, points)."""
-    from usdskin.refine import _ORDER_BAND_PX, _plate_order
+    from usdskin.geometry.refine import _ORDER_BAND_PX, _plate_order
 
     _, pts, tris, texel = _sphere_patch()
     uv = 200.0 * pts[:, :2]

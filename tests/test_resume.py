@@ -25,10 +25,10 @@ import numpy as np
 import pytest
 from conftest import REFERENCE, Cli, script_path
 
-from usdskin import run_record
-from usdskin.checkpoint import DEFAULT_EVERY, FORMAT, MANIFEST, VERSION, checkpoint_folder
 from usdskin.errors import EXIT_MEDIA, EXIT_OK, EXIT_OUTPUT, EXIT_USAGE, OutputError, UsageError
 from usdskin.pipeline import track_shot
+from usdskin.runs import run_record
+from usdskin.runs.checkpoint import DEFAULT_EVERY, FORMAT, MANIFEST, VERSION, checkpoint_folder
 from usdskin.synthetic import make_shot
 
 FRAMES = 24
@@ -258,7 +258,7 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     resumes or saved by ``export_state``: a new piece of state must be added to one."""
     from usdskin.config import TrackingConfig
     from usdskin.flow import get_backend
-    from usdskin.tracker import SkinMesh, SkinTracker
+    from usdskin.tracking.tracker import SkinMesh, SkinTracker
 
     tris = np.array([[0, 1, 2]])
     skin = SkinMesh(np.eye(3), tris, np.zeros((1, 3, 2)))
@@ -272,7 +272,7 @@ def test_the_tracker_state_is_all_in_the_checkpoint(shot) -> None:
     saved = {f"_{k}" for k in SkinTracker.STATE_ARRAYS} | {"last_agreement"}  # export_state's 0-d array
     unknown = set(vars(tracker)) - rebuilt - saved
     assert not unknown, (f"SkinTracker has new state {sorted(unknown)}: save it in export_state/import_state "
-                         "(and usdskin.checkpoint) or list it here as rebuilt on resume")
+                         "(and usdskin.runs.checkpoint) or list it here as rebuilt on resume")
 
 
 def test_two_requests_resume_inside_the_second(copy: str) -> None:
@@ -435,7 +435,7 @@ def _victim(tmp_path) -> tuple[str, dict[str, bytes]]:
 @pytest.mark.parametrize("which", ["checkpoint folder", "clip folder"])
 def test_a_linked_checkpoint_or_clip_folder_is_refused(copy: str, tmp_path, cli: Cli, which: str) -> None:
     """A link where usdskin keeps its own folder is never written through nor emptied: exit 5."""
-    from usdskin.clips import clip_folder
+    from usdskin.usd.clips import clip_folder
 
     out = os.path.join(os.path.dirname(copy), "linked.usda")
     victim, before = _victim(tmp_path)
@@ -465,8 +465,8 @@ def test_another_users_checkpoint_folder_is_refused(copy: str, cli: Cli) -> None
 def test_links_planted_for_a_run_are_not_written_through(copy: str, tmp_path, reference) -> None:
     """A staging folder, temporary file or lock file named for this process's id, made links
     to another folder: removed as links or refused, never followed."""
-    from usdskin.clips import clip_folder
-    from usdskin.run_files import lock_path, staging_folder, temp_path
+    from usdskin.runs.run_files import lock_path, staging_folder, temp_path
+    from usdskin.usd.clips import clip_folder
 
     out = os.path.join(os.path.dirname(copy), "planted.usda")
     victim, before = _victim(tmp_path)
@@ -492,7 +492,7 @@ def _holder_written(path: str) -> bool:
 def test_a_second_run_on_the_same_output_is_refused_at_once(copy: str, reference, cli: Cli) -> None:
     """The first run holds a lock on its output (stopped with SIGSTOP while it does); a second
     run is refused in one line naming it, and the first then finishes as if alone."""
-    from usdskin.run_files import lock_path
+    from usdskin.runs.run_files import lock_path
 
     out = os.path.join(os.path.dirname(copy), "twice.usda")
     proc = subprocess.Popen([script_path(), "track", copy, "-o", out, "-q"], stdout=subprocess.DEVNULL,
@@ -527,8 +527,8 @@ def test_what_a_killed_run_left_is_cleaned_up(copy: str, reference, cli: Cli) ->
     for a process that is gone (a kill during the export) and a farm task's temporary clip
     too. The next run of the output (or task in the folder) removes them; a live process's
     temporaries stay."""
-    from usdskin.clips import clip_folder
-    from usdskin.run_files import host_tag
+    from usdskin.runs.run_files import host_tag
+    from usdskin.usd.clips import clip_folder
 
     out = os.path.join(os.path.dirname(copy), "leftover.usda")
     clips = clip_folder(out)

@@ -268,8 +268,8 @@ def test_mitsuba_missing_or_present_is_a_clean_usage_error(tmp_path):
 def test_tracking_never_imports_the_optional_packages():
     """scikit-image, Mitsuba and matplotlib are extras: ``usdskin track`` and ``eval``
     without ``--plots`` work without them."""
-    code = ("import sys\nimport usdskin.cli, usdskin.pipeline, usdskin.evaluation\n"
-            "import usdskin.evaluation_report, usdskin.synthetic\n"
+    code = ("import sys\nimport usdskin.cli, usdskin.pipeline, usdskin.evaluation.scoring\n"
+            "import usdskin.evaluation.report, usdskin.synthetic\n"
             "bad = sorted(m for m in ('skimage', 'mitsuba', 'matplotlib', 'drjit') if m in sys.modules)\n"
             "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -23,7 +23,7 @@ from pxr import Sdf, Usd, UsdGeom
 
 import usdskin
 from usdskin.errors import UsageError
-from usdskin.schema import (
+from usdskin.usd.schema import (
     SCHEMA_NAME,
     SHELLS,
     ensure_schema_registered,
@@ -195,7 +195,7 @@ def test_wheel_contains_the_schema_files(tmp_path):
 _KNOWN = """
     from pxr import Usd
     assert Usd.SchemaRegistry().FindAppliedAPIPrimDefinition("SkinTrackingAPI") is not None
-    from usdskin.schema import ensure_schema_registered
+    from usdskin.usd.schema import ensure_schema_registered
     ensure_schema_registered()
     print("known")
 """
@@ -216,7 +216,7 @@ _REGISTRY_USED_FIRST = """
     Usd.SchemaRegistry().FindAppliedAPIPrimDefinition("GeomModelAPI")
     import usdskin
     from usdskin.errors import UsageError
-    from usdskin.schema import ensure_schema_registered
+    from usdskin.usd.schema import ensure_schema_registered
     try:
         ensure_schema_registered()
     except UsageError as error:
@@ -306,7 +306,7 @@ def test_schema_properties_match_the_prim_definition(stage):
 def test_plugin_path_setting_does_not_import_pxr(tmp_path):
     code = """
         import os, sys
-        from usdskin.schema import SHELLS, plugin_path_setting, register_schema_plugin
+        from usdskin.usd.schema import SHELLS, plugin_path_setting, register_schema_plugin
         for shell in SHELLS:
             plugin_path_setting(shell)
         before = os.environ["PXR_PLUGINPATH_NAME"]

@@ -1,4 +1,4 @@
-"""A farm job's crate copy of a shot (usdskin.shot_copy): tasks that open it track, and
+"""A farm job's crate copy of a shot (usdskin.usd.shot_copy): tasks that open it track, and
 fingerprint, exactly as tasks that open the text shot; the output names the shot.
 
 Run on the bundled finger example (a 0.6 MB text layer with relative plate and texture
@@ -16,13 +16,13 @@ import pytest
 from conftest import run_script
 from pxr import Sdf, Usd
 
-from usdskin.assemble import assemble_shot
-from usdskin.clips import read_clip_info
 from usdskin.errors import ShotError
-from usdskin.farm import check_shot
+from usdskin.farm.assemble import assemble_shot
+from usdskin.farm.job import check_shot
 from usdskin.pipeline import track_chunk
-from usdskin.run_record import read_requests, run_fingerprint
-from usdskin.shot_reader import ShotReader
+from usdskin.runs.run_record import read_requests, run_fingerprint
+from usdskin.usd.clips import read_clip_info
+from usdskin.usd.shot_reader import ShotReader
 
 ROOT = Path(__file__).resolve().parents[1]
 SHOT = str(ROOT / "studio_examples" / "finger" / "shot" / "shot.usda")

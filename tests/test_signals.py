@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 from conftest import REFERENCE, script_path
 
-from usdskin.checkpoint import MANIFEST, checkpoint_folder
 from usdskin.errors import EXIT_INTERRUPTED
 from usdskin.pipeline import track_shot
+from usdskin.runs.checkpoint import MANIFEST, checkpoint_folder
 from usdskin.synthetic import make_shot
 
 #: Long enough that a run is still going when the signal arrives, on a loaded machine too

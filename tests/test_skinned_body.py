@@ -29,10 +29,10 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from test_cli import ShotCopy, assert_one_line_error, assert_same
 
 from usdskin.errors import EXIT_SHOT, UsageError
-from usdskin.evaluation import evaluate_layer
+from usdskin.evaluation.scoring import evaluate_layer
 from usdskin.pipeline import track_shot
-from usdskin.shot_reader import ShotReader, find_requests, gf_to_np
 from usdskin.synthetic import make_shot
+from usdskin.usd.shot_reader import ShotReader, find_requests, gf_to_np
 
 GROUP = "/World/Finger"
 SKEL = f"{GROUP}/Skel"

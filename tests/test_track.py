@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from usdskin.evaluation import evaluate_layer
+from usdskin.evaluation.scoring import evaluate_layer
 from usdskin.pipeline import track_shot
 from usdskin.synthetic import make_shot
 
@@ -65,7 +65,7 @@ def test_skin_slides_where_the_normals_turn_sideways(tmp_path):
     far to the side (|n_x| near 0.9), slides with the rest. With a tangent frame that switches
     axis there (n × x̂ switching to n × ŷ at |n_x| = 0.9) the vertices there keep 114 % of
     their slide as error at the fullest frame; with the one-axis frame, 32 %."""
-    from usdskin.evaluation import Truth, evaluate
+    from usdskin.evaluation.scoring import Truth, evaluate
 
     shot = make_shot(str(tmp_path / "eye"), preset="eye-region", width=512, height=320, frames=12,
                      renderer="raycast", texture_source="procedural", supersample=1, seed=1)
@@ -100,7 +100,7 @@ def test_every_selectable_method_tracks(finger, tmp_path, overrides, bound):
 
 
 def test_compiled_visibility_and_lift_checks_match_their_definitions():
-    from usdskin.tracker import _facing, _same_distance
+    from usdskin.tracking.tracker import _facing, _same_distance
 
     rng = np.random.default_rng(5)
     center = np.array([0.3, -1.0, 8.0])
@@ -137,7 +137,7 @@ def test_each_frame_s_body_is_freed_when_the_frame_ends(finger, tmp_path):
     full collection, and a 1,000-frame run peaked ~20 % above a 100-frame one (docs/farm.md)."""
     import gc
 
-    from usdskin.body_surface import BodySurface
+    from usdskin.geometry.body_surface import BodySurface
 
     def bodies() -> int:  # of this process: other tests' fixtures may hold some
         return sum(isinstance(o, BodySurface) for o in gc.get_objects())

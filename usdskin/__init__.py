@@ -3,7 +3,7 @@
 The public API is the names in ``__all__``; every other module is internal. They are
 imported lazily (PEP 562), so ``import usdskin`` stays cheap: it imports neither ``pxr``
 nor the tracker, only makes the ``SkinTrackingAPI`` schema known to OpenUSD (see
-:mod:`usdskin.schema`), so ``usdskin plugin-path`` is fast and a DCC can import usdskin
+:mod:`usdskin.usd.schema`), so ``usdskin plugin-path`` is fast and a DCC can import usdskin
 before or after ``pxr``.
 
 Examples
@@ -18,16 +18,16 @@ from __future__ import annotations
 
 import importlib
 
-from ._version import __version__
-from .schema import register_schema_plugin
+from usdskin._version import __version__
+from usdskin.usd.schema import register_schema_plugin
 
 register_schema_plugin()
 
 #: public name -> the internal module that defines it
 _LAZY = {
     "track_shot": "pipeline",
-    "TrackSummary": "run_record",
-    "RequestSummary": "run_record",
+    "TrackSummary": "runs.run_record",
+    "RequestSummary": "runs.run_record",
     "TrackingConfig": "config",
     "RunOptions": "config",
     "Setting": "config",
@@ -38,11 +38,11 @@ _LAZY = {
     "ShotError": "errors",
     "MediaError": "errors",
     "OutputError": "errors",
-    "SCHEMA_NAME": "schema",
-    "ensure_schema_registered": "schema",
-    "schema_properties": "schema",
-    "plugin_dir": "schema",
-    "plugin_path_setting": "schema",
+    "SCHEMA_NAME": "usd.schema",
+    "ensure_schema_registered": "usd.schema",
+    "schema_properties": "usd.schema",
+    "plugin_dir": "usd.schema",
+    "plugin_path_setting": "usd.schema",
 }
 
 __all__ = ["__version__", "register_schema_plugin", *_LAZY]

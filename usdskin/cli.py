@@ -16,10 +16,10 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from ._version import __version__
-from .config import PRESETS, RunOptions, parse_assignments, to_assignments
-from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
-from .run_files import WRITTEN, uninterruptible_now
+from usdskin._version import __version__
+from usdskin.config import PRESETS, RunOptions, parse_assignments, to_assignments
+from usdskin.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError, UsdSkinError
+from usdskin.runs.run_files import WRITTEN, uninterruptible_now
 
 log = logging.getLogger("usdskin")
 
@@ -44,7 +44,7 @@ class _ListSettings(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:  # noqa: ANN001
-        from .config import format_table
+        from usdskin.config import format_table
 
         print(format_table())
         parser.exit()
@@ -279,7 +279,7 @@ def in_native_loader(frame) -> bool:
 
 def must_wait(frame) -> bool:
     """Whether an interrupt arriving in ``frame`` must wait: inside numba's loader, inside an
-    import, or while a run renames its files into place (:func:`usdskin.run_files.uninterruptible`)."""
+    import, or while a run renames its files into place (:func:`usdskin.runs.run_files.uninterruptible`)."""
     if uninterruptible_now():
         return True
     while frame is not None:
@@ -361,8 +361,8 @@ def _settings(args: argparse.Namespace, *, run: bool = False) -> tuple[dict[str,
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from .pipeline import track_shot
-    from .progress import Progress
+    from usdskin.pipeline import track_shot
+    from usdskin.runs.progress import Progress
 
     overrides, options = _settings(args, run=True)
     bars: dict[str, Progress] = {}
@@ -400,7 +400,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
             )
     print(f"wrote {summary.output}")
     if args.preview:
-        from .preview import write_preview
+        from usdskin.evaluation.preview import write_preview
 
         write_preview(summary.output, args.preview)
         print(f"wrote previews to {args.preview}")
@@ -408,7 +408,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
 
 def _cmd_track_chunk(args: argparse.Namespace) -> int:
-    from .pipeline import DEFAULT_LEAD_IN, track_chunk
+    from usdskin.pipeline import DEFAULT_LEAD_IN, track_chunk
 
     overrides, _ = _settings(args)
     done = track_chunk(args.shot, args.clip_dir, args.chunk, prims=args.prim, overrides=overrides,
@@ -421,7 +421,7 @@ def _cmd_track_chunk(args: argparse.Namespace) -> int:
 
 
 def _cmd_vectors(args: argparse.Namespace) -> int:
-    from .pipeline import shot_vectors
+    from usdskin.pipeline import shot_vectors
 
     done, reused = shot_vectors(args.shot, args.output, args.chunk, prims=args.prim,
                                 overrides=_settings(args)[0])
@@ -430,8 +430,8 @@ def _cmd_vectors(args: argparse.Namespace) -> int:
 
 
 def _cmd_assemble(args: argparse.Namespace) -> int:
-    from .assemble import assemble_shot
-    from .run_record import DEFAULT_LEAD_IN
+    from usdskin.farm.assemble import assemble_shot
+    from usdskin.runs.run_record import DEFAULT_LEAD_IN
 
     summary = assemble_shot(args.shot, args.clip_dir, args.output, prims=args.prim,
                             overrides=_settings(args)[0],
@@ -455,7 +455,7 @@ def _settings_argv(overrides: dict[str, object], prims: list[str] | None) -> lis
 
 
 def _cmd_farm(args: argparse.Namespace) -> int:
-    from .farm import (
+    from usdskin.farm.job import (
         DEFAULT_CHUNK,
         FarmShot,
         build_template,
@@ -465,8 +465,8 @@ def _cmd_farm(args: argparse.Namespace) -> int:
         work_names,
         write_bundle,
     )
-    from .run_files import remove_if_empty
-    from .run_record import DEFAULT_LEAD_IN
+    from usdskin.runs.run_files import remove_if_empty
+    from usdskin.runs.run_record import DEFAULT_LEAD_IN
 
     chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk
     lead_in = DEFAULT_LEAD_IN if args.lead_in is None else args.lead_in
@@ -477,7 +477,7 @@ def _cmd_farm(args: argparse.Namespace) -> int:
         overrides["landmarks_model"] = os.path.abspath(str(overrides["landmarks_model"]))
     job_dir = check_job_folder(args.output)
     made = not os.path.isdir(job_dir)
-    shots: list[FarmShot] = []  # each task opens the shot's crate copy (usdskin.shot_copy)
+    shots: list[FarmShot] = []  # each task opens the shot's crate copy (usdskin.usd.shot_copy)
     new_copies: list[str] = []
     try:
         for path, work in zip(args.shots, work_names(args.shots), strict=True):
@@ -505,7 +505,7 @@ def _cmd_farm(args: argparse.Namespace) -> int:
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
-    from .preview import write_preview
+    from usdskin.evaluation.preview import write_preview
 
     out = args.output or args.result.rsplit(".", 1)[0] + "_preview"
     sheet = write_preview(args.result, out, every=args.every)
@@ -514,8 +514,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from .evaluation import Truth, evaluate, write_json
-    from .evaluation_report import format_report, report_json
+    from usdskin.evaluation.report import format_report, report_json
+    from usdskin.evaluation.scoring import Truth, evaluate, write_json
 
     truth = Truth.load(args.truth)
     result = evaluate(args.result, args.truth, args.prim, truth=truth)
@@ -525,7 +525,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         write_json(args.json, report_json(result, compare))
         print(f"wrote {args.json}")
     if args.plots:
-        from .evaluation_plots import write_plots
+        from usdskin.evaluation.plots import write_plots
 
         paths = write_plots(result, truth, args.plots, compare)
         print(f"wrote {len(paths)} plots to {args.plots}")
@@ -533,14 +533,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_plugin_path(args: argparse.Namespace) -> int:
-    from .schema import plugin_path_setting
+    from usdskin.usd.schema import plugin_path_setting
 
     print(plugin_path_setting(args.shell))
     return EXIT_OK
 
 
 def _cmd_flows(args: argparse.Namespace) -> int:
-    from .flow import available
+    from usdskin.flow import available
 
     for name in available():
         print(name)
@@ -550,7 +550,7 @@ def _cmd_flows(args: argparse.Namespace) -> int:
 def _cmd_warm(args: argparse.Namespace) -> int:
     import time
 
-    from .kernel_cache import stamp_path, warm
+    from usdskin.runs.kernel_cache import stamp_path, warm
 
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be 1 or more, got {args.jobs}")
@@ -566,10 +566,10 @@ def _cmd_warm(args: argparse.Namespace) -> int:
 
 
 def _cmd_landmarks(args: argparse.Namespace) -> int:
-    from .landmarks import commands
+    from usdskin.landmarks import commands
 
     if args.landmarks_command == "train":
-        from .landmarks.model import TrainSettings
+        from usdskin.landmarks.model import TrainSettings
 
         settings = TrainSettings(pca_dims=args.pca_dims, hidden=args.hidden, feature_width=args.feature_width,
                                  iterations=args.iterations, restarts=args.restarts, folds=args.folds,
@@ -583,12 +583,12 @@ def _cmd_landmarks(args: argparse.Namespace) -> int:
         frames = commands.parse_range(args.frames) if args.frames else None
         commands.annotate(args.truth, args.output, args.count, frames)
     else:
-        from .landmarks.margin_eval import evaluate_margins, format_margins
+        from usdskin.landmarks.margin_eval import evaluate_margins, format_margins
 
         report = evaluate_margins(args.result, args.truth, args.within)
         print(format_margins(report))
         if args.json:
-            from .evaluation import write_json
+            from usdskin.evaluation.scoring import write_json
 
             write_json(args.json, report)
             print(f"wrote {args.json}")

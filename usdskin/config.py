@@ -25,16 +25,16 @@ from typing import Any
 
 import numpy as np
 
-from .errors import UsageError
+from usdskin.errors import UsageError
 
 BODY_MAPS = ("raycast", "linear", "natural")
 PREDICTIONS = ("body", "flow")
 CORRECTIONS = ("mesh", "flow")
-#: Eq. 5 solvers (:func:`usdskin.reconstruct.solve_eq5`): Gauss-Newton, or the paper's
+#: Eq. 5 solvers (:func:`usdskin.tracking.reconstruct.solve_eq5`): Gauss-Newton, or the paper's
 #: per-vertex quasi-Newton minimisation.
 EQ5_SOLVERS = ("gauss-newton", "bfgs")
 #: What a reference skin off the body at the first tracked frame gets: ``register`` aligns it
-#: to the body first (:mod:`usdskin.reference_alignment`), ``strict`` refuses the shot.
+#: to the body first (:mod:`usdskin.registration.reference_alignment`), ``strict`` refuses the shot.
 REFERENCE_ALIGNMENTS = ("register", "strict")
 #: ``flow_scale`` of 0 (the default) means "from the plate size": :func:`auto_flow_scale`.
 AUTO_FLOW_SCALE = 0.0

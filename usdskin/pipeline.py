@@ -12,38 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .body_surface import BodySurface
-from .checkpoint import (
-    DEFAULT_EVERY,
-    Checkpoint,
-    CheckpointError,
-    FrameRecord,
-    RequestProgress,
-)
-from .clips import (
-    ClipStream,
-    ClipWriter,
-    FrameSample,
-    auto_clip_frames,
-    clip_folder,
-    clip_name,
-    manifest_path,
-    read_clip_info,
-)
-from .config import RunOptions, TrackingConfig
-from .errors import ShotError, UsageError, UsdSkinError
-from .flow.cache import CachedFlow, compute_vectors
-from .frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
-from .layer_writer import (
-    Provenance,
-    SkinLayerWriter,
-    TrackedPrim,
-    check_output_path,
-    default_output_path,
-    local_points,
-)
-from .raster import facing_triangles
-from .reference_alignment import (
+from usdskin.config import RunOptions, TrackingConfig
+from usdskin.errors import ShotError, UsageError, UsdSkinError
+from usdskin.flow.cache import CachedFlow, compute_vectors
+from usdskin.geometry.body_surface import BodySurface
+from usdskin.geometry.raster import facing_triangles
+from usdskin.geometry.refine import RefinedSkin, refine_skin
+from usdskin.media.texture import Texture, bake_texture, load_texture
+from usdskin.registration.reference_alignment import (
     REACH,
     ReferenceAlignment,
     align_in_plate,
@@ -51,9 +27,15 @@ from .reference_alignment import (
     fit_rigid,
     slide_reach_px,
 )
-from .refine import RefinedSkin, refine_skin
-from .run_files import OutputLock, check_own_folder, remove_stale
-from .run_record import (
+from usdskin.runs.checkpoint import (
+    DEFAULT_EVERY,
+    Checkpoint,
+    CheckpointError,
+    FrameRecord,
+    RequestProgress,
+)
+from usdskin.runs.run_files import OutputLock, check_own_folder, remove_stale
+from usdskin.runs.run_record import (
     DEFAULT_LEAD_IN,
     RequestSummary,
     TrackSummary,
@@ -65,17 +47,35 @@ from .run_record import (
     read_requests,
     run_fingerprint,
 )
-from .schema import ensure_schema_registered
-from .shot_reader import Request, ShotReader, find_requests
-from .texture import Texture, bake_texture, load_texture
-from .timing import StageTimes
-from .tracker import FrameInput, FrameResult, SkinMesh, SkinTracker, body_coordinates
+from usdskin.runs.timing import StageTimes
+from usdskin.tracking.frame_quality import ForwardBackwardFlow, FrameGuard, GuardedFrame
+from usdskin.tracking.tracker import FrameInput, FrameResult, SkinMesh, SkinTracker, body_coordinates
+from usdskin.usd.clips import (
+    ClipStream,
+    ClipWriter,
+    FrameSample,
+    auto_clip_frames,
+    clip_folder,
+    clip_name,
+    manifest_path,
+    read_clip_info,
+)
+from usdskin.usd.layer_writer import (
+    Provenance,
+    SkinLayerWriter,
+    TrackedPrim,
+    check_output_path,
+    default_output_path,
+    local_points,
+)
+from usdskin.usd.schema import ensure_schema_registered
+from usdskin.usd.shot_reader import Request, ShotReader, find_requests
 
 log = logging.getLogger("usdskin")
 
 #: The reference skin lies on the body at the first frame when no vertex is farther from it
 #: than this fraction of the skin's size; a reference farther off is aligned to the body first
-#: (:mod:`usdskin.reference_alignment`), and must lie this close once rigidly aligned.
+#: (:mod:`usdskin.registration.reference_alignment`), and must lie this close once rigidly aligned.
 ON_BODY_TOLERANCE = 0.01
 
 
@@ -101,10 +101,10 @@ def track_shot(
     ``overrides`` are :class:`~usdskin.config.TrackingConfig` fields that win over the
     layer's ``skinTracking:*`` values (the command line's flags). Every
     ``checkpoint_every`` frames (0: never) the progress is saved beside the output
-    (:mod:`usdskin.checkpoint`); ``resume`` continues from such a checkpoint. ``times``
+    (:mod:`usdskin.runs.checkpoint`); ``resume`` continues from such a checkpoint. ``times``
     collects seconds per stage. ``clip_frames`` > 0 streams the time samples to value clips
-    of that many frames (:mod:`usdskin.clips`), 0 writes them all into the output layer,
-    None picks by the shot's length (:func:`~usdskin.clips.auto_clip_frames`). ``vectors``
+    of that many frames (:mod:`usdskin.usd.clips`), 0 writes them all into the output layer,
+    None picks by the shot's length (:func:`~usdskin.usd.clips.auto_clip_frames`). ``vectors``
     is a motion-vector cache folder (``usdskin vectors``) that the flow predictor reads.
     """
     ensure_schema_registered()
@@ -373,8 +373,8 @@ def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndar
     cfg = req.config
     if cfg.landmarks_model is None:
         return None
-    from .landmarks.constraint import MarginConstraint
-    from .landmarks.model import LandmarkModel
+    from usdskin.landmarks.constraint import MarginConstraint
+    from usdskin.landmarks.model import LandmarkModel
 
     model = LandmarkModel.load(cfg.landmarks_model)
     if tuple(model.image_size) != tuple(size):
@@ -391,11 +391,11 @@ def _landmark_constraint(reader: ShotReader, req: Request, camera, rest: np.ndar
 
 def _align_to_body(reader: ShotReader, req: Request, body: BodySurface, rest: np.ndarray) -> _Aligned | None:
     """``None`` when the reference lies on the body at the first frame (the contract's case);
-    else its rigid 3D alignment to the body (:func:`~usdskin.reference_alignment.align_to_body`).
+    else its rigid 3D alignment to the body (:func:`~usdskin.registration.reference_alignment.align_to_body`).
 
     Raises ``ShotError`` naming the distance when the settings ask for the strict contract
     (``reference_alignment`` ``strict``), when the reference is too far off to align
-    (:data:`~usdskin.reference_alignment.REACH`) or, once aligned, still off the body by more
+    (:data:`~usdskin.registration.reference_alignment.REACH`) or, once aligned, still off the body by more
     than :data:`ON_BODY_TOLERANCE` of its size (it does not have this body's shape)."""
     _, _, dist = body_coordinates(body, rest)
     scale = float(np.ptp(rest, axis=0).max()) or 1.0
@@ -529,7 +529,7 @@ def track_chunk(
     vectors: str | None = None,
 ) -> list[ChunkSummary]:
     """Track frames ``chunk`` (inclusive) of every request into one clip layer each in
-    ``clip_dir``, for :func:`usdskin.assemble.assemble_shot` to stitch; a farm task.
+    ``clip_dir``, for :func:`usdskin.farm.assemble.assemble_shot` to stitch; a farm task.
 
     A chunk that starts after the request's first frame starts from the rest pose carried
     by the body (the default tracker's state between frames is only each vertex's

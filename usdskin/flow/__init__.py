@@ -11,9 +11,9 @@ Importing this package imports neither OpenCV nor the built-in backends; a backe
 module is imported when :func:`get_backend` first asks for it.
 """
 
-from .base import FlowBackend, PointFlow
-from .registry import ENTRY_POINT_GROUP, ENV_VAR, available, get_backend, refresh, register
-from .sampling import inside, sample_bilinear
+from usdskin.flow.base import FlowBackend, PointFlow
+from usdskin.flow.registry import ENTRY_POINT_GROUP, ENV_VAR, available, get_backend, refresh, register
+from usdskin.flow.sampling import inside, sample_bilinear
 
 __all__ = [
     "ENTRY_POINT_GROUP",

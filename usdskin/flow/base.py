@@ -19,8 +19,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..errors import UsageError
-from .sampling import check_points, inside, sample_bilinear
+from usdskin.errors import UsageError
+from usdskin.flow.sampling import check_points, inside, sample_bilinear
 
 
 class PointFlow(NamedTuple):

@@ -16,11 +16,11 @@ like Nuke's motion vectors (``VectorGenerator``, SmartVectors), in plate pixels:
 ``u`` grows to the right; ``v`` grows **up**, as in Nuke, so ``v = -dv`` of usdskin's flow
 convention (:mod:`usdskin.flow.base`, ``v`` down). Metadata ``usdskin:flow`` holds the
 backend and its parameters and ``usdskin:plates`` what the three plates used read as
-(:meth:`usdskin.plates.PlateSequence.identity`: each file's size and mtime, the colour
+(:meth:`usdskin.media.plates.PlateSequence.identity`: each file's size and mtime, the colour
 space, the lens calibration or the STMap's file); an entry whose metadata does not match
 the run is computed again, not trusted.
 
-Plates shot through a distorting lens (:mod:`usdskin.lens`) are tracked undistorted; their
+Plates shot through a distorting lens (:mod:`usdskin.geometry.lens`) are tracked undistorted; their
 vectors are still written on the plate's grid in plate pixels, so that they line up with
 the plates in a compositor, and are mapped back to the undistorted image when read.
 """
@@ -33,9 +33,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..image_io import read_channels, write_channels
-from ..lens import PlateLens
-from .base import FlowBackend
+from usdskin.flow.base import FlowBackend
+from usdskin.geometry.lens import PlateLens
+from usdskin.media.image_io import read_channels, write_channels
 
 FORWARD = ("forward.u", "forward.v")
 BACKWARD = ("backward.u", "backward.v")
@@ -67,7 +67,7 @@ def compute_vectors(backend: FlowBackend, frames: list[int], read: Callable[[int
     """Write the cache entries of ``wanted`` frames (of the shot's ``frames``); returns
     ``(computed, reused)``. ``read(f)`` gives the grey plate (undistorted through ``lens``
     when there is one: the flow is then mapped to plate pixels), ``stat(f)`` what it reads as
-    (:meth:`usdskin.plates.PlateSequence.identity`)."""
+    (:meth:`usdskin.media.plates.PlateSequence.identity`)."""
     os.makedirs(folder, exist_ok=True)
     key = flow_key(backend)
     done = reused = 0

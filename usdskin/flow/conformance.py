@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UsageError
-from .base import FlowBackend
-from .sampling import sample_bilinear
+from usdskin.errors import UsageError
+from usdskin.flow.base import FlowBackend
+from usdskin.flow.sampling import sample_bilinear
 
 TRANSLATION_PX = (1.3, -0.7)
 ROTATION_DEG = 1.0
@@ -337,7 +337,7 @@ def _param(text: str) -> tuple[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m usdskin.flow.conformance NAME``: 0 if the backend passes, 1 if not."""
-    from . import get_backend
+    from usdskin.flow import get_backend
 
     parser = argparse.ArgumentParser(
         prog="python -m usdskin.flow.conformance", description=__doc__.split("\n")[0]

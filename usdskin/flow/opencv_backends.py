@@ -19,9 +19,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..errors import UsageError
-from .base import FlowBackend, PointFlow, check_pair, to_uint8
-from .sampling import check_points, inside, sample_bilinear
+from usdskin.errors import UsageError
+from usdskin.flow.base import FlowBackend, PointFlow, check_pair, to_uint8
+from usdskin.flow.sampling import check_points, inside, sample_bilinear
 
 _TERM = cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .base import FlowBackend, PointFlow
+from usdskin.flow.base import FlowBackend, PointFlow
 
 
 class ReducedResolution(FlowBackend):

@@ -38,8 +38,8 @@ import re
 from collections.abc import Callable
 from typing import Any
 
-from ..errors import UsageError
-from .base import FlowBackend
+from usdskin.errors import UsageError
+from usdskin.flow.base import FlowBackend
 
 logger = logging.getLogger("usdskin.flow")
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import UsageError
+from usdskin.errors import UsageError
 
 
 def check_points(points: np.ndarray) -> np.ndarray:

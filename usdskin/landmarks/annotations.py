@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import OutputError, UsageError
+from usdskin.errors import OutputError, UsageError
 
 FORMAT = "usdskin-landmarks"
 VERSION = 1

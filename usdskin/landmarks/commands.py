@@ -1,6 +1,6 @@
 """What ``usdskin landmarks train / predict / annotate`` do; the CLI only parses arguments.
 
-Plates are read as ``usdskin track`` sees them (:func:`usdskin.shot_reader.plates_as_tracked`:
+Plates are read as ``usdskin track`` sees them (:func:`usdskin.usd.shot_reader.plates_as_tracked`:
 OpenImageIO, the plates' colour space through OCIO, the tracker's grey conversion, and
 with a shot layer its lens), so the features of training, prediction and tracking are
 the same. ``--plates`` is the shot layer, or a plate pattern with a frame token
@@ -14,12 +14,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..errors import UsageError
-from ..plates import PlateSequence
-from ..shot_reader import plates_as_tracked
-from .annotations import Annotations, Eye, from_truth, load
-from .features import crop_features
-from .model import EyeRegressor, LandmarkModel, TrainSettings, cross_validate
+from usdskin.errors import UsageError
+from usdskin.landmarks.annotations import Annotations, Eye, from_truth, load
+from usdskin.landmarks.features import crop_features
+from usdskin.landmarks.model import EyeRegressor, LandmarkModel, TrainSettings, cross_validate
+from usdskin.media.plates import PlateSequence
+from usdskin.usd.shot_reader import plates_as_tracked
 
 Print = Callable[[str], None]
 

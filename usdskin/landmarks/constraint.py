@@ -1,6 +1,6 @@
 """Track-time eyelid-margin constraint: bound skin vertices follow the predicted margins.
 
-Called once per frame from :meth:`usdskin.tracker.SkinTracker.step`, after the
+Called once per frame from :meth:`usdskin.tracking.tracker.SkinTracker.step`, after the
 corrective step and before the points are lifted through the body, on the tracked
 plate positions ``u_t`` (px, ``(x, y)`` from the top-left). The model predicts the
 margin control points ``p_j`` on the frame's plate. Near the margins the plate cannot
@@ -30,7 +30,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from .model import LandmarkModel
+from usdskin.landmarks.model import LandmarkModel
 
 #: Regularises ``w_ij`` at ``d_ij = 0`` (px²).
 _EPS = 1e-6
@@ -73,7 +73,7 @@ class MarginConstraint:
     ``vertex_indices (B,)`` give the skin vertex of each control point, in the model's
     order (every eye's points, eyes in the model's order); ``rest_uv (N, 2)`` the skin's
     first-frame plate positions (px); ``rest_tri (N,)`` and ``rest_bary (N, 3)`` each
-    vertex's first-frame body-surface coordinates (:func:`usdskin.tracker.body_coordinates`).
+    vertex's first-frame body-surface coordinates (:func:`usdskin.tracking.tracker.body_coordinates`).
     """
 
     def __init__(self, model: LandmarkModel, vertex_indices: np.ndarray, rest_uv: np.ndarray,
@@ -100,7 +100,7 @@ class MarginConstraint:
     def apply(self, fin, uv: np.ndarray, visible: np.ndarray) -> np.ndarray:
         """``uv (N, 2)`` with the margins' neighbourhood rebuilt (see the module docstring).
 
-        ``fin`` is the frame's :class:`usdskin.tracker.FrameInput` (plate, camera, body).
+        ``fin`` is the frame's :class:`usdskin.tracking.tracker.FrameInput` (plate, camera, body).
         Only ``visible (N,)`` vertices move, and a hidden bound vertex gives no pull.
         """
         target = self.predict(fin.plate, f"plate of frame {fin.frame}")

@@ -1,7 +1,7 @@
 """Eye-region crops as feature vectors, the regressor's input.
 
 A crop is the eye's box ``(x, y, w, h)`` (plate px, top-left origin) cut from the
-display-encoded grey plate (``usdskin.image_io.read_grey``: the tracker's own plate),
+display-encoded grey plate (``usdskin.media.image_io.read_grey``: the tracker's own plate),
 reduced with area averaging to ``feature_width`` columns (rows in proportion), then
 standardised (zero mean, unit standard deviation) so that a change of exposure does
 not move the prediction. Numpy and OpenCV only.
@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..errors import MediaError
+from usdskin.errors import MediaError
 
 
 def feature_shape(crop: tuple[int, int, int, int], feature_width: int) -> tuple[int, int]:

@@ -7,7 +7,7 @@ contract projection of the result (by the truth's camera) and the truth's ``uv_p
 the figure is the RMSE over every such vertex of every scored frame, beside the same
 figure for the bound control-point vertices alone and for the body-attached baseline.
 Pixels are ``(x, y)`` from the top-left corner. Numpy only, apart from reading the
-result through :func:`usdskin.evaluation.evaluate`.
+result through :func:`usdskin.evaluation.scoring.evaluate`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import os
 
 import numpy as np
 
-from ..errors import UsageError
-from ..evaluation import Truth, evaluate
+from usdskin.errors import UsageError
+from usdskin.evaluation.scoring import Truth, evaluate
 
 
 def polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:

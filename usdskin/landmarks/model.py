@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .._version import __version__
-from ..errors import OutputError, UsageError
-from .annotations import Eye
-from .features import crop_features
+from usdskin._version import __version__
+from usdskin.errors import OutputError, UsageError
+from usdskin.landmarks.annotations import Eye
+from usdskin.landmarks.features import crop_features
 
 MODEL_FORMAT = "usdskin-landmarks-model"
 

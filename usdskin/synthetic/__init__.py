@@ -21,12 +21,12 @@ import os
 import time
 from dataclasses import dataclass
 
-from ..errors import OutputError, UsageError
-from .presets import PRESETS, preset_params
-from .render import PlateRenderer, write_plate, write_stmap
-from .scene import SCENES, Scene, SceneParams, make_scene
-from .skin_texture import make_skin_texture, write_texture
-from .truth import Truth, compute_truth, frames_record, write_truth
+from usdskin.errors import OutputError, UsageError
+from usdskin.synthetic.presets import PRESETS, preset_params
+from usdskin.synthetic.render import PlateRenderer, write_plate, write_stmap
+from usdskin.synthetic.scene import SCENES, Scene, SceneParams, make_scene
+from usdskin.synthetic.skin_texture import make_skin_texture, write_texture
+from usdskin.synthetic.truth import Truth, compute_truth, frames_record, write_truth
 
 __all__ = ["PRESETS", "SCENES", "Scene", "SceneParams", "ShotFiles", "Truth", "make_scene",
            "make_shot", "preset_params"]
@@ -87,8 +87,8 @@ def _params(params: dict) -> SceneParams:
 
 
 def _check_color_space(name: str) -> None:
-    from ..colour import resolve
-    from ..errors import ShotError
+    from usdskin.errors import ShotError
+    from usdskin.media.colour import resolve
 
     try:
         resolve(name, "plates colour space", "usdskin.synthetic")
@@ -110,7 +110,7 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
     p = _params(params)
     scene = make_scene(p)
     if p.renderer == "mitsuba":
-        from .mitsuba_render import import_mitsuba
+        from usdskin.synthetic.mitsuba_render import import_mitsuba
 
         import_mitsuba(p.mitsuba_variant)  # fail before writing anything
     if p.plates_color_space is not None:
@@ -128,14 +128,14 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
         os.remove(stale)
     make = make_skin_texture
     if p.texture_source == "photo":
-        from .photo_texture import make_photo_skin_texture as make
+        from usdskin.synthetic.photo_texture import make_photo_skin_texture as make
     texture = make(scene.texture_width, scene.texture_height, scene.texels_per_cm, p.seed,
                    scene.patch_rows, scene.patch_columns)
     tex_name = f"{p.name}_albedo.png"
     write_texture(os.path.join(tex_dir, tex_name), texture)
 
     if p.renderer == "mitsuba":
-        from .mitsuba_render import MitsubaRenderer, describe
+        from usdskin.synthetic.mitsuba_render import MitsubaRenderer, describe
 
         renderer = MitsubaRenderer(scene, texture, p.mitsuba_variant, p.spp)
         render = describe(p.spp, p.mitsuba_variant)
@@ -159,13 +159,13 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
         plates.append(path)
     seconds = (time.perf_counter() - start) / p.frames
 
-    from .shot_writer import prim_paths, write_shot  # the only pxr user
+    from usdskin.synthetic.shot_writer import prim_paths, write_shot  # the only pxr user
 
     shot_path = os.path.join(shot_dir, "shot.usda")
     plates_rel = f"./plates/{p.name}.####.{ext}"
     stmap_rel = None
     if p.lens_stmap:
-        from .render import stmap
+        from usdskin.synthetic.render import stmap
 
         stmap_rel = f"./lens/{p.name}_stmap.exr"
         write_stmap(os.path.join(shot_dir, stmap_rel), stmap(scene))
@@ -180,7 +180,7 @@ def make_shot(out_dir: str | os.PathLike, **params: object) -> ShotFiles:
     record = frames_record(scene, truth, rel, description, render, prim_paths(scene))
     write_truth(truth_dir, truth, record)
     if p.scene == "eye-region":
-        from .eyelid_margins import write_margin_truth
+        from usdskin.synthetic.eyelid_margins import write_margin_truth
 
         write_margin_truth(truth_dir, scene.margin_vertices, truth.uv_px, truth.skin_world,
                            truth.visibility, scene.time_codes, scene.skin_material)

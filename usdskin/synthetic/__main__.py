@@ -17,9 +17,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..errors import UsdSkinError
-from . import make_shot
-from .params import (
+from usdskin.errors import UsdSkinError
+from usdskin.synthetic import make_shot
+from usdskin.synthetic.params import (
     MITSUBA_VARIANTS,
     PLATE_FORMATS,
     RENDERERS,
@@ -29,7 +29,7 @@ from .params import (
     TEXTURES,
     SceneParams,
 )
-from .presets import PRESETS
+from usdskin.synthetic.presets import PRESETS
 
 _DEFAULTS = SceneParams()
 

@@ -23,10 +23,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import eyelid_margins
-from .params import SceneParams
-from .scene_base import SceneBase, grid_skin, skin_grid_size
-from .slide import SkinSlide
+from usdskin.synthetic import eyelid_margins
+from usdskin.synthetic.params import SceneParams
+from usdskin.synthetic.scene_base import SceneBase, grid_skin, skin_grid_size
+from usdskin.synthetic.slide import SkinSlide
 
 _PRESET = dict(
     half_extent=(5.0, 3.4), n_cells=(200, 136), globe_radius=1.2, globe_depth=1.1,

@@ -32,10 +32,10 @@ import math
 
 import numpy as np
 
-from ..errors import UsageError
-from .render import light_direction, sensor
-from .scene_base import SceneBase
-from .skin_texture import srgb_to_linear
+from usdskin.errors import UsageError
+from usdskin.synthetic.render import light_direction, sensor
+from usdskin.synthetic.scene_base import SceneBase
+from usdskin.synthetic.skin_texture import srgb_to_linear
 
 #: BSDF and lights (scene-linear): area light radiance, its half-size and distance as
 #: fractions of the camera distance, ambient radiance.

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from ..camera import PinholeCamera
+from usdskin.geometry.camera import PinholeCamera
 
 #: The crossing's span as fractions of the shot: the sphere moves over the skin between
 #: these, beside it before and after.

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..errors import UsageError
+from usdskin.errors import UsageError
 
 #: Body and motion kinds. ``finger`` and ``forearm`` are the original tube scenes;
 #: ``finger-flexing`` and ``hand-grasping`` are tubes flexing at three joints, viewed from
@@ -67,7 +67,7 @@ class SceneParams:
     and truth are those of the analytic body, which the rig reproduces, :mod:`.rig`).
     plates_color_space: ``exr`` only: write the plates in this OpenColorIO colour space (for
     example ``ARRI LogC3 (EI800)`` or ``ACEScct``), converted from the rendered linear Rec.709
-    through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.colour`).
+    through OCIO, and name it in ``skinTracking:platesColorSpace`` (:mod:`usdskin.media.colour`).
     reference_offset: ``(mm, degrees)``: the shot layer's reference skin is written off the
     body by this rigid motion, as a scan registered by hand would be (the plates and the truth
     are those of the skin on the body; :func:`.shot_writer.offset_reference`); ``None``: on it.

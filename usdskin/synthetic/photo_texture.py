@@ -22,8 +22,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..errors import UsageError
-from .skin_texture import make_skin_texture
+from usdskin.errors import UsageError
+from usdskin.synthetic.skin_texture import make_skin_texture
 
 #: (photograph, tile size in cm, amplitude of its relative brightness modulation, transpose)
 PHOTOS = (("gravel", 1.2, 0.085, False), ("grass", 0.8, 0.045, True))

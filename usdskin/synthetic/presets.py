@@ -7,7 +7,7 @@ look). Every preset is deterministic from ``--seed``. docs/scenes.md describes e
 
 from __future__ import annotations
 
-from ..errors import UsageError
+from usdskin.errors import UsageError
 
 _OUTSIDE = dict(renderer="mitsuba", texture_source="photo", spp=16)
 

@@ -23,11 +23,11 @@ import OpenImageIO as oiio
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from ..camera import PinholeCamera
-from ..lens import PINHOLE, Calibration, LensMap, pinhole_matrix
-from .scene_base import SceneBase
-from .skin_texture import srgb_to_linear, write_oiio
-from .tube import vertex_normals
+from usdskin.geometry.camera import PinholeCamera
+from usdskin.geometry.lens import PINHOLE, Calibration, LensMap, pinhole_matrix
+from usdskin.synthetic.scene_base import SceneBase
+from usdskin.synthetic.skin_texture import srgb_to_linear, write_oiio
+from usdskin.synthetic.tube import vertex_normals
 
 #: Lighting: ambient and diffuse gains on the linear albedo.
 AMBIENT, DIFFUSE = 0.28, 0.95
@@ -258,7 +258,7 @@ def write_plate(path: str, image: np.ndarray, fmt: str, compression: str = "zip"
         spec.attribute("compression", compression)
         tag = "lin_rec709_scene"
         if space is not None:
-            from ..colour import from_linear, interop_id
+            from usdskin.media.colour import from_linear, interop_id
 
             image, tag = from_linear(image, space), interop_id(space) or ""
         if tag:

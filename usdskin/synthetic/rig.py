@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .tube import deform
+from usdskin.synthetic.tube import deform
 
 #: Joints per bend half-width: joints sit at most ``half_width / JOINTS_PER_HALF_WIDTH`` apart.
 JOINTS_PER_HALF_WIDTH = 8

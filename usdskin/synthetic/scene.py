@@ -15,10 +15,10 @@ import math
 
 import numpy as np
 
-from .params import PLATE_FORMATS, SCENES, ST_INTERPOLATIONS, SceneParams
-from .scene_base import SceneBase, ease, grid_skin, look_at, skin_grid_size
-from .slide import SkinSlide, wrap_angle
-from .tube import BodyPose, TubeShape, body_vertices
+from usdskin.synthetic.params import PLATE_FORMATS, SCENES, ST_INTERPOLATIONS, SceneParams
+from usdskin.synthetic.scene_base import SceneBase, ease, grid_skin, look_at, skin_grid_size
+from usdskin.synthetic.slide import SkinSlide, wrap_angle
+from usdskin.synthetic.tube import BodyPose, TubeShape, body_vertices
 
 __all__ = ["PLATE_FORMATS", "SCENES", "ST_INTERPOLATIONS", "Scene", "SceneParams", "ease",
            "look_at", "make_scene"]
@@ -250,7 +250,7 @@ class Scene(SceneBase):
 def make_scene(params: SceneParams) -> SceneBase:
     """The scene object of ``params``: a tube :class:`Scene` or the eye region's."""
     if params.scene == "eye-region":
-        from .eye import EyeScene
+        from usdskin.synthetic.eye import EyeScene
 
         return EyeScene(params)
     return Scene(params)

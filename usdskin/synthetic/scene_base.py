@@ -19,9 +19,9 @@ from functools import cached_property
 
 import numpy as np
 
-from ..camera import PinholeCamera
-from .params import SceneParams
-from .tube import surface_points, vertex_normals
+from usdskin.geometry.camera import PinholeCamera
+from usdskin.synthetic.params import SceneParams
+from usdskin.synthetic.tube import surface_points, vertex_normals
 
 
 def ease(x: np.ndarray | float) -> np.ndarray:
@@ -149,7 +149,7 @@ class SceneBase:
         """The :class:`~.occluder.Occluder` of ``params.occluder``, else ``None``."""
         if not self.params.occluder:
             return None
-        from .occluder import Occluder
+        from usdskin.synthetic.occluder import Occluder
 
         return Occluder(self.skin_world(0)[0], self.camera(0), self.params.frames)
 

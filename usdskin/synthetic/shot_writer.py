@@ -28,9 +28,9 @@ from __future__ import annotations
 import numpy as np
 from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
-from ..errors import OutputError
-from .rig import joint_frames, make_rig, quaternions, rest_points
-from .scene_base import SceneBase
+from usdskin.errors import OutputError
+from usdskin.synthetic.rig import joint_frames, make_rig, quaternions, rest_points
+from usdskin.synthetic.scene_base import SceneBase
 
 #: Colour of the body material and of the body's displayColor (linear RGB).
 BODY_RGB = (0.62, 0.42, 0.34)
@@ -156,7 +156,7 @@ def _request(prim: Usd.Prim, paths: dict[str, str], plates: str, texture: str, s
 
 def _lens(cam: UsdGeom.Camera, scene: SceneBase) -> None:
     """The plates' lens calibration, in the ``OmniLensDistortionOpenCvPinholeAPI`` convention."""
-    from .render import lens_calibration
+    from usdskin.synthetic.render import lens_calibration
 
     cal = lens_calibration(scene)
     if cal is None:

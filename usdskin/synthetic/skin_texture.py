@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import OpenImageIO as oiio
 
-from ..errors import OutputError
+from usdskin.errors import OutputError
 
 #: sRGB-encoded base skin tone, and the colours the marks pull towards.
 _BASE = np.array([0.80, 0.60, 0.50])

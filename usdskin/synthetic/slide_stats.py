@@ -81,7 +81,7 @@ def slide_stats(uv: np.ndarray, uv_body: np.ndarray, visible: np.ndarray) -> Sli
 
 def slide_stats_of_folder(truth_dir: str) -> SlideStats:
     """:func:`slide_stats` of a truth folder (its cameras project the body-attached points)."""
-    from ..evaluation import Truth
+    from usdskin.evaluation.scoring import Truth
 
     truth = Truth.load(truth_dir)
     uv_body = np.stack([cam.project(g)[0] for cam, g in zip(truth.cameras, truth.body_attached,
@@ -91,7 +91,7 @@ def slide_stats_of_folder(truth_dir: str) -> SlideStats:
 
 def main(argv: list[str] | None = None) -> int:
     """Print the slide statistics of each truth folder named on the command line."""
-    from ..errors import UsdSkinError
+    from usdskin.errors import UsdSkinError
 
     argv = sys.argv[1:] if argv is None else argv
     if not argv:

@@ -25,10 +25,10 @@ import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from .._version import __version__
-from .params import LATER_FIELDS, SceneParams
-from .scene_base import SceneBase
-from .tube import face_normals
+from usdskin._version import __version__
+from usdskin.synthetic.params import LATER_FIELDS, SceneParams
+from usdskin.synthetic.scene_base import SceneBase
+from usdskin.synthetic.tube import face_normals
 
 #: How ``visibility.npy`` is decided, recorded in ``frames.json``.
 VISIBILITY_RULE = (
@@ -190,7 +190,7 @@ def skin_edges(scene: SceneBase) -> np.ndarray:
 
 def skin_mm_per_px(scene: SceneBase, truth: Truth) -> np.ndarray:
     """Per-frame median mm per pixel on the skin, ``(T,)``, over edges with both ends visible."""
-    from ..evaluation import mm_per_px
+    from usdskin.evaluation.scoring import mm_per_px
 
     return mm_per_px(truth.skin_world, truth.uv_px, truth.visibility, skin_edges(scene), 10.0)
 

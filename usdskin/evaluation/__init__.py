@@ -1,0 +1,1 @@
+"""Scoring a result against truth, its report and plots, QC previews."""

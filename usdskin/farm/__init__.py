@@ -1,0 +1,1 @@
+"""Render-farm jobs: the Open Job Description job and the assembly of its chunks."""
