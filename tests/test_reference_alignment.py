@@ -110,8 +110,7 @@ def test_the_plate_stage_finds_a_slide_the_body_leaves_free(shots):
     size = req.plates.check()
     first = req.frames[0]
     cam = reader.camera(req.camera_path, first, size)
-    to_world = reader.skin_to_world(req, first)
-    true = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
+    true = reader.skin_world_points(req, first)
     body = BodySurface(reader.body_points(req, first), req.body_triangles)
     v = body.vertices - body.vertices.mean(axis=0)
     axis = np.linalg.eigh(v.T @ v)[1][:, -1]  # the finger's long axis

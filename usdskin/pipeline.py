@@ -195,8 +195,7 @@ def _setup(reader: ShotReader, req: Request, frames: list[int], times: StageTime
                  "(--set flow_scale=1: full resolution)", req.prim_path, size[0], size[1], cfg.flow_scale)
     first = req.frames[0]
     cameras = {f: reader.camera(req.camera_path, f, size) for f in sorted({first, *frames})}
-    to_world = reader.skin_to_world(req, first)
-    rest = req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
+    rest = reader.skin_world_points(req, first)
     if req.body_deformation:
         log.info("%s: body %s: %s", req.prim_path, req.body_path, req.body_deformation)
     body0 = BodySurface(reader.body_points(req, first), req.body_triangles)

@@ -5,7 +5,7 @@ Examples::
     python -m usdskin.synthetic --scene finger --out studio_examples/finger \\
         --width 256 --height 256 --frames 16 --seed 0
     python -m usdskin.synthetic --preset finger-flexing --out out/finger-flexing
-    python -m usdskin.synthetic --preset eye-region --out /tmp/eye --width 320 --height 192 \\
+    python -m usdskin.synthetic --preset eye-region --out out/eye --width 320 --height 192 \\
         --frames 6 --fast
 
 Without ``--preset`` every option defaults to :class:`SceneParams`'s value; with one, to

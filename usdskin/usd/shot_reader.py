@@ -793,6 +793,11 @@ class ShotReader:
             )
         return m
 
+    def skin_world_points(self, req: Request, frame: int) -> np.ndarray:
+        """The reference mesh's points in world space at ``frame`` (scene units), ``(V, 3)``."""
+        to_world = self.skin_to_world(req, frame)
+        return req.skin.points_local @ to_world[:3, :3].T + to_world[:3, 3]
+
     def world_to_skin(self, req: Request, frame: int) -> np.ndarray:
         """The inverse of :meth:`skin_to_world`: world to the reference mesh's own space."""
         return np.linalg.inv(self.skin_to_world(req, frame))
